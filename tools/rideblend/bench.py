@@ -1,0 +1,61 @@
+"""`rideblend bench`: speed and timing targets, measured and printed as JSON.
+
+Each section is a function ``(quick: bool) -> dict`` named in :data:`SECTIONS` as
+``"module:function"``; their dicts are merged into one JSON object. Timing here is
+noisy: sections report medians and percentiles of repeated runs, never one run.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+#: Bench sections in run order: name -> "module:function" inside the rideblend package.
+SECTIONS: dict[str, str] = {
+    "analyze": "rideblend.analyze:bench",
+}
+
+
+def run_sections(names: list[str], quick: bool) -> dict:
+    result: dict = {}
+    for name in names:
+        module_name, func_name = SECTIONS[name].split(":")
+        log.info("bench section %s", name)
+        func = getattr(importlib.import_module(module_name), func_name)
+        result.update(func(quick))
+    return result
+
+
+def _run(args: argparse.Namespace) -> int:
+    names = args.only or list(SECTIONS)
+    unknown = [n for n in names if n not in SECTIONS]
+    if unknown:
+        raise ValueError(f"--only: unknown section {unknown[0]!r} (choose from {', '.join(SECTIONS)})")
+    result = run_sections(names, args.quick)
+    text = json.dumps(result, indent=2, sort_keys=True)
+    if args.json:
+        path = Path(args.json)
+        merged = {}
+        if path.exists() and args.only:
+            # --only refreshes some keys of an existing report and keeps the others
+            try:
+                merged = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                merged = {}
+        merged.update(result)
+        path.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    print(text)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="speed and timing benchmarks, printed as JSON")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON to FILE")
+    p.add_argument("--quick", action="store_true", help="shorter runs for a first look")
+    p.add_argument("--only", nargs="+", metavar="SECTION", help=f"run only these sections ({', '.join(SECTIONS)})")
+    p.set_defaults(func=_run)
