@@ -1,0 +1,408 @@
+"""The embedded virtual CAN bus (rideblend.vbus) and `rideblend bus`.
+
+Every broker here binds port 0 (a free adjacent pair) so tests never collide with a bus
+someone runs on the default port. Multi-process tests are marked ``hil``.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rideblend import vbus
+from rideblend.vbus import (
+    Broker,
+    BrokerBindError,
+    NonLoopbackHostError,
+    RideblendBus,
+    decode_frame,
+    encode_frame,
+    parse_channel,
+    start_broker,
+)
+
+CHILD_ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def _same_frame(a: can.Message, b: can.Message) -> bool:
+    return (
+        a.arbitration_id == b.arbitration_id
+        and a.is_extended_id == b.is_extended_id
+        and a.is_remote_frame == b.is_remote_frame
+        and a.is_error_frame == b.is_error_frame
+        and a.is_fd == b.is_fd
+        and a.bitrate_switch == b.bitrate_switch
+        and a.error_state_indicator == b.error_state_indicator
+        and a.dlc == b.dlc
+        and bytes(a.data) == bytes(b.data)
+    )
+
+
+def _frames(n: int) -> list[can.Message]:
+    """Deterministic, varied classic frames: std/ext ids, DLC 0..8, a sequence number in the data."""
+    out = []
+    for i in range(n):
+        ext = i % 7 == 3
+        dlc = i % 9
+        data = bytes((i >> (8 * (k % 4))) & 0xFF ^ k for k in range(dlc))
+        arb = (i * 2654435761) & (0x1FFFFFFF if ext else 0x7FE)  # 0x7FF is the children's stop frame
+        out.append(can.Message(arbitration_id=arb,
+                               is_extended_id=ext, data=data, dlc=dlc))
+    return out
+
+
+@pytest.fixture()
+def broker():
+    with start_broker(port=0) as b:
+        yield b
+
+
+@pytest.fixture()
+def free_port() -> int:
+    """A port pair nobody listens on (bound once, then released)."""
+    with Broker(port=0) as b:
+        port = b.port
+    return port
+
+
+# ------------------------------------------------------------------ unit: channel and framing
+
+
+def test_parse_channel_forms():
+    assert parse_channel(None) == ("127.0.0.1", vbus.DEFAULT_PORT)
+    assert parse_channel("127.0.0.1:30000") == ("127.0.0.1", 30000)
+    assert parse_channel("localhost:30000") == ("127.0.0.1", 30000)
+    assert parse_channel("tcp://127.0.0.1:30000") == ("127.0.0.1", 30000)
+    assert parse_channel("127.0.0.1") == ("127.0.0.1", vbus.DEFAULT_PORT)
+    assert parse_channel("[::1]:30000") == ("::1", 30000)
+    with pytest.raises(ValueError, match="port"):
+        parse_channel("127.0.0.1:65535")  # port+1 would not exist
+    with pytest.raises(ValueError, match="bad port"):
+        parse_channel("127.0.0.1:abc")
+
+
+def test_non_loopback_refused_by_default():
+    for host in ("0.0.0.0", "192.168.1.5", "example.com"):
+        with pytest.raises(NonLoopbackHostError, match="loopback"):
+            Broker(host, 0)
+        with pytest.raises(NonLoopbackHostError):
+            RideblendBus(f"{host}:30000")
+    assert issubclass(NonLoopbackHostError, ValueError)
+    assert Broker("0.0.0.0", 0, allow_remote=True).host == "0.0.0.0"  # opt-in accepted (not started)
+
+
+_ids = st.integers(0, 0x7FF)
+_ext_ids = st.integers(0, 0x1FFFFFFF)
+
+
+@st.composite
+def _messages(draw) -> can.Message:
+    fd = draw(st.booleans())
+    ext = draw(st.booleans())
+    remote = (not fd) and draw(st.booleans())
+    data = b"" if remote else draw(st.binary(max_size=64 if fd else 8))
+    return can.Message(
+        arbitration_id=draw(_ext_ids if ext else _ids), is_extended_id=ext, is_remote_frame=remote,
+        is_error_frame=draw(st.booleans()), is_fd=fd, bitrate_switch=fd and draw(st.booleans()),
+        error_state_indicator=fd and draw(st.booleans()), data=data,
+        dlc=draw(st.integers(0, 8)) if remote else len(data), check=False,
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(msg=_messages(), sent=st.floats(0, 4e9, allow_nan=False))
+def test_framing_round_trip_is_exact(msg, sent):
+    own, other = b"A" * 8, b"B" * 8
+    frame = decode_frame(encode_frame(msg, other, sent), receive_time_s=123.5, channel="c", own_id=own)
+    assert frame.message is not None and _same_frame(frame.message, msg)
+    assert frame.sent_time_s == sent and frame.sender_id == other
+    assert frame.message.timestamp == 123.5 and frame.message.channel == "c" and frame.message.is_rx
+
+
+def test_framing_rejects_what_no_bus_carries():
+    with pytest.raises(ValueError, match="data"):
+        encode_frame(can.Message(arbitration_id=1, data=bytes(9), is_extended_id=False, check=False), b"x" * 8, 0.0)
+    with pytest.raises(ValueError, match="arbitration_id"):
+        encode_frame(can.Message(arbitration_id=0x800, is_extended_id=False, check=False), b"x" * 8, 0.0)
+    with pytest.raises(ValueError):
+        decode_frame(b"\x00" * 30, receive_time_s=0.0, channel="c", own_id=b"x" * 8)  # bad magic
+    with pytest.raises(ValueError):
+        decode_frame(b"\xb1", receive_time_s=0.0, channel="c", own_id=b"x" * 8)  # short
+
+
+# ------------------------------------------------------------------ in-process buses
+
+
+def test_missing_broker_gives_clear_error(free_port):
+    t0 = time.monotonic()
+    with pytest.raises(can.CanInitializationError) as info:
+        RideblendBus(f"127.0.0.1:{free_port}", connect_timeout=0.3)
+    assert f"no rideblend bus at 127.0.0.1:{free_port}" in str(info.value)
+    assert "rideblend bus" in str(info.value).split("start one with", 1)[1]
+    assert time.monotonic() - t0 < 2.0  # bounded by connect_timeout, not hanging
+
+
+def test_broker_port_in_use(broker):
+    with pytest.raises(BrokerBindError, match="cannot bind"):
+        Broker(port=broker.port).start()
+    assert issubclass(BrokerBindError, OSError)
+
+
+def test_entry_point_and_content(broker):
+    with can.Bus(interface="rideblend", channel=broker.channel) as a, \
+         can.Bus(interface="rideblend", channel=broker.channel) as b:
+        assert isinstance(a, RideblendBus)
+        assert a.state == can.BusState.ACTIVE
+        sent = _frames(50) + [
+            can.Message(arbitration_id=0x12345, is_extended_id=True, is_remote_frame=True, dlc=4),
+            can.Message(arbitration_id=0x0B0, is_extended_id=False, is_fd=True, bitrate_switch=True, data=bytes(range(64))),
+            can.Message(arbitration_id=0, is_error_frame=True, is_extended_id=False, dlc=0),
+        ]
+        before = time.time()
+        for m in sent:
+            a.send(m)
+        got = [b.recv(1.0) for _ in sent]
+        assert all(g is not None for g in got)
+        assert all(_same_frame(g, m) for g, m in zip(got, sent))
+        assert all(g.is_rx and g.channel == broker.channel for g in got)
+        # receive time, taken by the receiver after the sender's clock read
+        assert before <= got[0].timestamp <= time.time()
+        assert b.last_sent_time_s is not None and before <= b.last_sent_time_s <= got[-1].timestamp
+        assert b.recv(0.05) is None
+
+
+def test_own_messages_suppressed_unless_asked(broker):
+    with RideblendBus(broker.channel) as quiet, RideblendBus(broker.channel, receive_own_messages=True) as loud:
+        quiet.send(can.Message(arbitration_id=0x10, data=b"q", is_extended_id=False))
+        loud.send(can.Message(arbitration_id=0x20, data=b"l", is_extended_id=False))
+        assert sorted(m.arbitration_id for m in (loud.recv(1.0), loud.recv(1.0))) == [0x10, 0x20]
+        seen_quiet = quiet.recv(1.0)
+        assert seen_quiet is not None and seen_quiet.arbitration_id == 0x20
+        assert quiet.recv(0.1) is None  # its own 0x10 never comes back
+
+
+def test_own_message_flag(broker):
+    with RideblendBus(broker.channel, receive_own_messages=True) as bus:
+        bus.send(can.Message(arbitration_id=0x20, data=b"l", is_extended_id=False))
+        own = bus.recv(1.0)
+        assert own is not None and own.arbitration_id == 0x20 and not own.is_rx
+
+
+def test_filters(broker):
+    flt = [{"can_id": 0x0A0, "can_mask": 0x7FF, "extended": False}, {"can_id": 0x1A0, "can_mask": 0x7FC}]
+    with RideblendBus(broker.channel, can_filters=flt) as rx, RideblendBus(broker.channel) as tx:
+        for arb in (0x0A0, 0x0A1, 0x1A0, 0x1A3, 0x1A4, 0x200):
+            tx.send(can.Message(arbitration_id=arb, data=b"\x01", is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x0A0, data=b"\x02", is_extended_id=True))  # extended: filtered out
+        got = []
+        while (m := rx.recv(0.2)) is not None:
+            got.append(m.arbitration_id)
+        assert got == [0x0A0, 0x1A0, 0x1A3]
+        rx.set_filters(None)
+        tx.send(can.Message(arbitration_id=0x200, is_extended_id=False))
+        m = rx.recv(1.0)
+        assert m is not None and m.arbitration_id == 0x200
+
+
+def test_recv_timeout_is_honoured(broker):
+    with RideblendBus(broker.channel) as bus:
+        t0 = time.monotonic()
+        assert bus.recv(0.15) is None
+        assert 0.15 <= time.monotonic() - t0 < 1.0
+
+
+def test_shutdown_flushes_everything_sent(broker):
+    """LINGER is 0, yet frames sent right before shutdown() still arrive (flush round-trip)."""
+    with RideblendBus(broker.channel) as rx:
+        tx = RideblendBus(broker.channel)
+        sent = _frames(3000)
+        for m in sent:
+            tx.send(m)
+        tx.shutdown()
+        got = [rx.recv(2.0) for _ in sent]
+        assert all(g is not None and _same_frame(g, m) for g, m in zip(got, sent))
+    with pytest.raises(can.CanOperationError):
+        tx.send(sent[0])
+
+
+def test_periodic_send(broker):
+    with RideblendBus(broker.channel) as rx, RideblendBus(broker.channel) as tx:
+        task = tx.send_periodic(can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False), 0.005)
+        got = [rx.recv(1.0) for _ in range(5)]
+        task.stop()
+        assert all(m is not None and m.arbitration_id == 0x200 for m in got)
+
+
+def test_detect_available_configs_shape():
+    configs = RideblendBus._detect_available_configs()
+    assert isinstance(configs, list)
+    assert all(c == {"interface": "rideblend", "channel": vbus.DEFAULT_CHANNEL} for c in configs)
+
+
+def test_broker_context_manager_releases_ports():
+    with Broker(port=0) as b:
+        port = b.port
+        assert b.alive
+    assert not b.alive
+    with Broker(port=port) as again:  # same pair binds again: closed for real
+        assert again.port == port
+
+
+# ------------------------------------------------------------------ separate processes
+
+_ECHO_CHILD = textwrap.dedent("""
+    import sys, can
+    bus = can.Bus(interface="rideblend", channel=sys.argv[1])
+    print("ready", flush=True)
+    n = 0
+    while True:
+        m = bus.recv(5.0)
+        if m is None or (m.arbitration_id == 0x7FF and not m.is_extended_id):
+            break
+        bus.send(m)
+        n += 1
+    bus.shutdown()
+    print("echoed", n, flush=True)
+""")
+
+
+def _wait_line(proc: subprocess.Popen, needle: str, timeout_s: float = 8.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if needle in line:
+            return line
+    proc.kill()
+    raise AssertionError(f"child never printed {needle!r}: {proc.stderr.read()}")
+
+
+@pytest.mark.hil
+def test_two_processes_5000_frames_no_loss_identical(broker):
+    sent = _frames(5000)
+    with RideblendBus(broker.channel) as bus:
+        child = subprocess.Popen([sys.executable, "-c", _ECHO_CHILD, broker.channel], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
+        try:
+            _wait_line(child, "ready")
+            got = []
+            for i, m in enumerate(sent):
+                bus.send(m)
+                if i % 500 == 499:  # keep reading so neither side's queue grows without bound
+                    while (r := bus.recv(0)) is not None:
+                        got.append(r)
+            while len(got) < len(sent) and (r := bus.recv(3.0)) is not None:
+                got.append(r)
+            bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))
+            assert _wait_line(child, "echoed").split() == ["echoed", str(len(sent))]
+            assert child.wait(5) == 0
+        finally:
+            if child.poll() is None:
+                child.kill()
+            child.stdout.close()
+            child.stderr.close()
+    assert len(got) == len(sent)
+    assert all(_same_frame(g, m) for g, m in zip(got, sent))
+
+
+@pytest.mark.hil
+def test_broker_subprocess_and_cli_signals():
+    with start_broker(port=0, process=True) as b:
+        with RideblendBus(b.channel) as x, RideblendBus(b.channel) as y:
+            x.send(can.Message(arbitration_id=0x0C0, data=b"\x01\x02", is_extended_id=False))
+            m = y.recv(2.0)
+            assert m is not None and bytes(m.data) == b"\x01\x02"
+        proc = b._proc
+    assert proc.returncode == 0  # SIGTERM -> clean exit
+    out = subprocess.run([sys.executable, "-m", "rideblend.bus", "--host", "0.0.0.0", "--port", "0"],
+                         capture_output=True, text=True, timeout=20, env=CHILD_ENV)
+    assert out.returncode == 2 and out.stderr.startswith("error: host: refusing non-loopback '0.0.0.0'")
+    # Ctrl-C (SIGINT) exits cleanly as well
+    proc = subprocess.Popen([sys.executable, "-m", "rideblend.bus", "--port", "0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
+    try:
+        assert "channel 127.0.0.1:" in _wait_line(proc, "channel")
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(5) == 0
+        assert "stopped" in proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_cli_registers_bus():
+    from rideblend import cli
+
+    assert "bus" in cli.COMMANDS
+
+
+@pytest.mark.hil
+def test_python_can_logger_cli_accepts_interface(broker, tmp_path: Path):
+    log_path = tmp_path / "x.log"
+    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "rideblend", "-c", broker.channel,
+                             "-f", str(log_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=CHILD_ENV)
+    sent = _frames(20)
+    try:
+        assert "RideblendBus" in _wait_line(proc, "Connected to")
+        with RideblendBus(broker.channel) as tx:
+            for m in sent:
+                tx.send(m)
+            # the logger receives through the same broker: once our own probe is back, so are its frames
+            tx.flush_tx_buffer(1.0)
+        time.sleep(0.3)  # the logger process must read them before SIGINT; no clock to inject across processes
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(10) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+    lines = log_path.read_text().splitlines()
+    assert lines[0].startswith("(") and f") {broker.channel} " in lines[0]  # candump -L format
+    back = list(can.LogReader(str(log_path)))
+    assert len(back) == len(sent)
+    assert all(_same_frame(g, m) for g, m in zip(back, sent))
+
+
+def _vcan0_available() -> str | None:
+    """None if a socketcan vcan0 can be opened, else the reason it cannot."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no socket.AF_CAN"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return f"kernel has no SocketCAN (AF_CAN socket: {exc.strerror})"
+    try:
+        s.bind(("vcan0",))
+    except OSError as exc:
+        return f"no vcan0 interface ({exc.strerror}); `ip link add vcan0 type vcan` needs the vcan module"
+    finally:
+        s.close()
+    return None
+
+
+@pytest.mark.vcan
+def test_same_send_receive_on_socketcan_vcan0():
+    reason = _vcan0_available()
+    if reason:
+        pytest.skip(f"SocketCAN vcan0 unavailable: {reason}")
+    sent = _frames(100)
+    with can.Bus(interface="socketcan", channel="vcan0") as a, can.Bus(interface="socketcan", channel="vcan0") as b:
+        for m in sent:
+            a.send(m)
+        got = [b.recv(1.0) for _ in sent]
+    assert all(g is not None and _same_frame(g, m) for g, m in zip(got, sent))
