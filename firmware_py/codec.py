@@ -1,0 +1,450 @@
+"""The one place where rideblend CAN frames are built and parsed, by signal name, from the DBC.
+
+Used by the firmware shell, the plant process and the tools. Frames are packed by
+cantools (no hand-written byte layouts); this module adds what the DBC alone does not do:
+
+* E2E frames (those with an ``E2EDataIDBase`` attribute, and ``<Msg>_CRC`` /
+  ``<Msg>_Counter`` signals) get their alive counter and Profile 2 CRC filled in here, and only here.
+* SNA: an encoded ``float('nan')`` becomes the signal's raw SNA value, and a received raw
+  SNA decodes to ``nan`` (the firmware treats both alike).
+* :meth:`Codec.encode` is strict (every signal, in range) and raises :class:`SignalRangeError`
+  / :class:`SignalSetError` (both ``ValueError``); :meth:`Codec.decode` never raises on
+  garbage: unknown ID, wrong DLC, bad CRC and out-of-range values are reported in the
+  returned :class:`Decoded` so that the caller can count them.
+
+Frame IDs, names and cycle times are derived from the DBC: ``Codec.frame_ids`` etc., or the
+module attributes :data:`FRAME_IDS`, :data:`FRAME_NAMES`, :data:`CYCLE_MS`, :data:`DLC`
+(loaded lazily from the default DBC on first access; importing this module reads no file).
+"""
+from __future__ import annotations
+
+import enum
+import functools
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import cantools
+
+from firmware_py import e2e
+
+__all__ = [
+    "Codec",
+    "CodecError",
+    "DbcError",
+    "Decoded",
+    "DecodeFault",
+    "Msg",
+    "SignalRangeError",
+    "SignalSetError",
+    "UnknownMessageError",
+    "default_codec",
+]
+
+#: DBC message attribute holding the Profile 2 Data ID base of an E2E frame.
+E2E_BASE_ATTRIBUTE = "E2EDataIDBase"
+
+
+class Msg(enum.StrEnum):
+    """Message names of the frame contract (IDs, DLCs and cycle times come from the DBC).
+
+    tests/test_dbc.py checks that the DBC defines exactly these messages.
+    """
+
+    RB_IMU = "RB_IMU"
+    RB_TORQUEREQ_F = "RB_TorqueReq_F"
+    RB_TORQUEREQ_R = "RB_TorqueReq_R"
+    ESC_VEHSPEED = "ESC_VehSpeed"
+    INV_FL_STATUS = "INV_FL_Status"
+    INV_FR_STATUS = "INV_FR_Status"
+    INV_RL_STATUS = "INV_RL_Status"
+    INV_RR_STATUS = "INV_RR_Status"
+    RB_STATUS = "RB_Status"
+    RB_DIAGTIMING = "RB_DiagTiming"
+    RB_DIAGREJECTS = "RB_DiagRejects"
+    RB_DIAGREJECTS2 = "RB_DiagRejects2"
+
+
+class CodecError(ValueError):
+    """Base of every error raised by :class:`Codec` (a ValueError: bad input or bad DBC)."""
+
+
+class DbcError(CodecError):
+    """The DBC does not follow the frame contract (raised at load, names message and reason)."""
+
+
+class UnknownMessageError(CodecError):
+    """Encode of a message name or frame ID that is not in the DBC."""
+
+
+class SignalSetError(CodecError):
+    """Encode with missing, extra or codec-owned (CRC/counter) signals."""
+
+    def __init__(self, message: str, signal: str, problem: str) -> None:
+        self.message = message
+        self.signal = signal
+        super().__init__(f"{message}: signal {signal} {problem}")
+
+
+class SignalRangeError(CodecError):
+    """Encode of a value outside the signal's DBC range (or not encodable at all)."""
+
+    def __init__(self, message: str, signal: str, value: Any, minimum: float, maximum: float,
+                 unit: str = "") -> None:
+        self.message = message
+        self.signal = signal
+        self.value = value
+        self.minimum = minimum
+        self.maximum = maximum
+        unit_txt = f" {unit}" if unit else ""
+        super().__init__(
+            f"{message}: signal {signal} value {value!r} outside [{minimum:g}, {maximum:g}]{unit_txt}"
+        )
+
+
+class DecodeFault(enum.Enum):
+    """Why a received frame is not (fully) usable; the caller counts these."""
+
+    UNKNOWN_ID = "unknown_id"
+    DLC = "dlc"
+    CRC = "crc"
+    RANGE = "range"
+
+
+@dataclass(frozen=True, slots=True)
+class Decoded:
+    """One received frame, decoded. Built by :meth:`Codec.decode`, never by callers.
+
+    ``signals`` maps signal name -> physical value in the DBC unit (float; int for
+    unscaled integer signals such as enums and bit fields; ``nan`` for raw SNA). The
+    E2E CRC and counter signals are not in ``signals``: see ``counter`` and ``e2e_ok``.
+    ``e2e_ok`` is None for frames without E2E. ``fault``/``error`` are None when the
+    frame decoded cleanly; on a bad CRC or range fault ``signals`` are still filled (for
+    display), but a controller must not use them. Counter sequence (repeated/skipped) is
+    the receiver's business: :func:`firmware_py.e2e.check_counter`.
+    """
+
+    frame_id: int
+    name: str | None
+    signals: Mapping[str, float | int]
+    counter: int | None = None
+    e2e_ok: bool | None = None
+    fault: DecodeFault | None = None
+    error: str | None = None
+    #: names of signals that carried their SNA raw value (decoded as nan)
+    sna: tuple[str, ...] = ()
+
+    @property
+    def ok(self) -> bool:
+        """True when the frame may be used: known, right DLC, good CRC, all values in range."""
+        return self.fault is None
+
+
+@dataclass(frozen=True, slots=True)
+class SignalSpec:
+    """What the codec needs of one DBC signal (physical = raw * scale + offset)."""
+
+    name: str
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    unit: str
+    #: DBC range in raw counts (checks compare raw ints: no float round-off at the ends)
+    raw_min: int
+    raw_max: int
+    #: raw value meaning "signal not available", or None
+    sna_raw: int | None
+    #: True when raw == physical (scale 1, offset 0): values stay int
+    integral: bool
+    #: raw value -> label (enumerations and SNA), as in the DBC VAL_ table
+    choices: Mapping[int, str] = field(default_factory=dict)
+    #: label -> raw value, so enums may be encoded by label
+    labels: Mapping[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class MessageSpec:
+    """One DBC message as the codec uses it."""
+
+    name: str
+    frame_id: int
+    dlc: int
+    cycle_ms: int | None
+    #: Profile 2 Data ID base, None for frames without E2E
+    e2e_base: int | None
+    #: application signals (without CRC/counter), in DBC order
+    signals: tuple[SignalSpec, ...]
+    crc_signal: str | None
+    counter_signal: str | None
+    comment: str | None
+    message: Any  # cantools Message (kept for its compiled bit packer)
+
+
+def _sna_raw(sig: Any) -> int | None:
+    choices = sig.choices or {}
+    for raw, label in choices.items():
+        if str(label) == "SNA":
+            return int(raw)
+    return None
+
+
+def _type_bounds(sig: Any) -> tuple[int, int]:
+    if sig.is_signed:
+        return -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+    return 0, (1 << sig.length) - 1
+
+
+class Codec:
+    """Builds and parses every rideblend frame from the DBC (loaded with ``strict=True``).
+
+    Holds the per-message transmit alive counters (so create one codec per sending
+    process or node). Not thread-safe for encode; decode is stateless.
+
+    :param dbc_path: DBC file, default ``rideblend_dbc.DBC_PATH``.
+    :raises DbcError: if the DBC breaks the frame contract (E2E layout, SNA, ranges).
+    """
+
+    def __init__(self, dbc_path: str | Path | None = None) -> None:
+        if dbc_path is None:
+            import rideblend_dbc
+
+            dbc_path = rideblend_dbc.DBC_PATH
+        self.dbc_path = Path(dbc_path)
+        self.db = cantools.database.load_file(str(self.dbc_path), strict=True)
+        specs = [self._spec(m) for m in self.db.messages]
+        self._by_name: dict[str, MessageSpec] = {s.name: s for s in specs}
+        self._by_id: dict[int, MessageSpec] = {s.frame_id: s for s in specs}
+        self._tx_counter: dict[str, int] = {s.name: 0 for s in specs if s.e2e_base is not None}
+        #: message name -> frame ID
+        self.frame_ids: Mapping[str, int] = MappingProxyType({s.name: s.frame_id for s in specs})
+        #: frame ID -> message name
+        self.names: Mapping[int, str] = MappingProxyType({s.frame_id: s.name for s in specs})
+        #: message name -> cycle time in ms (None if the DBC gives none)
+        self.cycle_ms: Mapping[str, int | None] = MappingProxyType({s.name: s.cycle_ms for s in specs})
+        #: message name -> data length in bytes
+        self.dlc: Mapping[str, int] = MappingProxyType({s.name: s.dlc for s in specs})
+        #: message name -> E2E Data ID base (E2E frames only)
+        self.e2e_base: Mapping[str, int] = MappingProxyType(
+            {s.name: s.e2e_base for s in specs if s.e2e_base is not None})
+        bus = self.db.dbc.attributes if self.db.dbc is not None else {}
+        #: bit rate from the DBC ``Baudrate`` attribute, bit/s
+        self.bitrate_bps: int | None = int(bus["Baudrate"].value) if "Baudrate" in bus else None
+
+    # ----------------------------------------------------------------- load
+    def _spec(self, msg: Any) -> MessageSpec:
+        name = msg.name
+        crc_name, ctr_name = f"{name}_CRC", f"{name}_Counter"
+        names = {s.name for s in msg.signals}
+        attrs = msg.dbc.attributes if msg.dbc is not None else {}
+        has_base = E2E_BASE_ATTRIBUTE in attrs
+        e2e_base: int | None = None
+        # The attribute marks an E2E frame; name patterns alone would not do
+        # (RB_DiagRejects_Counter is a reject count, not an alive counter).
+        if has_base or crc_name in names:
+            if not (crc_name in names and ctr_name in names and has_base):
+                raise DbcError(f"{name}: E2E frames need {crc_name}, {ctr_name} and the "
+                               f"{E2E_BASE_ATTRIBUTE} attribute (found only some)")
+            crc, ctr = msg.get_signal_by_name(crc_name), msg.get_signal_by_name(ctr_name)
+            if (crc.start, crc.length, ctr.start, ctr.length) != (0, 8, 8, 4) or \
+                    crc.byte_order != "little_endian" or ctr.byte_order != "little_endian":
+                raise DbcError(f"{name}: E2E layout must be CRC at byte 0 and counter at byte 1 bits 0-3")
+            e2e_base = int(attrs[E2E_BASE_ATTRIBUTE].value)
+            if not 0 <= e2e_base <= 255:
+                raise DbcError(f"{name}: {E2E_BASE_ATTRIBUTE} must be in [0, 255], got {e2e_base}")
+        sigs = []
+        for sig in msg.signals:
+            if e2e_base is not None and sig.name in (crc_name, ctr_name):
+                continue
+            if sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+                raise DbcError(f"{name}: signal {sig.name}: float and multiplexed signals are not supported")
+            lo, hi = _type_bounds(sig)
+            scale, offset = float(sig.scale), float(sig.offset)
+            minimum = float(sig.minimum) if sig.minimum is not None else lo * scale + offset
+            maximum = float(sig.maximum) if sig.maximum is not None else hi * scale + offset
+            raw_lo, raw_hi = sorted((round((minimum - offset) / scale), round((maximum - offset) / scale)))
+            if raw_lo < lo or raw_hi > hi:
+                raise DbcError(f"{name}: signal {sig.name}: range [{minimum:g}, {maximum:g}] does not fit "
+                               f"its {sig.length}-bit raw type")
+            sna = _sna_raw(sig)
+            choices = {int(k): str(v) for k, v in (sig.choices or {}).items()}
+            sigs.append(SignalSpec(
+                name=sig.name, scale=scale, offset=offset, minimum=minimum, maximum=maximum,
+                unit=sig.unit or "", raw_min=raw_lo, raw_max=raw_hi, sna_raw=sna,
+                integral=(scale == 1.0 and offset == 0.0),
+                choices=MappingProxyType(choices),
+                labels=MappingProxyType({v: k for k, v in choices.items() if v != "SNA"}),
+            ))
+        return MessageSpec(
+            name=name, frame_id=msg.frame_id, dlc=msg.length, cycle_ms=msg.cycle_time,
+            e2e_base=e2e_base, signals=tuple(sigs),
+            crc_signal=crc_name if e2e_base is not None else None,
+            counter_signal=ctr_name if e2e_base is not None else None,
+            comment=msg.comment, message=msg,
+        )
+
+    # ------------------------------------------------------------ lookups
+    def spec(self, name_or_id: str | int) -> MessageSpec:
+        """The :class:`MessageSpec` of a message name or frame ID (``UnknownMessageError`` if none)."""
+        spec = self._by_id.get(name_or_id) if isinstance(name_or_id, int) else self._by_name.get(name_or_id)
+        if spec is None:
+            shown = f"0x{name_or_id:03X}" if isinstance(name_or_id, int) else repr(name_or_id)
+            raise UnknownMessageError(f"message {shown} is not in {self.dbc_path.name}")
+        return spec
+
+    def signal_names(self, name: str) -> tuple[str, ...]:
+        """Application signal names of a message (what :meth:`encode` wants), DBC order."""
+        return tuple(s.name for s in self.spec(name).signals)
+
+    def next_counter(self, name: str) -> int:
+        """Alive counter the next :meth:`encode` of ``name`` (with ``counter=None``) will use."""
+        return self._tx_counter[self.spec(name).name]
+
+    # ------------------------------------------------------------- encode
+    def encode(self, name: str | int, signals: Mapping[str, Any], counter: int | None = None) -> bytes:
+        """Build the payload of message ``name`` (or frame ID) from physical ``signals``.
+
+        Every application signal must be given, in its DBC unit; enums may be given by
+        label (``"ACTIVE"``), and ``nan`` encodes the signal's SNA raw value. For E2E
+        frames the counter and CRC are filled here: ``counter=None`` uses and advances this
+        codec's alive counter for the message; an explicit ``counter`` (0..15, e.g. to
+        inject a repeated frame) is used as is and leaves the internal counter alone.
+
+        :raises UnknownMessageError: unknown message.
+        :raises SignalSetError: missing or extra signals, or CRC/counter given.
+        :raises SignalRangeError: value outside the DBC range, or nan without SNA.
+        """
+        spec = self.spec(name)
+        mname = spec.name
+        if len(signals) != len(spec.signals):
+            self._signal_set_error(spec, signals)
+        raw: dict[str, int] = {}
+        for sig in spec.signals:
+            try:
+                value = signals[sig.name]
+            except KeyError:
+                self._signal_set_error(spec, signals)
+            raw[sig.name] = self._to_raw(mname, sig, value)
+        if spec.e2e_base is None:
+            if counter is not None:
+                raise SignalSetError(mname, "<counter>", "given, but the message has no E2E counter")
+            return spec.message.encode(raw, scaling=False, strict=False)
+        if counter is None:
+            ctr = self._tx_counter[mname]
+            self._tx_counter[mname] = (ctr + 1) & 0x0F
+        else:
+            if not (isinstance(counter, int) and 0 <= counter <= 15):
+                raise SignalRangeError(mname, spec.counter_signal or "", counter, 0, 15)
+            ctr = counter
+        raw[spec.crc_signal] = 0  # type: ignore[index]
+        raw[spec.counter_signal] = ctr  # type: ignore[index]
+        payload = bytearray(spec.message.encode(raw, scaling=False, strict=False))
+        payload[0] = e2e.compute_crc(payload, spec.e2e_base)
+        return bytes(payload)
+
+    @staticmethod
+    def _to_raw(mname: str, sig: SignalSpec, value: Any) -> int:
+        if isinstance(value, str):
+            raw = sig.labels.get(value)
+            if raw is None:
+                raise SignalRangeError(mname, sig.name, value, sig.minimum, sig.maximum, sig.unit)
+            return raw
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise SignalRangeError(mname, sig.name, value, sig.minimum, sig.maximum, sig.unit) from None
+        if v != v:  # nan: "not available"
+            if sig.sna_raw is None:
+                raise SignalRangeError(mname, sig.name, value, sig.minimum, sig.maximum, sig.unit)
+            return sig.sna_raw
+        if math.isinf(v):
+            raise SignalRangeError(mname, sig.name, value, sig.minimum, sig.maximum, sig.unit)
+        raw = round(v) if sig.integral else round((v - sig.offset) / sig.scale)
+        # Checked after quantisation: a value within half a step of a limit is the limit.
+        if not sig.raw_min <= raw <= sig.raw_max:
+            raise SignalRangeError(mname, sig.name, value, sig.minimum, sig.maximum, sig.unit)
+        return raw
+
+    def _signal_set_error(self, spec: MessageSpec, signals: Mapping[str, Any]) -> None:
+        wanted = [s.name for s in spec.signals]
+        for key in signals:
+            if key in (spec.crc_signal, spec.counter_signal):
+                raise SignalSetError(spec.name, key, "is filled by the codec: pass counter= instead")
+            if key not in wanted:
+                raise SignalSetError(spec.name, str(key), "is not in the message")
+        missing = [n for n in wanted if n not in signals]
+        raise SignalSetError(spec.name, missing[0] if missing else "?", "is missing")
+
+    # ------------------------------------------------------------- decode
+    def decode(self, frame_id: int, data: bytes | bytearray | memoryview) -> Decoded:
+        """Parse one received frame. Never raises: problems are reported in the result.
+
+        Checks, in order: known ID, DLC equal to the DBC's, Profile 2 CRC (E2E frames),
+        every non-SNA value inside its DBC range. Raw SNA values decode to ``nan`` and are
+        listed in ``Decoded.sna`` (not a fault by themselves).
+        """
+        spec = self._by_id.get(frame_id)
+        if spec is None:
+            return Decoded(frame_id, None, {}, fault=DecodeFault.UNKNOWN_ID,
+                           error=f"unknown frame ID {_fmt_id(frame_id)}")
+        try:
+            data = bytes(data)
+        except TypeError:
+            return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC, error="payload is not bytes")
+        if len(data) != spec.dlc:
+            return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC,
+                           error=f"{spec.name}: DLC {len(data)}, expected {spec.dlc}")
+        try:
+            unpacked = spec.message.decode(data, decode_choices=False, scaling=False)
+        except Exception as exc:  # cantools should not fail on right-length data; never raise anyway
+            return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC, error=f"{spec.name}: {exc}")
+        counter: int | None = None
+        e2e_ok: bool | None = None
+        fault: DecodeFault | None = None
+        error: str | None = None
+        if spec.e2e_base is not None:
+            counter = data[1] & 0x0F
+            e2e_ok = e2e.compute_crc(data, spec.e2e_base) == data[0]
+            if not e2e_ok:
+                fault, error = DecodeFault.CRC, f"{spec.name}: bad CRC 0x{data[0]:02X}"
+        values: dict[str, float | int] = {}
+        sna: list[str] = []
+        for sig in spec.signals:
+            r = unpacked[sig.name]
+            if r == sig.sna_raw:
+                values[sig.name] = math.nan
+                sna.append(sig.name)
+                continue
+            v = r if sig.integral else r * sig.scale + sig.offset
+            values[sig.name] = v
+            if fault is None and not sig.raw_min <= r <= sig.raw_max:
+                fault = DecodeFault.RANGE
+                error = (f"{spec.name}: signal {sig.name} value {v:g} outside "
+                         f"[{sig.minimum:g}, {sig.maximum:g}]")
+        return Decoded(frame_id, spec.name, values, counter, e2e_ok, fault, error, tuple(sna))
+
+
+def _fmt_id(frame_id: Any) -> str:
+    try:
+        return f"0x{int(frame_id):03X}"
+    except (TypeError, ValueError):
+        return repr(frame_id)
+
+
+@functools.cache
+def default_codec() -> Codec:
+    """Shared read-only view of the default DBC (for lookups; transmitters make their own Codec)."""
+    return Codec()
+
+
+_LAZY = {"FRAME_IDS": "frame_ids", "FRAME_NAMES": "names", "CYCLE_MS": "cycle_ms", "DLC": "dlc"}
+
+
+def __getattr__(name: str) -> Any:
+    # Module constants derived from the default DBC, loaded on first use (not at import).
+    if name in _LAZY:
+        return getattr(default_codec(), _LAZY[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
