@@ -18,6 +18,7 @@ log = logging.getLogger(__name__)
 #: Bench sections in run order: name -> "module:function" inside the rideblend package.
 SECTIONS: dict[str, str] = {
     "analyze": "rideblend.analyze:bench",
+    "bus": "rideblend.vbus:bus_bench",
 }
 
 
