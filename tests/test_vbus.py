@@ -159,7 +159,7 @@ def test_broker_port_in_use(broker):
 
 
 def test_entry_point_and_content(broker):
-    with can.Bus(interface="rideblend", channel=broker.channel) as a, \
+    with can.Bus(interface="rideblend", channel=broker.channel, bitrate=500_000) as a, \
          can.Bus(interface="rideblend", channel=broker.channel) as b:
         assert isinstance(a, RideblendBus)
         assert a.state == can.BusState.ACTIVE
@@ -233,6 +233,36 @@ def test_shutdown_flushes_everything_sent(broker):
         assert all(g is not None and _same_frame(g, m) for g, m in zip(got, sent))
     with pytest.raises(can.CanOperationError):
         tx.send(sent[0])
+
+
+def test_60_s_of_traffic_queued_without_loss(broker):
+    """1500 frames/s x 60 s = 90 000 frames sent while nobody reads: the high-water marks hold them all."""
+    n = 90_000
+    with RideblendBus(broker.channel) as rx, RideblendBus(broker.channel) as tx:
+        msg = can.Message(arbitration_id=0x0A0, data=bytes(6), is_extended_id=False)
+        for i in range(n):
+            msg.data[0:4] = i.to_bytes(4, "little")
+            tx.send(msg)
+        tx.flush_tx_buffer(10.0)
+        seqs = []
+        while (m := rx.recv(0.5)) is not None:
+            seqs.append(int.from_bytes(m.data[:4], "little"))
+    assert seqs == list(range(n))  # none lost, none reordered
+
+
+@pytest.mark.hil
+def test_bench_machinery_short_run(broker):
+    """The bench's three-process run works end to end (numbers are the bench's business)."""
+    result = vbus._bench_run("rideblend", broker.channel, 0.2)
+    assert result["frames_lost"] == 0
+    assert result["bursts"] >= 50  # 0.2 s / 2 ms = 100 slots, minus any overrun skips
+    assert set(result["rtt_us"]) == {"p50", "p99", "max"}
+    assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
+
+
+def test_percentiles_us():
+    values = [i * 1e-6 for i in range(1, 101)]  # 1..100 us
+    assert vbus._percentiles_us(values) == {"p50": 51.0, "p99": 99.0, "max": 100.0}
 
 
 def test_periodic_send(broker):
