@@ -19,6 +19,7 @@ log = logging.getLogger(__name__)
 SECTIONS: dict[str, str] = {
     "analyze": "rideblend.analyze:bench",
     "bus": "rideblend.vbus:bus_bench",
+    "codec": "rideblend.dump:bench_codec",
 }
 
 

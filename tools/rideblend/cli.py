@@ -16,6 +16,8 @@ COMMANDS = (
     "analyze",
     "bench",
     "bus",
+    "busload",
+    "dump",
 )
 
 
