@@ -1,0 +1,176 @@
+"""Pure step core of the ride-blend controller.
+
+``step(state, inputs, now_ns) -> (state, outputs)`` does no I/O, reads no clock and logs
+nothing; it mutates the preallocated :class:`State` (and its :class:`Outputs`) in place and
+returns the same objects, so a cycle allocates nothing. ``now_ns`` is the monotonic time of the
+cycle (ns), supplied by the shell (or a fake clock in tests).
+
+Control law, paper Eq. (28): F_xf = -Kp * zb_ddot, F_xr = -F_xf. Per motor (two per axle)
+T = F * R_w / 2, so front torque = -Kp * zb_ddot * R_w / 2 and rear = -front. Every limit acts
+on the front per-motor torque (one axle force magnitude) before mirroring
+(:class:`firmware_py.safety.TorqueLimiter`), so rear == -front exactly and there is never a
+net longitudinal force.
+
+Between IMU frames (timer-driven shell) the last accepted sample is held; fault handling and
+the state machine are :class:`firmware_py.safety.Monitor`.
+"""
+from __future__ import annotations
+
+import math
+
+from firmware_py.calibration import Calibration
+from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator
+from firmware_py.gain import GainSchedule
+from firmware_py.safety import ACTIVE, N_INVERTERS, Monitor, TorqueLimiter
+
+
+class Inputs:
+    """One cycle of decoded inputs, filled by the shell from codec output (never bytes).
+
+    ``*_new`` says a frame of that source arrived this cycle (the latest one if several);
+    its value fields are then valid for this cycle. ``*_e2e_ok`` is the codec's CRC verdict.
+    ``rej_*`` are rejections the shell saw before decoding finished (counted this cycle).
+    ``overrun`` marks a cycle that follows a skipped deadline. Call :meth:`clear` per cycle.
+    """
+
+    __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2",
+                 "imu_pitch_rate_radps",
+                 "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps",
+                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_actual_nm",
+                 "inv_tq_avail_nm", "inv_temp_degc", "inv_faults",
+                 "rej_dlc", "rej_unknown_id", "rej_crc", "overrun")
+
+    def __init__(self) -> None:
+        self.imu_new = False
+        self.imu_e2e_ok = True
+        self.imu_counter = 0
+        self.imu_status = 0
+        self.imu_zb_ddot_mps2 = 0.0
+        self.imu_pitch_rate_radps = 0.0
+        self.speed_new = False
+        self.speed_e2e_ok = True
+        self.speed_counter = 0
+        self.speed_mps = 0.0
+        self.inv_new = [False] * N_INVERTERS
+        self.inv_e2e_ok = [True] * N_INVERTERS
+        self.inv_counter = [0] * N_INVERTERS
+        self.inv_state = [0] * N_INVERTERS
+        self.inv_tq_actual_nm = [0.0] * N_INVERTERS
+        self.inv_tq_avail_nm = [0.0] * N_INVERTERS
+        self.inv_temp_degc = [0.0] * N_INVERTERS
+        self.inv_faults = [0] * N_INVERTERS
+        self.rej_dlc = 0
+        self.rej_unknown_id = 0
+        self.rej_crc = 0
+        self.overrun = False
+
+    def clear(self) -> None:
+        """Reset the per-cycle flags and counts (values are left as they are)."""
+        self.imu_new = False
+        self.speed_new = False
+        inv_new = self.inv_new
+        for i in range(N_INVERTERS):
+            inv_new[i] = False
+        self.rej_dlc = 0
+        self.rej_unknown_id = 0
+        self.rej_crc = 0
+        self.overrun = False
+
+
+class Outputs:
+    """Commands and status of one cycle (torques in Nm per motor, Kp in kg)."""
+
+    __slots__ = ("torque_front_nm", "torque_rear_nm", "enable", "state", "faults", "kp",
+                 "k_hat", "k_hat_valid", "road_class", "gain_mode", "soft_limit_nm",
+                 "thermal_derated", "request_front_nm")
+
+    def __init__(self) -> None:
+        self.torque_front_nm = 0.0
+        self.torque_rear_nm = 0.0
+        self.enable = False
+        self.state = 0
+        self.faults = 0
+        self.kp = 0.0
+        self.k_hat = math.nan
+        self.k_hat_valid = False
+        self.road_class = ROAD_CLASS_UNKNOWN
+        self.gain_mode = 0
+        self.soft_limit_nm = 0.0
+        self.thermal_derated = False
+        self.request_front_nm = 0.0
+
+
+class State:
+    """All mutable controller state, preallocated by :func:`make_state`."""
+
+    __slots__ = ("cal", "monitor", "limiter", "estimator", "gain", "outputs", "last_ns",
+                 "period_s", "half_wheel_radius_m", "zb_ddot_mps2", "cycles")
+
+    def __init__(self, cal: Calibration) -> None:
+        self.cal = cal
+        self.period_s = cal.control.period_s
+        self.half_wheel_radius_m = 0.5 * cal.control.wheel_radius_m
+        self.monitor = Monitor(cal)
+        self.limiter = TorqueLimiter(cal.limits, self.period_s)
+        self.estimator = RoadEstimator(cal)
+        self.gain = GainSchedule(cal)
+        self.outputs = Outputs()
+        self.outputs.gain_mode = self.gain.mode_code
+        self.outputs.kp = self.gain.kp
+        self.last_ns = -1
+        self.zb_ddot_mps2 = 0.0
+        self.cycles = 0
+
+
+def make_state(cal: Calibration) -> State:
+    """Fresh controller state (state INIT, zero torque) for a validated calibration."""
+    return State(cal)
+
+
+def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
+    """One control cycle at monotonic time ``now_ns`` (ns). Never raises for any Inputs
+    content of the declared types; returns the (mutated) state and its outputs."""
+    period_s = state.period_s
+    last = state.last_ns
+    dt_s = (now_ns - last) * 1e-9 if last >= 0 else period_s
+    state.last_ns = now_ns
+    state.cycles += 1
+
+    est = state.estimator
+    limiter = state.limiter
+    mon = state.monitor
+    mon.update(inputs, limiter.derated, est.clamped)
+
+    if mon.imu_good:
+        zb = mon.zb_ddot_mps2
+        state.zb_ddot_mps2 = zb
+        est.push(zb)
+        # The loop gain the plant actually saw: 0 while the controller does not actuate.
+        est.estimate(mon.speed_mps, state.gain.kp if mon.permitted else 0.0)
+    else:
+        zb = state.zb_ddot_mps2  # zero-order hold between frames; unused unless permitted
+
+    gain = state.gain
+    kp = gain.update(est.k_hat, est.valid)
+
+    # Eq. (28) per front motor: T = F_xf * R_w / 2 with F_xf = -Kp * zb_ddot.
+    request = -kp * zb * state.half_wheel_radius_m
+    front = limiter.step(request, mon.permitted, mon.avail_nm, dt_s)
+
+    out = state.outputs
+    out.torque_front_nm = front
+    out.torque_rear_nm = -front
+    out.enable = mon.permitted or front != 0.0
+    out.state = mon.state
+    out.faults = mon.faults
+    out.kp = kp
+    out.k_hat = est.k_hat
+    out.k_hat_valid = est.valid
+    out.road_class = est.road_class
+    out.soft_limit_nm = limiter.soft_limit_nm
+    out.thermal_derated = limiter.derated
+    out.request_front_nm = request
+    return state, out
+
+
+__all__ = ["ACTIVE", "Inputs", "Outputs", "State", "make_state", "step"]

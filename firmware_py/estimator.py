@@ -1,0 +1,173 @@
+"""Road estimator: continuous ISO 8608 roughness index k_hat from the measured body acceleration.
+
+Pipeline per accepted IMU sample: band-pass (cascaded biquads, coefficients from calibration,
+designed for the control period) -> square -> sliding-window mean square (ring buffer and
+running sum) -> ``k_hat = log2(rms / rms_ref(speed, Kp))``. ``rms_ref`` is the RMS of the same
+band-passed signal predicted on the plant model for road k = 0; since the plant is linear and
+G_d(n0) = 2^(2k-1) 1e-6 m^3, the RMS scales with 2^k exactly. The table is bilinearly
+interpolated (clamped at its edges) in pure Python.
+
+All state is preallocated; :meth:`RoadEstimator.push` and :meth:`RoadEstimator.estimate`
+allocate nothing and never raise for finite inputs.
+"""
+from __future__ import annotations
+
+import math
+
+from firmware_py.calibration import Calibration
+
+#: RB_Status_RoadClass value when no estimate is available yet.
+ROAD_CLASS_UNKNOWN = 15
+ROAD_CLASS_LETTERS = "ABCDEFGH"
+
+
+def interp1(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
+    """Piecewise-linear interpolation of (xs, ys) at x, clamped outside [xs[0], xs[-1]]."""
+    if x <= xs[0]:
+        return ys[0]
+    n = len(xs)
+    if x >= xs[n - 1]:
+        return ys[n - 1]
+    i = 1
+    while xs[i] < x:
+        i += 1
+    x0 = xs[i - 1]
+    t = (x - x0) / (xs[i] - x0)
+    return ys[i - 1] + t * (ys[i] - ys[i - 1])
+
+
+def _locate(x: float, xs: tuple[float, ...]) -> tuple[int, float, bool]:
+    """(index i, fraction t, clamped) with x = xs[i] + t (xs[i+1] - xs[i]), t in [0, 1]."""
+    n = len(xs)
+    if x <= xs[0]:
+        return 0, 0.0, x < xs[0]
+    if x >= xs[n - 1]:
+        return n - 2, 1.0, x > xs[n - 1]
+    i = 1
+    while xs[i] < x:
+        i += 1
+    x0 = xs[i - 1]
+    return i - 1, (x - x0) / (xs[i] - x0), False
+
+
+def bilinear(x: float, y: float, xs: tuple[float, ...], ys: tuple[float, ...],
+             table: tuple[tuple[float, ...], ...]) -> tuple[float, bool]:
+    """Bilinear interpolation of ``table[i][j]`` over (xs[i], ys[j]), clamped at the edges.
+    Returns (value, clamped)."""
+    i, tx, cx = _locate(x, xs)
+    j, ty, cy = _locate(y, ys)
+    r0 = table[i]
+    r1 = table[i + 1]
+    a = r0[j] + ty * (r0[j + 1] - r0[j])
+    b = r1[j] + ty * (r1[j + 1] - r1[j])
+    return a + tx * (b - a), cx or cy
+
+
+def classify(k: float, prev: int, boundaries: tuple[float, ...], hysteresis: float) -> int:
+    """ISO 8608 class index (0 = A .. 7 = H) of roughness k with hysteresis around the
+    boundaries (A below boundaries[0], B in [b0, b1), ...). ``prev`` is the current class
+    (ROAD_CLASS_UNKNOWN for none): the class only moves once k is ``hysteresis`` past a
+    boundary."""
+    raw = 0
+    for b in boundaries:
+        if k >= b:
+            raw += 1
+    if prev == ROAD_CLASS_UNKNOWN or prev == raw:
+        return raw
+    if raw > prev:
+        c = prev
+        for cand in range(prev + 1, raw + 1):
+            if k >= boundaries[cand - 1] + hysteresis:
+                c = cand
+        return c
+    c = prev
+    for cand in range(prev - 1, raw - 1, -1):
+        if k < boundaries[cand] - hysteresis:
+            c = cand
+    return c
+
+
+class RoadEstimator:
+    """Sliding-window band-pass RMS and k_hat (see module docstring)."""
+
+    __slots__ = ("sos", "zs", "ring", "n", "idx", "count", "sum_sq", "fresh_sum", "min_count",
+                 "speed_bp", "kp_bp", "table", "k_min", "k_max", "k_hat", "valid", "clamped",
+                 "rms_mps2", "road_class", "boundaries", "hysteresis")
+
+    def __init__(self, cal: Calibration) -> None:
+        est = cal.estimator
+        design = est.design_for(cal.control.period_ms)
+        self.sos = tuple(tuple(s) for s in design.sos)
+        # Direct form II transposed: two state values per section.
+        self.zs = [0.0] * (2 * len(self.sos))
+        period_s = cal.control.period_s
+        self.n = max(1, int(round(est.window_s / period_s)))
+        self.ring = [0.0] * self.n
+        self.idx = 0
+        self.count = 0
+        self.sum_sq = 0.0
+        self.fresh_sum = 0.0
+        self.min_count = max(1, int(round(est.min_fill_s / period_s)))
+        self.speed_bp = est.speed_bp_mps
+        self.kp_bp = est.kp_bp
+        self.table = design.rms_ref
+        self.k_min = est.k_hat_min
+        self.k_max = est.k_hat_max
+        self.k_hat = math.nan
+        self.valid = False
+        self.clamped = False
+        self.rms_mps2 = 0.0
+        self.road_class = ROAD_CLASS_UNKNOWN
+        self.boundaries = cal.road_class.boundaries_k
+        self.hysteresis = cal.road_class.hysteresis_k
+
+    def push(self, zb_ddot_mps2: float) -> None:
+        """Add one accepted (finite, plausible) body-acceleration sample (m/s^2)."""
+        y = zb_ddot_mps2
+        zs = self.zs
+        j = 0
+        for b0, b1, b2, a1, a2 in self.sos:
+            out = b0 * y + zs[j]
+            zs[j] = b1 * y - a1 * out + zs[j + 1]
+            zs[j + 1] = b2 * y - a2 * out
+            y = out
+            j += 2
+        sq = y * y
+        idx = self.idx
+        ring = self.ring
+        self.sum_sq += sq - ring[idx]
+        ring[idx] = sq
+        # fresh_sum accumulates only values written during the current lap of the ring; at the
+        # end of a lap it is exactly the window sum, which removes the running sum's drift.
+        self.fresh_sum += sq
+        idx += 1
+        if idx == self.n:
+            idx = 0
+            self.sum_sq = self.fresh_sum
+            self.fresh_sum = 0.0
+        self.idx = idx
+        if self.count < self.n:
+            self.count += 1
+
+    def estimate(self, speed_mps: float, kp: float) -> None:
+        """Update ``k_hat``/``valid``/``road_class`` for the current speed (m/s) and the gain
+        actually applied to the plant (kg; 0 while the controller does not actuate)."""
+        if self.count < self.min_count or not (speed_mps >= 0.0):
+            return
+        ms = self.sum_sq / self.count
+        if not ms > 0.0:  # also catches a NaN that slipped in: treat as the smoothest road
+            k = self.k_min
+            self.rms_mps2 = 0.0
+            self.clamped = False
+        else:
+            ref, self.clamped = bilinear(speed_mps, kp, self.speed_bp, self.kp_bp, self.table)
+            rms = math.sqrt(ms)
+            self.rms_mps2 = rms
+            k = math.log2(rms / ref)
+            if k < self.k_min:
+                k = self.k_min
+            elif k > self.k_max:
+                k = self.k_max
+        self.k_hat = k
+        self.valid = True
+        self.road_class = classify(k, self.road_class, self.boundaries, self.hysteresis)
