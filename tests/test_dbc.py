@@ -288,3 +288,33 @@ def test_codec_rejects_inconsistent_e2e_dbc(tmp_path):
     path.write_text(broken)
     with pytest.raises(codec_mod.DbcError, match="RB_IMU"):
         Codec(path)
+
+
+@st.composite
+def _message_values(draw):
+    name = draw(st.sampled_from(sorted(CONTRACT)))
+    values = {}
+    for sig in _SHARED.spec(name).signals:
+        if sig.sna_raw is not None and draw(st.booleans()) and draw(st.booleans()):
+            values[sig.name] = math.nan
+        else:
+            values[sig.name] = draw(st.floats(sig.minimum, sig.maximum))
+    return name, values
+
+
+@given(_message_values(), st.integers(0, 15))
+def test_any_in_range_frame_round_trips(case, counter):
+    # safety invariant: whatever in-range values are sent, the receiver gets them back
+    # (within half a raw step), with a valid CRC, and never a range fault
+    name, values = case
+    has_e2e = CONTRACT[name][5]
+    data = _SHARED.encode(name, values, counter=counter if has_e2e else None)
+    dec = _SHARED.decode(CONTRACT[name][0], data)
+    assert dec.ok, dec.error
+    assert dec.counter == (counter if has_e2e else None)
+    for sig in _SHARED.spec(name).signals:
+        sent, got = values[sig.name], dec.signals[sig.name]
+        if math.isnan(sent):
+            assert math.isnan(got) and sig.name in dec.sna
+        else:
+            assert got == pytest.approx(sent, abs=sig.scale / 2 + 1e-9), sig.name
