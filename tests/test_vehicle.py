@@ -1,0 +1,119 @@
+"""Half-car model against the seed paper's printed transfer functions and physics checks."""
+import math
+
+import numpy as np
+import pytest
+
+from plant_sim.vehicle import (
+    ParameterError,
+    VehicleParams,
+    accel_response,
+    load_vehicle_params,
+    plant_state_space,
+    road_response,
+    state_space,
+    velocity_transfer_functions,
+)
+
+P = load_vehicle_params()
+
+# Eqs. (23)-(26): numerators (s^3, s^2, s) of z_b_dot / {z_f, z_r, z_f_dot, z_r_dot}; the printed
+# constant terms (~1e-11) are numerical zeros of the authors' computation.
+PAPER_NUMERATORS = [
+    (50.51, 597.3, 5921.0),
+    (48.27, 410.7, 7094.0),
+    (2.924, 34.59, 342.8),
+    (4.87, 41.44, 715.7),
+]
+PAPER_DENOMINATOR = (1.0, 17.81, 308.2, 2067.0, 1.301e4)
+
+
+@pytest.mark.parametrize("i", range(4))
+def test_open_loop_transfer_functions_match_eqs_23_to_26(i):
+    num, den = velocity_transfer_functions(P)[i]
+    # 0.1 %: the paper prints 4 significant digits (rounding <= 0.05 %), so 0.1 % is the tightest
+    # tolerance that still admits its rounding.
+    np.testing.assert_allclose(den, PAPER_DENOMINATOR, rtol=1e-3)
+    np.testing.assert_allclose(num[0][1:4], PAPER_NUMERATORS[i], rtol=1e-3)
+    # the constant term vanishes: a constant road offset produces no steady body velocity
+    assert abs(num[0][4]) < 1e-6
+
+
+def test_open_loop_is_stable_and_static_gain_follows_the_road():
+    ss = state_space(P)
+    assert np.all(np.linalg.eigvals(ss.A).real < 0)
+    # a slow road (0.001 Hz) lifts the body by the same amount: z_b_dot/road -> s, z_b_ddot/road -> s^2
+    f = np.array([1e-3])
+    h = road_response(P, f, 30.0, output="velocity")
+    assert abs(h[0] / (2j * math.pi * f[0]) - 1.0) < 1e-3
+
+
+def test_closed_loop_sign_reduces_heave_acceleration():
+    # Physics: F_xf = -Kp z_b_ddot acts on the body as F_xf*E, so the heave row is the open-loop
+    # one scaled by m/M with M = m + Kp*E (M = m - Kp*E would raise the acceleration with Kp).
+    kp = 300.0
+    m = P.sprung_mass_kg
+    scale = m / (m + kp * P.heave_gain)
+    np.testing.assert_allclose(state_space(P, kp).A[1], state_space(P, 0.0).A[1] * scale, rtol=1e-12)
+    # the body resonance peak (1-3 Hz) falls with Kp
+    f = np.geomspace(0.5, 20, 400)
+    peaks = [np.abs(accel_response(P, f, 30.0, k)).max() for k in (0.0, 150.0, 300.0)]
+    assert peaks[0] > peaks[1] > peaks[2]
+
+
+def test_closed_loop_equals_open_plant_with_ideal_feedback():
+    # The closed-loop matrices (Eq. A4) must equal the plant with a force input closed by
+    # F_xf = -Kp * z_b_ddot algebraically: an independent check of M and N.
+    kp = 250.0
+    pl = plant_state_space(P)
+    d_f = pl.D[0, 4]
+    # z_b_ddot = Cx x + Du u + d_f F, F = -kp z_b_ddot  =>  z_b_ddot = (Cx x + Du u)/(1 + kp d_f)
+    scale = 1.0 / (1.0 + kp * d_f)
+    a_expect = pl.A - kp * scale * np.outer(pl.B[:, 4], pl.C[0])
+    b_expect = pl.B[:, :4] - kp * scale * np.outer(pl.B[:, 4], pl.D[0, :4])
+    cl = state_space(P, kp)
+    np.testing.assert_allclose(cl.A, a_expect, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(cl.B, b_expect, rtol=1e-12, atol=1e-9)
+
+
+def test_pade_matches_exact_delay_below_60_hz():
+    # Fig. 5: the Padé(20) response equals the exact one up to ~60 Hz, then departs.
+    f = np.geomspace(0.1, 50.0, 400)
+    exact = accel_response(P, f, 30.0)
+    pade = road_response(P, f, 30.0, delay="pade", pade_order=20)
+    np.testing.assert_allclose(np.abs(pade), np.abs(exact), rtol=1e-3)
+    f_hi = np.geomspace(200.0, 1000.0, 200)
+    far = np.abs(road_response(P, f_hi, 30.0, delay="pade")) / np.abs(accel_response(P, f_hi, 30.0))
+    assert np.max(np.abs(far - 1)) > 0.2
+
+
+@pytest.mark.parametrize(
+    "name,value",
+    [("sprung_mass_kg", -1.0), ("pitch_inertia_kgm2", float("nan")), ("wheelbase_m", 0.0),
+     ("spring_front_n_per_m", float("inf")), ("damper_rear_ns_per_m", "soft"), ("wheel_radius_m", 0.0)],
+)
+def test_bad_parameters_are_rejected_naming_them(name, value):
+    with pytest.raises(ParameterError, match=name):
+        load_vehicle_params(**{name: value})
+
+
+def test_wheelbase_must_match_cg_distances():
+    with pytest.raises(ParameterError, match="wheelbase_m"):
+        load_vehicle_params(wheelbase_m=3.2)
+
+
+def test_unknown_parameter_and_missing_file(tmp_path):
+    bad = tmp_path / "v.toml"
+    bad.write_text("[paper]\nsprung_mass = 2000\n")
+    with pytest.raises(ParameterError, match="sprung_mass"):
+        load_vehicle_params(bad)
+    with pytest.raises(ParameterError, match="not found"):
+        load_vehicle_params(tmp_path / "missing.toml")
+
+
+def test_speed_and_gain_validation():
+    with pytest.raises(ParameterError, match="speed_mps"):
+        accel_response(P, np.array([1.0]), 0.0)
+    with pytest.raises(ParameterError, match="kp"):
+        state_space(P, -1.0)
+    assert isinstance(P, VehicleParams)
