@@ -16,8 +16,9 @@ State machine (RB_Status_State)::
   to zero at the torque rate limit, then Enable = 0. Back to ACTIVE after
   ``recovery_good_frames`` consecutive good cycles; that also clears the sticky bits.
 * FAULT (latched until the controller restarts): entered from STANDBY/ACTIVE/DEGRADED when
-  (a) a degrading fault other than "speed low" stays set for ``fault_latch_cycles`` cycles
-  (persistent or flapping loss of a source), (b) the IMU reports Status = FAULT, or
+  (a) a degrading fault other than "speed low" stays set (sticky, i.e. not yet cleared by a
+  recovery) for ``fault_latch_cycles`` consecutive cycles (persistent or flapping loss of a
+  source; for a lost IMU: imu_timeout_cycles + fault_latch_cycles cycles after its last frame), (b) the IMU reports Status = FAULT, or
   (c) ``max_consecutive_overruns`` consecutive overrun cycles occur. Torque ramps to zero.
 
 Fault bits (RB_Status_Faults): degrading b0 IMU timeout, b1 IMU E2E (CRC or counter),
@@ -221,11 +222,13 @@ class Monitor:
     # -- helpers ---------------------------------------------------------------------------
     def _counter_ok(self, prev: int, new: int, age: int, timeout: int) -> int:
         """0 = accept, 1 = repeated (stale, ignore), 2 = sequence error."""
-        if prev < 0 or age > timeout:
-            return 0  # first frame or resynchronisation after a timeout
+        if prev < 0:
+            return 0  # first frame
         delta = (new - prev) & 0xF
         if delta == 0:
-            return 1
+            return 1  # a repeat is stale data even after a timeout
+        if age > timeout:
+            return 0  # resynchronisation after a timeout: any jump is accepted
         if delta > self.cal.counter_max_jump:
             return 2
         return 0

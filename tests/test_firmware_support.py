@@ -87,6 +87,13 @@ class Feeder:
             out = self.cycle(zb, **kw)
         return out
 
+    def run_varying(self, cycles: int, amp: float = 0.1, **kw) -> core.Outputs:
+        """Cycles with good, slowly varying IMU samples (never frozen)."""
+        out = self.out
+        for i in range(cycles):
+            out = self.cycle(wiggle(self.n + i, amp), **kw)
+        return out
+
     def until_active(self, zb: float = 0.1, limit: int = 10_000) -> int:
         """Cycles until ACTIVE (raises AssertionError if it never gets there)."""
         for i in range(limit):

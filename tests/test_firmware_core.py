@@ -1,0 +1,394 @@
+"""Pure step core: control law, fault handling/state machine, gain schedule, invariants."""
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_py import core, safety
+from firmware_py.estimator import classify
+from firmware_py.gain import GainSchedule, target_kp
+from firmware_py.safety import ACTIVE, DEGRADED, FAULT, INIT, STANDBY
+from test_firmware_support import Feeder, cal_with, default_cal, wiggle
+
+CAL = default_cal()
+MON = CAL.monitor
+R_W = CAL.control.wheel_radius_m
+STEP = CAL.limits.max_torque_rate_nm_per_s * CAL.control.period_s
+RAMP_CYCLES = math.ceil(CAL.limits.torque_peak_nm / STEP)  # worst case to reach zero torque
+
+
+def fixed(kp: float, **sections):
+    gain = dict(mode="fixed", kp_initial=kp)
+    gain.update(sections.pop("gain", {}))
+    return cal_with(gain=gain, **sections)
+
+
+def active_feeder(kp: float = 300.0, **sections) -> Feeder:
+    f = Feeder(fixed(kp, **sections))
+    f.until_active()
+    return f
+
+
+# --- control law --------------------------------------------------------------------------
+
+def test_starts_in_init_with_zero_torque():
+    f = Feeder()
+    out = f.cycle(None, speed=False, inverters=False)
+    assert out.state == INIT and out.torque_front_nm == 0.0 and not out.enable
+
+
+def test_init_standby_active_sequence_takes_recovery_frames():
+    f = Feeder(fixed(300.0))
+    out = f.cycle(0.1)
+    assert out.state == STANDBY  # every source delivered a frame in cycle 0
+    n = f.until_active()
+    # the first good frame already counts: ACTIVE after recovery_good_frames good cycles in total
+    assert n + 1 == MON.recovery_good_frames
+
+
+@pytest.mark.parametrize("zb", [0.5, -0.5, 2.0, -3.0])
+def test_eq28_torque_per_motor(zb):
+    kp = 300.0
+    f = active_feeder(kp)
+    out = f.run(20, zb)  # 20 cycles: far more than the rate limit needs for < 200 Nm
+    expected_front = -kp * zb * R_W / 2.0  # F_xf = -Kp zb_ddot; two motors: T = F R_w / 2
+    # exact arithmetic of the same formula, so only float rounding of one product differs
+    assert out.torque_front_nm == pytest.approx(expected_front, rel=1e-12, abs=0)
+    assert out.torque_rear_nm == -out.torque_front_nm
+    assert out.enable and out.state == ACTIVE
+
+
+def test_torque_saturates_at_peak_and_keeps_mirror():
+    f = active_feeder(600.0)
+    out = f.run(RAMP_CYCLES + 2, -30.0)  # request 600*30*0.182 = 3276 Nm > 1500 Nm peak
+    assert out.torque_front_nm == CAL.limits.torque_peak_nm
+    assert out.torque_rear_nm == -CAL.limits.torque_peak_nm
+
+
+def test_inverter_available_torque_limits_command():
+    f = active_feeder(600.0)
+    f.tq_avail_nm = 400.0
+    out = f.run(RAMP_CYCLES + 20, -30.0)
+    assert out.torque_front_nm == 400.0 and out.torque_rear_nm == -400.0
+
+
+# --- faults: entry within the stated cycles, ramp to zero, recovery ----------------------------
+
+def _assert_ramps_to_zero(f: Feeder, zb=None, **kw):
+    out = f.run(RAMP_CYCLES, zb, **kw)
+    assert out.torque_front_nm == 0.0 and out.torque_rear_nm == 0.0
+
+
+def _recover(f: Feeder, slack: int = 1) -> int:
+    """Recovery takes recovery_good_frames good cycles once the cause is gone (+ slack for a
+    slow source whose next frame must first report the cause gone)."""
+    n = f.until_active()
+    assert n <= MON.recovery_good_frames + slack
+    return n
+
+
+def test_imu_timeout_enters_degraded_after_stated_cycles_and_recovers():
+    f = active_feeder()
+    f.run(10, -2.0)
+    for i in range(MON.imu_timeout_cycles):
+        out = f.cycle(None)
+        assert out.state == ACTIVE, f"degraded too early at missing cycle {i + 1}"
+    out = f.cycle(None)  # imu_timeout_cycles + 1 cycles without a frame
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_TIMEOUT
+    _assert_ramps_to_zero(f, None)
+    assert not f.out.enable
+    assert f.state.monitor.diag.timeout == 1
+    _recover(f)
+    assert f.out.faults == 0
+
+
+def test_bad_crc_degrades_in_the_same_cycle():
+    f = active_feeder()
+    f.run(10, -2.0)
+    out = f.cycle(-2.0, imu_e2e_ok=False)
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_E2E
+    assert f.state.monitor.diag.crc == 1
+    assert abs(out.torque_front_nm) < 2.0 * 300 * R_W / 2  # already ramping down
+    _recover(f)
+
+
+def test_counter_jump_over_limit_degrades_and_within_limit_does_not():
+    f = active_feeder()
+    f.imu_counter = (f.imu_counter + MON.counter_max_jump - 1) & 15  # delta == max jump: accepted
+    out = f.cycle(wiggle(1))
+    assert out.state == ACTIVE
+    f.imu_counter = (f.imu_counter + MON.counter_max_jump) & 15  # delta == max jump + 1
+    out = f.cycle(wiggle(2))
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_E2E
+    assert f.state.monitor.diag.counter == 1
+
+
+def test_repeated_counter_is_ignored_then_times_out():
+    f = active_feeder()
+    ctr = f.imu_counter
+    f.cycle(wiggle(0), imu_counter=ctr)  # new frame, accepted
+    for i in range(MON.imu_timeout_cycles):
+        out = f.cycle(wiggle(i), imu_counter=ctr)  # repeats: stale data, no fault by itself
+        assert out.state == ACTIVE
+    out = f.cycle(wiggle(9), imu_counter=ctr)
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_TIMEOUT
+    assert not out.faults & safety.F_IMU_E2E
+    assert f.state.monitor.diag.counter == MON.imu_timeout_cycles + 1
+
+
+@pytest.mark.parametrize("value, counter_attr", [
+    (math.nan, "sna"),  # SNA decodes to NaN
+    (math.inf, "range"),
+    (MON.zb_ddot_max_mps2 * 1.0001, "range"),  # just over the plausibility bound
+    (-1e300, "range"),
+])
+def test_bad_value_degrades_immediately(value, counter_attr):
+    f = active_feeder()
+    out = f.cycle(value)
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_RANGE
+    assert getattr(f.state.monitor.diag, counter_attr) == 1
+    _recover(f)
+
+
+def test_value_at_plausibility_bound_is_accepted():
+    f = active_feeder(50.0)
+    out = f.cycle(MON.zb_ddot_max_mps2)
+    assert out.state == ACTIVE
+
+
+def test_frozen_sensor_detected_at_stated_frame():
+    f = active_feeder()
+    for i in range(MON.frozen_frames - 1):
+        out = f.cycle(0.123)
+        assert out.state == ACTIVE, f"frozen too early at {i + 1}"
+    out = f.cycle(0.123)
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_FROZEN
+    assert f.state.monitor.diag.frozen == 1
+    _recover(f)
+
+
+def test_speed_low_withdraws_and_hysteresis_rearms():
+    f = active_feeder()
+    f.speed_mps = MON.speed_min_mps  # at the threshold: still fine (below is low)
+    out = f.run_varying(5, speed=True)
+    assert out.state == ACTIVE
+    f.speed_mps = MON.speed_min_mps - 0.01
+    out = f.cycle(wiggle(4), speed=True)  # withdrawn on the first low-speed frame
+    assert out.state == DEGRADED and out.faults & safety.F_SPEED_LOW
+    f.speed_mps = MON.speed_min_mps + 0.5 * MON.speed_hysteresis_mps  # inside the hysteresis
+    out = f.run_varying(MON.recovery_good_frames + 10)
+    assert out.state == DEGRADED
+    f.speed_mps = MON.speed_min_mps + MON.speed_hysteresis_mps
+    _recover(f, slack=5)  # the next ESC frame (10 ms) must report the speed first
+    # speed low never latches FAULT, however long it lasts
+    f.speed_mps = 0.0
+    out = f.run_varying(MON.fault_latch_cycles * 2)
+    assert out.state == DEGRADED
+
+
+def test_speed_timeout():
+    f = active_feeder()
+    f.cycle(wiggle(0), speed=True)
+    for i in range(MON.speed_timeout_cycles):
+        out = f.cycle(wiggle(i), speed=False)
+    assert out.state == ACTIVE
+    out = f.cycle(wiggle(2), speed=False)
+    assert out.state == DEGRADED and out.faults & safety.F_SPEED_TIMEOUT
+
+
+def test_inverter_fault_state_degrades():
+    f = active_feeder()
+    f.inv_state = safety.INV_FAULT
+    out = f.cycle(wiggle(1), inverters=True)
+    assert out.state == DEGRADED and out.faults & safety.F_INVERTER
+    f.inv_state = safety.INV_RUNNING
+    _recover(f, slack=10)  # the next status frame (20 ms) must report RUNNING first
+
+
+def test_persistent_fault_latches_and_never_recovers():
+    f = active_feeder()
+    # the fault bit is set on missing cycle imu_timeout_cycles + 1; it latches
+    # fault_latch_cycles - 1 more
+    out = f.run(MON.imu_timeout_cycles + MON.fault_latch_cycles - 1, None)
+    assert out.state == DEGRADED
+    out = f.cycle(None)
+    assert out.state == FAULT
+    out = f.run_varying(MON.recovery_good_frames * 4)
+    assert out.state == FAULT and out.torque_front_nm == 0.0 and not out.enable
+
+
+def test_imu_status_fault_latches_immediately():
+    f = active_feeder()
+    out = f.cycle(wiggle(1), imu_status=safety.IMU_FAULT)
+    assert out.state == FAULT
+    out = f.run_varying(MON.recovery_good_frames * 2)
+    assert out.state == FAULT
+
+
+def test_consecutive_overruns_latch_single_ones_warn():
+    f = active_feeder()
+    out = f.cycle(wiggle(1), overrun=True)
+    assert out.state == ACTIVE and out.faults & safety.F_OVERRUN
+    out = f.run_varying(MON.recovery_good_frames)
+    assert not out.faults & safety.F_OVERRUN
+    out = f.run_varying(MON.max_consecutive_overruns - 1, overrun=True)
+    assert out.state == ACTIVE
+    out = f.cycle(wiggle(4), overrun=True)
+    assert out.state == FAULT
+
+
+def test_shell_rejections_end_in_diagnostics():
+    f = Feeder()
+    f.inp.clear()
+    f.cycle(0.1)
+    inp = f.inp
+    inp.clear()
+    inp.rej_dlc, inp.rej_unknown_id, inp.rej_crc = 3, 2, 1
+    core.step(f.state, inp, 10**9)
+    d = f.state.monitor.diag
+    assert (d.dlc, d.unknown_id, d.crc) == (3, 2, 1)
+
+
+# --- gain schedule ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("k, kp", [(3.0, 300.0), (4.0, 150.0), (5.0, 75.0)])
+def test_table_mode_reproduces_table9(k, kp):
+    # Table 9 is the calibration's breakpoints: exact at the breakpoints
+    assert target_kp("table", k, CAL) == kp
+    # budget mode gives the same at the breakpoints (Kp 2^k = 2400), up to pow rounding
+    assert target_kp("budget", k, CAL) == pytest.approx(kp, rel=1e-12)
+
+
+def test_table_mode_interpolates_and_clamps():
+    assert target_kp("table", 3.5, CAL) == pytest.approx(225.0, rel=1e-12)
+    assert target_kp("table", 1.0, CAL) == 300.0
+    assert target_kp("table", 9.0, CAL) == 75.0
+
+
+def test_budget_mode_clamps_to_kp_range():
+    assert target_kp("budget", 0.0, CAL) == CAL.gain.kp_max
+    assert target_kp("budget", 12.0, CAL) == CAL.gain.kp_min
+
+
+def test_gain_changes_are_rate_limited():
+    cal = cal_with(gain=dict(mode="table", kp_initial=75.0))
+    g = GainSchedule(cal)
+    step = CAL.gain.kp_rate_kg_per_s * CAL.control.period_s
+    kps = [g.update(3.0, True) for _ in range(2000)]
+    diffs = [b - a for a, b in zip([75.0] + kps, kps)]
+    assert max(diffs) <= step * (1 + 1e-12)
+    assert kps[-1] == 300.0
+    n_expected = math.ceil((300.0 - 75.0) / step)
+    assert kps[n_expected - 2] < 300.0
+
+
+def test_gain_holds_initial_until_estimator_valid():
+    g = GainSchedule(cal_with(gain=dict(mode="budget")))
+    assert g.update(math.nan, False) == CAL.gain.kp_initial
+
+
+@pytest.mark.parametrize("k, prev, expected", [
+    (2.9, 15, 0), (3.0, 15, 1), (4.5, 15, 2), (9.5, 15, 7),
+    (3.1, 0, 0),    # inside the hysteresis above the A|B boundary: stays A
+    (3.15, 0, 1),   # at boundary + hysteresis: moves
+    (2.9, 1, 1),    # inside hysteresis below: stays B
+    (2.84, 1, 0),   # below boundary - hysteresis: moves
+    (5.5, 0, 3),    # jumps several classes at once
+])
+def test_road_class_hysteresis(k, prev, expected):
+    assert classify(k, prev, CAL.road_class.boundaries_k, CAL.road_class.hysteresis_k) == expected
+
+
+# --- property tests: invariants for any input sequence ---------------------------------------
+
+garbage = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(-50.0, 50.0),
+    st.sampled_from([0.0, -0.0, 1e308, -1e308, 5e-324, math.nan]),
+)
+event = st.tuples(
+    st.sampled_from(["good", "good", "good", "drop", "repeat", "crc", "randctr", "status"]),
+    garbage,  # zb value
+    st.integers(0, 20),  # random counter (also out of the 4-bit range)
+    st.one_of(st.none(), garbage),  # speed frame value (None: no frame)
+    st.one_of(st.none(), garbage),  # inverter available torque (None: no frame)
+    st.integers(-2, 9),  # inverter state (also invalid)
+    st.booleans(),  # overrun
+)
+
+# Fast arming, high gain, tiny thermal budget and fast latching so short sequences reach every
+# regime: saturation, derating, degraded ramps and latched faults.
+PROP_CAL = cal_with(
+    gain=dict(mode="fixed", kp_initial=600.0),
+    monitor=dict(recovery_good_frames=2, recovery_good_frames_slow=1, frozen_frames=3,
+                 fault_latch_cycles=40, imu_timeout_cycles=2),
+    limits=dict(peak_duration_s=0.02),
+)
+
+
+@settings(max_examples=2500, deadline=None)
+@given(st.lists(event, min_size=1, max_size=80))
+def test_command_invariants_for_any_input_sequence(events):
+    cal = PROP_CAL
+    state = core.make_state(cal)
+    inp = core.Inputs()
+    peak = cal.limits.torque_peak_nm
+    step_nm = cal.limits.max_torque_rate_nm_per_s * cal.control.period_s
+    prev = 0.0
+    ctr = 0
+    t_ns = 0
+    for kind, zb, rctr, speed, avail, inv_state, overrun in events:
+        inp.clear()
+        if kind != "drop":
+            inp.imu_new = True
+            inp.imu_e2e_ok = kind != "crc"
+            inp.imu_zb_ddot_mps2 = zb
+            inp.imu_status = 1 if kind == "status" else 0
+            if kind == "randctr":
+                inp.imu_counter = rctr
+            elif kind == "repeat":
+                inp.imu_counter = (ctr - 1) & 15
+            else:
+                inp.imu_counter = ctr
+                ctr = (ctr + 1) & 15
+        if speed is not None:
+            inp.speed_new = True
+            inp.speed_counter = rctr & 15
+            inp.speed_mps = abs(speed) if speed == speed else speed
+        if avail is not None:
+            for i in range(4):
+                inp.inv_new[i] = True
+                inp.inv_counter[i] = (rctr + i) & 15
+                inp.inv_state[i] = inv_state
+                inp.inv_tq_avail_nm[i] = avail
+        inp.overrun = overrun
+        t_ns += 2_000_000
+        _, out = core.step(state, inp, t_ns)
+        front, rear = out.torque_front_nm, out.torque_rear_nm
+        assert rear == -front  # exact mirror: no net longitudinal force
+        assert -peak <= front <= peak
+        assert abs(front - prev) <= step_nm * (1 + 1e-12)
+        assert abs(front) <= max(out.soft_limit_nm, abs(prev) - step_nm) + 1e-9
+        if out.state != ACTIVE:
+            assert abs(front) <= max(0.0, abs(prev) - step_nm) + 1e-9  # only ramping down
+            if front == 0.0:
+                assert not out.enable
+        assert math.isfinite(out.kp) and out.state in (INIT, STANDBY, ACTIVE, DEGRADED, FAULT)
+        prev = front
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-5.0, 5.0), min_size=60, max_size=200))
+def test_good_inputs_follow_the_law_when_unsaturated(values):
+    f = Feeder(fixed(100.0, monitor=dict(recovery_good_frames=2, frozen_frames=100_000)))
+    f.until_active()
+    prev = f.out.torque_front_nm
+    for zb in values:
+        out = f.cycle(zb)
+        want = -100.0 * zb * R_W / 2.0
+        if abs(want - prev) <= STEP:  # reachable within one rate step: followed exactly
+            assert out.torque_front_nm == pytest.approx(want, rel=1e-12, abs=1e-12)
+        prev = out.torque_front_nm
