@@ -20,6 +20,7 @@ SECTIONS: dict[str, str] = {
     "analyze": "rideblend.analyze:bench",
     "bus": "rideblend.vbus:bus_bench",
     "codec": "rideblend.dump:bench_codec",
+    "controller": "rideblend.controller:step_bench",
 }
 
 

@@ -18,6 +18,8 @@ COMMANDS = (
     "bus",
     "busload",
     "dump",
+    "controller",
+    "calibrate",
 )
 
 
