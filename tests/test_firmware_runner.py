@@ -1,0 +1,261 @@
+"""Runner shell on python-can's in-process `virtual` interface, with a fake clock."""
+from __future__ import annotations
+
+import itertools
+
+import can
+import pytest
+
+from firmware_py.codec import default_codec
+from firmware_py.runner import Runner
+from test_firmware_support import cal_with, default_cal
+
+_chan = itertools.count()
+CODEC = default_codec()
+
+
+def buses():
+    ch = f"rb_runner_test_{next(_chan)}"
+    return (can.Bus(interface="virtual", channel=ch, receive_own_messages=False),
+            can.Bus(interface="virtual", channel=ch, receive_own_messages=False))
+
+
+class FakeClock:
+    """Monotonic ns clock whose sleep advances time (optionally oversleeping on given calls)."""
+
+    def __init__(self, oversleep_ns: dict[int, int] | None = None) -> None:
+        self.t = 1_000_000_000
+        self.sleeps = 0
+        self.oversleep_ns = oversleep_ns or {}
+
+    def __call__(self) -> int:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += int(round(s * 1e9)) + self.oversleep_ns.get(self.sleeps, 0)
+        self.sleeps += 1
+
+
+class Plant:
+    """Sends well-formed sensor frames (its own Codec instance: its own alive counters)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        from firmware_py.codec import Codec
+        self.bus = bus
+        self.codec = Codec()
+        self.n = 0
+
+    def send(self, name: str, signals: dict, data: bytes | None = None) -> None:
+        payload = data if data is not None else self.codec.encode(name, signals)
+        fid = self.codec.spec(name).frame_id
+        self.bus.send(can.Message(arbitration_id=fid, data=payload, is_extended_id=False))
+
+    def imu(self, zb: float) -> None:
+        self.send("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": zb, "RB_IMU_PitchRate": 0.0})
+
+    def tick(self, zb: float) -> None:
+        """One 2-ms plant step: IMU always, speed every 5th, inverter status every 10th."""
+        if self.n % 5 == 0:
+            self.send("ESC_VehSpeed", {"ESC_VehSpeed_Speed": 30.0})
+        if self.n % 10 == 0:
+            for inv in ("FL", "FR", "RL", "RR"):
+                m = f"INV_{inv}_Status"
+                self.send(m, {f"{m}_State": 2, f"{m}_TqActual": 0.0, f"{m}_TqAvail": 1500.0,
+                              f"{m}_Temp": 40.0, f"{m}_Faults": 0})
+        self.imu(zb)
+        self.n += 1
+
+
+def received(bus: can.BusABC) -> list:
+    out = []
+    while (m := bus.recv(timeout=0.0)) is not None:
+        out.append((m.arbitration_id, CODEC.decode(m.arbitration_id, m.data)))
+    return out
+
+
+def torque_frames(frames):
+    f = [d.signals for fid, d in frames if fid == 0x0B0]
+    r = [d.signals for fid, d in frames if fid == 0x0B1]
+    return f, r
+
+
+def test_lockstep_loop_actuates_mirrored_and_reports():
+    ctrl_bus, plant_bus = buses()
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    plant = Plant(plant_bus)
+    n = 300
+    for i in range(n):
+        plant.tick(0.5 if i % 2 else 0.49)
+    with Runner(ctrl_bus, cal, lockstep=True, clock_ns=FakeClock(), sleep_s=lambda s: None) as r:
+        snap = r.run(max_cycles=n)
+    frames = received(plant_bus)
+    front, rear = torque_frames(frames)
+    assert len(front) == n + 1 and len(rear) == n + 1  # one per cycle, plus the zero on exit
+    active = [s for s in front if s["RB_TorqueReq_F_Enable"] == 1]
+    assert active, "controller never actuated"
+    for fs, rs in zip(front, rear):
+        assert rs["RB_TorqueReq_R_Left"] == -fs["RB_TorqueReq_F_Left"]  # mirrored on the wire too
+        assert fs["RB_TorqueReq_F_Left"] == fs["RB_TorqueReq_F_Right"]
+    # Eq. (28): -300 kg * 0.5 m/s^2 * 0.364 m / 2 = -27.3 Nm per front motor (0.1 Nm LSB)
+    assert active[-2]["RB_TorqueReq_F_Left"] in (pytest.approx(-27.3, abs=0.051),
+                                                pytest.approx(-26.754, abs=0.051))
+    # last frame: zero torque, Enable off
+    assert front[-1] == {"RB_TorqueReq_F_Enable": 0, "RB_TorqueReq_F_Left": 0.0, "RB_TorqueReq_F_Right": 0.0}
+    status = [d.signals for fid, d in frames if fid == 0x200]
+    assert len(status) == pytest.approx(n * 2 / 20, abs=1)  # every 20 ms of simulated time
+    assert status[-1]["RB_Status_State"] == 2 and status[-1]["RB_Status_Kp"] == 300.0
+    diag = [d for fid, d in frames if fid in (0x210, 0x211, 0x212)]
+    # cycles run at t = 2 .. 600 ms: diag frames at 2, 100, 200, ..., 600 ms
+    assert len(diag) == 3 * (1 + n * 2 // 100)
+    assert all(d.ok for _, d in frames)
+    assert snap["state"] == "ACTIVE" and snap["cycles"] == n
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_rejections_are_counted_and_reported():
+    ctrl_bus, plant_bus = buses()
+    plant = Plant(plant_bus)
+    plant.tick(0.1)
+    plant.bus.send(can.Message(arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False))  # unknown
+    plant.bus.send(can.Message(arbitration_id=0x0A0, data=b"\x00" * 3, is_extended_id=False))  # DLC
+    bad = bytearray(plant.codec.encode("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.1,
+                                                   "RB_IMU_PitchRate": 0.0}))
+    bad[0] ^= 0xFF
+    plant.send("RB_IMU", {}, data=bytes(bad))  # CRC
+    plant.send("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": float("nan"), "RB_IMU_PitchRate": 0.0})
+    clock = FakeClock()
+    with Runner(ctrl_bus, default_cal(), clock_ns=clock, sleep_s=clock.sleep) as r:
+        r.run(max_cycles=1)  # timer mode: one cycle drains all of them (latest IMU frame wins)
+        snap = r.snapshot()
+    assert snap["RB_DiagRejects2_UnknownId"] == 1
+    assert snap["RB_DiagRejects2_Dlc"] == 1
+    # the last IMU frame of the cycle (SNA) is the one the core judged
+    assert snap["RB_DiagRejects2_Sna"] == 1
+    frames = received(plant_bus)
+    d2 = [d.signals for fid, d in frames if fid == 0x212][-1]
+    assert d2["RB_DiagRejects2_UnknownId"] == 1 and d2["RB_DiagRejects2_Dlc"] == 1
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_crc_rejection_counted():
+    ctrl_bus, plant_bus = buses()
+    plant = Plant(plant_bus)
+    bad = bytearray(plant.codec.encode("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.1,
+                                                   "RB_IMU_PitchRate": 0.0}))
+    bad[0] ^= 0xFF
+    plant.send("RB_IMU", {}, data=bytes(bad))
+    with Runner(ctrl_bus, default_cal(), lockstep=True, clock_ns=FakeClock(), sleep_s=lambda s: None) as r:
+        snap = r.run(max_cycles=1)
+    assert snap["RB_DiagRejects_Crc"] == 1
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("boom"), KeyboardInterrupt()])
+def test_zero_torque_on_exception_exit(exc):
+    ctrl_bus, plant_bus = buses()
+    with pytest.raises(type(exc)):
+        with Runner(ctrl_bus, default_cal(), clock_ns=FakeClock(), sleep_s=lambda s: None):
+            raise exc
+    front, rear = torque_frames(received(plant_bus))
+    assert front == [{"RB_TorqueReq_F_Enable": 0, "RB_TorqueReq_F_Left": 0.0, "RB_TorqueReq_F_Right": 0.0}]
+    assert rear == [{"RB_TorqueReq_R_Enable": 0, "RB_TorqueReq_R_Left": 0.0, "RB_TorqueReq_R_Right": 0.0}]
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_zero_torque_when_the_loop_itself_fails():
+    ctrl_bus, plant_bus = buses()
+
+    class Boom(Exception):
+        pass
+
+    calls = {"n": 0}
+
+    def sleep(_s):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise Boom()
+
+    clock = FakeClock()
+
+    def sleeper(s):
+        clock.sleep(s)
+        sleep(s)
+
+    with pytest.raises(Boom):
+        with Runner(ctrl_bus, default_cal(), clock_ns=clock, sleep_s=sleeper) as r:
+            r.run()
+    front, _ = torque_frames(received(plant_bus))
+    assert len(front) == 5 and front[-1]["RB_TorqueReq_F_Enable"] == 0 and front[-1]["RB_TorqueReq_F_Left"] == 0.0
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_timer_uses_absolute_deadlines_and_counts_overruns():
+    ctrl_bus, plant_bus = buses()
+    period = 2_000_000
+    # sleep call 10 oversleeps by 2.5 periods (an overrun), call 20 by half a period (late only)
+    clock = FakeClock({10: 5_000_000, 20: 1_000_000})
+    start = clock.t
+    seen = []
+    with Runner(ctrl_bus, default_cal(), clock_ns=clock, sleep_s=clock.sleep) as r:
+        orig = r.cycle
+
+        def spy(now_ns, lateness_ns=0):
+            seen.append((now_ns, lateness_ns))
+            return orig(now_ns, lateness_ns)
+
+        r.cycle = spy
+        r.run(max_cycles=40)
+        snap = r.snapshot()
+    assert snap["RB_DiagTiming_Overruns"] == 1
+    # every cycle runs at a deadline start + k*period: no drift from the late wake-ups
+    ks = [(t - start) / period for t, _ in seen]
+    assert all(k == int(k) for k in ks)
+    # the overrun skipped the missed deadlines: one gap of 3 periods after it, otherwise 1
+    gaps = [b - a for a, b in zip(ks, ks[1:])]
+    assert sorted(set(gaps)) == [1, 3] and gaps.count(3) == 1
+    assert max(lat for _, lat in seen) == 5_000_000
+    assert snap["RB_DiagTiming_LatenessMax"] == 5000
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_lockstep_silence_guard_steps_without_imu():
+    ctrl_bus, plant_bus = buses()
+    cal = default_cal()
+    clock = FakeClock()
+
+    class SilentBus:
+        """recv() waits out its timeout on the fake clock and returns nothing."""
+
+        def recv(self, timeout=None):
+            clock.t += int(round((timeout or 0) * 1e9))
+            return None
+
+        def send(self, msg, timeout=None):
+            plant_bus_sender.send(msg)
+
+    plant_bus_sender = ctrl_bus
+    with Runner(SilentBus(), cal, lockstep=True, clock_ns=clock, sleep_s=clock.sleep) as r:
+        r.run(max_cycles=20)
+        snap = r.snapshot()
+    assert snap["cycles"] == 20  # stepped on the guard, once per period after the first timeout
+    assert snap["RB_DiagRejects_Timeout"] >= 1
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_only_allowed_ids_are_sent():
+    ctrl_bus, plant_bus = buses()
+    with Runner(ctrl_bus, default_cal(), clock_ns=FakeClock(), sleep_s=lambda s: None) as r:
+        r._ids["RB_Status"] = 0x0A0  # corrupt the table: the allow-list must stop the frame
+        r.run(max_cycles=3)
+        assert r.tx_blocked >= 1
+    ids = {fid for fid, _ in received(plant_bus)}
+    assert 0x0A0 not in ids and ids <= {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212}
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
