@@ -20,6 +20,7 @@ COMMANDS = (
     "dump",
     "controller",
     "calibrate",
+    "record",
 )
 
 

@@ -278,3 +278,52 @@ def road_study(
     paper_sel = PAPER_SELECTED.get(int(k))[0] if float(k).is_integer() and int(k) in PAPER_SELECTED else None
     selected = select_gain(rows) if with_time else None
     return RoadStudy(k, rows, selected, paper_sel, (cont_n, peak_n), times)
+
+
+# --- HIL prediction: the same loop with the real chain ---------------------------------------
+
+
+@dataclass(frozen=True)
+class LoopChain:
+    """What lies between the body and the axle force in the HIL loop (all in the frequency domain).
+
+    aa_b/aa_a: the IMU anti-alias filter as analog polynomials (highest power first, rad/s);
+    delay_s: pure delay from the body's acceleration to the applied torque (sampling's half
+    period of the zero-order hold, the controller's latency, the plant's wait for the next step);
+    motor_tau_s: the inverters' first-order torque lag.
+    """
+
+    aa_b: tuple[float, ...] = (1.0,)
+    aa_a: tuple[float, ...] = (1.0,)
+    delay_s: float = 0.0
+    motor_tau_s: float = 0.0
+
+    def response(self, f_hz: np.ndarray) -> np.ndarray:
+        s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+        aa = np.polyval(self.aa_b, s) / np.polyval(self.aa_a, s)
+        return aa * np.exp(-self.delay_s * s) / (1.0 + self.motor_tau_s * s)
+
+
+def closed_loop_accel_response(p: VehicleParams, f_hz: np.ndarray, speed_mps: float, kp: float, chain: LoopChain) -> np.ndarray:
+    """Road -> z_b_ddot with F_xf = -kp * chain(s) * z_b_ddot (F_xr = -F_xf): H_road / (1 + kp L H_F)."""
+    from plant_sim.vehicle import plant_state_space, _input_responses
+
+    f_hz = np.asarray(f_hz, dtype=float)
+    s = 2j * np.pi * f_hz
+    g = _input_responses(plant_state_space(p), s)[:, 0, :]
+    tau = p.delay_s_per_mps / speed_mps
+    e = np.exp(-tau * s)
+    h_road = g[:, 0] + e * g[:, 1] + s * g[:, 2] + e * s * g[:, 3]
+    h_force = g[:, 4]
+    return h_road / (1.0 + kp * chain.response(f_hz) * h_force)
+
+
+def predicted_aw_decrease_pct(p: VehicleParams, k: float, speed_mps: float, kp: float, chain: LoopChain, grids: Grids | None = None) -> dict:
+    """a_w (physical) open and closed loop through the chain, and the percent decrease."""
+    grids = grids or Grids.default()
+    f = grids.aw_f_hz
+    road = iso8608.road_psd_temporal(f, k, speed_mps)
+    aw_open = iso2631.aw_from_psd(f, np.abs(accel_response(p, f, speed_mps, 0.0)) ** 2 * road)
+    aw_closed = iso2631.aw_from_psd(f, np.abs(closed_loop_accel_response(p, f, speed_mps, kp, chain)) ** 2 * road)
+    return {"aw_open_mps2": float(aw_open), "aw_closed_mps2": float(aw_closed),
+            "aw_decrease_pct": 100.0 * (1.0 - aw_closed / aw_open)}
