@@ -1,0 +1,103 @@
+"""Calibration loading/validation and the controller/calibrate CLI front ends."""
+from __future__ import annotations
+
+import json
+import shutil
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from firmware_py.calibration import DEFAULT_CALIBRATION_PATH, CalibrationError, load_calibration
+from rideblend import cli
+
+TABLE = DEFAULT_CALIBRATION_PATH.with_name("estimator_table.toml")
+
+
+def write_cal(tmp_path: Path, old: str, new: str) -> Path:
+    text = DEFAULT_CALIBRATION_PATH.read_text()
+    assert old in text, old
+    p = tmp_path / "cal.toml"
+    p.write_text(text.replace(old, new, 1))
+    shutil.copy(TABLE, tmp_path / "estimator_table.toml")
+    return p
+
+
+def test_default_calibration_loads_and_is_the_paper_and_motor_data():
+    cal = load_calibration()
+    assert cal.limits.torque_peak_nm == 1500.0 and cal.limits.torque_cont_nm == 650.0
+    assert cal.control.wheel_radius_m == 0.364
+    assert cal.gain.table_k == (3.0, 4.0, 5.0) and cal.gain.table_kp == (300.0, 150.0, 75.0)
+    assert cal.gain.budget_kp_times_2k == 2400.0
+    # the dataclasses are frozen
+    with pytest.raises(AttributeError):
+        cal.limits.torque_peak_nm = 2000.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("old, new, parameter", [
+    ("torque_cont_nm = 650.0", "torque_cont_nm = 1600.0", "limits.torque_cont_nm"),
+    ("torque_peak_nm = 1500.0", "torque_peak_nm = -1.0", "limits.torque_peak_nm"),
+    ("period_ms = 2.0", "period_ms = 0.5", "control.period_ms"),
+    ("period_ms = 2.0", "period_ms = 10.5", "control.period_ms"),
+    ("imu_timeout_cycles = 5", "imu_timeout_cycles = 0", "monitor.imu_timeout_cycles"),
+    ("imu_timeout_cycles = 5", "imu_timeout_cycles = 2.5", "monitor.imu_timeout_cycles"),
+    ('mode = "table"', 'mode = "turbo"', "gain.mode"),
+    ("table_k = [3.0, 4.0, 5.0]", "table_k = [3.0, 5.0, 4.0]", "gain.table_k[2]"),
+    ("kp_initial = 75.0", "kp_initial = 9000.0", "gain.kp_initial"),
+    ("max_torque_rate_nm_per_s = 100000.0", 'max_torque_rate_nm_per_s = "fast"',
+     "limits.max_torque_rate_nm_per_s"),
+    ("band_hi_hz = 15.0", "band_hi_hz = 16.0", "estimator_table.band_hi_hz"),
+    ("window_s = 2.0", "window_s = 0.5", "estimator.min_fill_s"),
+])
+def test_bad_values_name_parameter_bound_and_value(tmp_path, old, new, parameter):
+    path = write_cal(tmp_path, old, new)
+    with pytest.raises(CalibrationError) as err:
+        load_calibration(path)
+    assert err.value.parameter == parameter
+    assert isinstance(err.value, ValueError)
+    msg = str(err.value)
+    assert parameter in msg and err.value.bound in msg
+
+
+def test_missing_table_is_an_error_unless_calibrating(tmp_path):
+    p = tmp_path / "cal.toml"
+    p.write_text(DEFAULT_CALIBRATION_PATH.read_text())
+    with pytest.raises(CalibrationError, match="rideblend calibrate"):
+        load_calibration(p)
+    assert load_calibration(p, require_table=False).estimator.designs == ()
+
+
+def test_period_without_design_is_rejected():
+    cal = load_calibration()
+    with pytest.raises(CalibrationError, match="period_ms=3"):
+        cal.with_overrides(period_ms=3.0)
+    assert cal.with_overrides(period_ms=5.0).control.period_ms == 5.0
+
+
+def test_controller_cli_errors_are_one_line(capsys):
+    assert cli.main(["controller", "--interface", "virtual", "--gain-mode", "fixed"]) == 2
+    assert "error: --gain-mode fixed needs --kp" in capsys.readouterr().err
+    assert cli.main(["controller", "--interface", "virtual", "--period-ms", "20"]) == 2
+    assert "error: --period-ms" in capsys.readouterr().err
+    assert cli.main(["controller", "--interface", "virtual", "--gain-mode", "fixed", "--kp", "9000"]) == 2
+    assert "gain.kp_initial" in capsys.readouterr().err
+
+
+def test_controller_cli_runs_and_reports(capsys):
+    rc = cli.main(["controller", "--interface", "virtual", "--channel", "rb_cli_test",
+                   "--gain-mode", "fixed", "--kp", "150", "--duration", "0.2"])
+    assert rc == 0
+    snap = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert snap["state"] == "INIT"  # nobody sends sensor frames on this bus
+    assert snap["kp"] == 150.0 and snap["cycles"] > 10
+
+
+def test_calibrate_cli_writes_a_loadable_table(tmp_path, capsys):
+    pytest.importorskip("plant_sim.vehicle")
+    p = tmp_path / "cal.toml"
+    p.write_text(DEFAULT_CALIBRATION_PATH.read_text())
+    assert cli.main(["calibrate", "--calibration", str(p), "--periods-ms", "2"]) == 0
+    doc = tomllib.loads((tmp_path / "estimator_table.toml").read_text())
+    assert [d["period_ms"] for d in doc["design"]] == [2.0]
+    cal = load_calibration(p)
+    assert len(cal.estimator.design_for(2.0).rms_ref) == len(cal.estimator.speed_bp_mps)
