@@ -18,8 +18,13 @@ State machine (RB_Status_State)::
 * FAULT (latched until the controller restarts): entered from STANDBY/ACTIVE/DEGRADED when
   (a) a degrading fault other than "speed low" stays set (sticky, i.e. not yet cleared by a
   recovery) for ``fault_latch_cycles`` consecutive cycles (persistent or flapping loss of a
-  source; for a lost IMU: imu_timeout_cycles + fault_latch_cycles cycles after its last frame), (b) the IMU reports Status = FAULT, or
-  (c) ``max_consecutive_overruns`` consecutive overrun cycles occur. Torque ramps to zero.
+  source; for a lost IMU: imu_timeout_cycles + fault_latch_cycles cycles after its last
+  frame), or (c) ``max_consecutive_overruns`` consecutive overrun cycles occur; and from any
+  state (INIT included) when (b) the IMU reports Status = FAULT. Torque ramps to zero.
+* An IMU frame with Status = INIT keeps the source alive but carries no usable sample (no
+  fault bit, no good cycle). Repeated alive counters are stale data: counted as counter
+  rejections, ignored, and eventually a timeout; a jump above ``counter_max_jump`` is an E2E
+  error (b1) unless the source had already timed out (resynchronisation).
 
 Fault bits (RB_Status_Faults): degrading b0 IMU timeout, b1 IMU E2E (CRC or counter),
 b2 IMU range/SNA/NaN/bad status, b3 IMU frozen, b4 speed timeout, b5 speed E2E, b6 speed low,
