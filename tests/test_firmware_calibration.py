@@ -83,10 +83,12 @@ def test_controller_cli_errors_are_one_line(capsys):
     assert "gain.kp_initial" in capsys.readouterr().err
 
 
-def test_controller_cli_runs_and_reports(capsys):
+def test_controller_cli_runs_and_reports(capsys, tmp_path):
+    ready = tmp_path / "ready"
     rc = cli.main(["controller", "--interface", "virtual", "--channel", "rb_cli_test",
-                   "--gain-mode", "fixed", "--kp", "150", "--duration", "0.2"])
+                   "--gain-mode", "fixed", "--kp", "150", "--duration", "0.2", "--ready-file", str(ready)])
     assert rc == 0
+    assert ready.exists()
     snap = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert snap["state"] == "INIT"  # nobody sends sensor frames on this bus
     assert snap["kp"] == 150.0 and snap["cycles"] > 10

@@ -20,6 +20,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="one step per received RB_IMU frame (plant-paced, deterministic HIL)")
     p.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds")
+    p.add_argument("--ready-file", metavar="FILE",
+                   help="create FILE once the controller is on the bus (for tools that start it)")
     p.set_defaults(func=run)
 
 
@@ -76,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
             previous = signal.getsignal(signal.SIGTERM)
             signal.signal(signal.SIGTERM, lambda *_: runner.stop())
             try:
+                if args.ready_file:
+                    Path(args.ready_file).write_text(f"{os.getpid()}\n")
                 log.info("controller: %s ms, gain mode %s, %s", cal.control.period_ms, cal.gain.mode,
                          "lockstep" if args.lockstep else "timer")
                 snap = runner.run(duration_s=args.duration)
