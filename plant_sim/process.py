@@ -1,0 +1,320 @@
+"""The plant process shell: bus I/O, pacing (realtime) or lockstep, recording, summary.
+
+All modelling is in :mod:`plant_sim.plant`; this module only moves frames and time:
+
+* **realtime**: absolute monotonic deadlines t0 + n*period (sleep until the deadline, never spin;
+  missed slots are counted and skipped, so there is no drift). Per period: drain the received
+  frames (``recv(0)``), feed the inverters, step the plant, send RB_IMU (ESC_VehSpeed and the
+  four INV_xx_Status at their DBC cycles).
+* **lockstep**: send RB_IMU (and the periodic frames due) for boundary n, wait (``recv`` with the
+  remaining timeout) until a RB_TorqueReq_F and a RB_TorqueReq_R have arrived — valid or not,
+  the inverters judge them — or the lockstep timeout expires, then step once. Simulated time
+  advances even with a dead controller, so inverter timeouts happen in simulated time, and a
+  seed gives identical frames.
+
+SIGTERM/SIGINT set a flag: the current step finishes, the record is written (FILE.tmp, then
+renamed), the bus is closed and a one-line JSON summary goes to stdout. Nothing is sent on exit:
+the IMU frames stop with the plant.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from firmware_py.codec import Codec
+from plant_sim import iso8608
+from plant_sim import plant as pm
+
+log = logging.getLogger(__name__)
+
+MODES = ("realtime", "lockstep")
+_LOG_EVERY_NS = 1_000_000_000  # rate limit of loop warnings
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    """What `rideblend plant` was asked to do (validated by :func:`make_plant`)."""
+
+    interface: str = "rideblend"
+    channel: str | None = None
+    road_k: float = 3.0
+    road_csv: str | None = None
+    speed_mps: float | None = None
+    seed: int = 0
+    model: str | None = None
+    mode: str = "realtime"
+    period_ms: float | None = None
+    seconds: float | None = None
+    lockstep_timeout_ms: float = 200.0
+    record: str | None = None
+    config: str | None = None
+    progress: bool = False
+
+
+def make_plant(opts: PlantOptions) -> pm.Plant:
+    """Build the plant and its road from the options. :raises ValueError: bad option (one line)."""
+    if opts.mode not in MODES:
+        raise ValueError(f"--mode: expected one of {', '.join(MODES)}, got {opts.mode!r}")
+    if opts.seconds is not None and not (math.isfinite(opts.seconds) and opts.seconds > 0):
+        raise ValueError(f"--seconds: must be > 0, got {opts.seconds!r}")
+    if not (math.isfinite(opts.lockstep_timeout_ms) and opts.lockstep_timeout_ms > 0):
+        raise ValueError(f"--lockstep-timeout-ms: must be > 0, got {opts.lockstep_timeout_ms!r}")
+    over: dict[str, Any] = {}
+    if opts.model is not None:
+        over["sim__model"] = opts.model
+    if opts.period_ms is not None:
+        over["sim__period_ms"] = opts.period_ms
+    if opts.speed_mps is not None:
+        over["sim__speed_mps"] = opts.speed_mps
+    cfg = pm.load_plant_config(opts.config, **over)
+    speed = cfg.sim.speed_mps
+    if opts.road_csv:
+        road = iso8608.load_road_csv(opts.road_csv)
+    else:
+        road = pm.make_road(cfg, opts.road_k, speed, opts.seed, opts.seconds)
+    return pm.Plant(cfg, road, speed_mps=speed, seed=opts.seed, record=opts.record is not None)
+
+
+def write_record(path: str | Path, data: dict[str, np.ndarray]) -> None:
+    """numpy.savez to PATH.tmp, then rename: a reader never sees a truncated file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **data)
+    os.replace(tmp, path)
+
+
+def _percentiles_us(values: array) -> dict:
+    if not len(values):
+        return {"p50": None, "p99": None, "max": None}
+    a = np.frombuffer(values, dtype=float) * 1e-3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+class PlantProcess:
+    """Runs a :class:`plant_sim.plant.Plant` on a python-can bus. Clock and sleep are injectable."""
+
+    def __init__(self, plant: pm.Plant, bus: Any, opts: PlantOptions, *,
+                 clock_ns: Callable[[], int] = time.monotonic_ns, sleep_s: Callable[[float], None] = time.sleep,
+                 codec: Codec | None = None) -> None:
+        import can  # the shell is the only place that needs python-can
+
+        self._Message = can.Message
+        self.plant = plant
+        self.bus = bus
+        self.opts = opts
+        self.clock_ns = clock_ns
+        self.sleep_s = sleep_s
+        self.codec = codec or Codec()
+        self.stop_requested = False
+        cfg = plant.cfg
+        self.period_ns = cfg.sim.period_ns
+        self.max_steps = None if opts.seconds is None else int(round(opts.seconds * 1e9 / self.period_ns))
+        self.speed_every = max(1, int(round(cfg.sensor.speed_period_ms * 1e6 / self.period_ns)))
+        self.status_every = max(1, int(round(cfg.inverter.status_period_ms * 1e6 / self.period_ns)))
+        ids = {name: self.codec.spec(name).frame_id for name in ("RB_IMU", "ESC_VehSpeed", "RB_TorqueReq_F", "RB_TorqueReq_R")}
+        self.id_imu, self.id_speed = ids["RB_IMU"], ids["ESC_VehSpeed"]
+        self.id_req_f, self.id_req_r = ids["RB_TorqueReq_F"], ids["RB_TorqueReq_R"]
+        self.id_status = [self.codec.spec(f"INV_{w}_Status").frame_id for w in pm.WHEELS]
+        inv = plant.inverters
+        self._front, self._rear = (inv[0], inv[1]), (inv[2], inv[3])
+        self.deadline_misses = 0
+        self.lockstep_timeouts = 0
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.send_errors = 0
+        self.lateness_ns = array("d")
+        self.max_abs_torque_nm = 0.0
+        self._last_warn_ns = -_LOG_EVERY_NS
+        self._got_f = self._got_r = False
+        self._next_progress_s = 0.0
+
+    # ------------------------------------------------------------------ signals
+    def install_signal_handlers(self) -> None:
+        """SIGTERM/SIGINT -> finish the step and exit cleanly (main thread only)."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum: int, frame: Any) -> None:
+            self.stop_requested = True
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+
+    # ------------------------------------------------------------------ frames
+    def _warn(self, msg: str, *args: Any) -> None:
+        now = self.clock_ns()
+        if now - self._last_warn_ns >= _LOG_EVERY_NS:
+            self._last_warn_ns = now
+            log.warning(msg, *args)
+
+    def _send(self, frame_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(self._Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+            self.frames_sent += 1
+        except Exception as exc:  # a loop never raises: count, log rate-limited, go on
+            self.send_errors += 1
+            self._warn("plant: send of 0x%03X failed: %s", frame_id, exc)
+
+    def _encode_send(self, name: str, frame_id: int, signals: dict) -> None:
+        try:
+            data = self.codec.encode(name, signals)
+        except ValueError as exc:
+            self.send_errors += 1
+            self._warn("plant: cannot encode %s: %s", name, exc)
+            return
+        self._send(frame_id, data)
+
+    def handle(self, msg: Any) -> None:
+        """Feed one received frame to the inverters it addresses (other frames are ignored)."""
+        fid = msg.arbitration_id
+        if fid == self.id_req_f:
+            pair = self._front
+            self._got_f = True
+        elif fid == self.id_req_r:
+            pair = self._rear
+            self._got_r = True
+        else:
+            return
+        if msg.is_extended_id or msg.is_remote_frame:
+            return
+        self.frames_received += 1
+        d = self.codec.decode(fid, msg.data)
+        now = self.plant.now_ns
+        pair[0].receive(d, now)
+        pair[1].receive(d, now)
+
+    def send_outputs(self) -> None:
+        """RB_IMU every step, ESC_VehSpeed and INV_xx_Status when due (by step index)."""
+        p = self.plant
+        n = p.n
+        z = min(65.534, max(-65.534, p.imu_zb_ddot_mps2))
+        q = min(3.2767, max(-3.2767, p.imu_pitch_rate_radps))
+        self._encode_send("RB_IMU", self.id_imu, {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": z, "RB_IMU_PitchRate": q})
+        if n % self.speed_every == 0:
+            v = min(100.0, max(0.0, p.speed_mps))
+            self._encode_send("ESC_VehSpeed", self.id_speed, {"ESC_VehSpeed_Speed": v})
+        if n % self.status_every == 0:
+            for inv, fid in zip(p.inverters, self.id_status):
+                self._encode_send(f"INV_{inv.name}_Status", fid, inv.status_signals())
+
+    def _after_step(self) -> None:
+        for inv in self.plant.inverters:
+            a = abs(inv.torque_nm)
+            if a > self.max_abs_torque_nm:
+                self.max_abs_torque_nm = a
+        if self.opts.progress:
+            t = self.plant.t_s
+            if t >= self._next_progress_s:
+                self._next_progress_s = t + 0.5
+                print(f"progress t={t:.3f}", file=sys.stderr, flush=True)
+
+    def _done(self) -> bool:
+        return self.stop_requested or (self.max_steps is not None and self.plant.n >= self.max_steps)
+
+    # ------------------------------------------------------------------ loops
+    def run_realtime(self) -> None:
+        period = self.period_ns
+        deadline = self.clock_ns() + period
+        recv = self.bus.recv
+        while not self._done():
+            while True:
+                msg = recv(0)
+                if msg is None:
+                    break
+                self.handle(msg)
+            self.plant.step()
+            self.send_outputs()
+            self._after_step()
+            now = self.clock_ns()
+            if now > deadline:
+                # missed: skip the lost slots on the absolute grid (no drift, no catch-up burst)
+                missed = (now - deadline) // period + 1
+                self.deadline_misses += int(missed)
+                deadline += missed * period
+            self.sleep_s((deadline - now) * 1e-9)
+            woke = self.clock_ns()
+            self.lateness_ns.append(float(max(0, woke - deadline)))
+            deadline += period
+
+    def run_lockstep(self) -> None:
+        timeout_ns = int(round(self.opts.lockstep_timeout_ms * 1e6))
+        recv = self.bus.recv
+        while not self._done():
+            self._got_f = self._got_r = False
+            self.send_outputs()
+            t_end = self.clock_ns() + timeout_ns
+            while not (self._got_f and self._got_r):
+                left = t_end - self.clock_ns()
+                if left <= 0 or self.stop_requested:
+                    self.lockstep_timeouts += 1
+                    break
+                msg = recv(left * 1e-9)
+                if msg is not None:
+                    self.handle(msg)
+            self.plant.step()
+            self._after_step()
+
+    def run(self) -> dict:
+        """Run until --seconds or a stop request; write the record; return the summary."""
+        try:
+            if self.opts.mode == "lockstep":
+                self.run_lockstep()
+            else:
+                self.run_realtime()
+        finally:
+            if self.opts.record:
+                write_record(self.opts.record, self.plant.ground_truth())
+        return self.summary()
+
+    def summary(self) -> dict:
+        p = self.plant
+        return {
+            "steps": p.n, "sim_time_s": p.t_s, "mode": self.opts.mode, "model": p.cfg.sim.model,
+            "seed": self.opts.seed, "speed_mps": p.body.speed_mps,
+            "rejected": p.rejected(),
+            "rejected_per_inverter": {i.name: dict(i.rejected) for i in p.inverters},
+            "accepted": sum(i.accepted for i in p.inverters),
+            "deadline_misses": self.deadline_misses, "lateness_us": _percentiles_us(self.lateness_ns),
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "max_abs_torque_nm": self.max_abs_torque_nm,
+            "frames_sent": self.frames_sent, "frames_received": self.frames_received, "send_errors": self.send_errors,
+            "speed_delta_mps": p.speed_delta_mps,
+        }
+
+
+def run_plant(opts: PlantOptions, bus: Any | None = None, *, install_signals: bool = True) -> dict:
+    """Build, run and close: the whole `rideblend plant`. Returns the summary dict."""
+    plant = make_plant(opts)
+    own_bus = bus is None
+    if own_bus:
+        import can
+
+        kwargs: dict[str, Any] = {"interface": opts.interface}
+        if opts.channel:
+            kwargs["channel"] = opts.channel
+        bus = can.Bus(**kwargs)
+    try:
+        proc = PlantProcess(plant, bus, opts)
+        if install_signals:
+            proc.install_signal_handlers()
+        return proc.run()
+    finally:
+        if own_bus:
+            bus.shutdown()
+
+
+def summary_line(summary: dict) -> str:
+    return json.dumps(summary, sort_keys=True)

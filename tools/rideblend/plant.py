@@ -1,0 +1,40 @@
+"""`rideblend plant`: the half-car + four L1500 inverters + IMU/ESC on the CAN bus.
+
+Thin wrapper over :mod:`plant_sim.process`; prints one JSON summary line on stdout at exit.
+"""
+from __future__ import annotations
+
+import argparse
+
+from plant_sim import process
+
+
+def run(args: argparse.Namespace) -> int:
+    opts = process.PlantOptions(
+        interface=args.interface, channel=args.channel, road_k=args.road_k, road_csv=args.road_csv,
+        speed_mps=args.speed, seed=args.seed, model=args.model, mode=args.mode, period_ms=args.period_ms,
+        seconds=args.seconds, lockstep_timeout_ms=args.lockstep_timeout_ms, record=args.record,
+        config=args.config, progress=args.progress,
+    )
+    summary = process.run_plant(opts)
+    print(process.summary_line(summary), flush=True)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plant", help="plant simulator on the bus: half-car, L1500 inverters, IMU, speed")
+    p.add_argument("--interface", default="rideblend", help="python-can interface (default rideblend)")
+    p.add_argument("--channel", help="python-can channel (rideblend: HOST:PORT of the broker)")
+    p.add_argument("--road-k", type=float, default=3.0, help="Eq. (44) road exponent k (default 3: A/B boundary)")
+    p.add_argument("--road-csv", metavar="FILE", help="measured road profile (columns x_m, z_m) instead of Eq. (44)")
+    p.add_argument("--speed", type=float, help="vehicle speed, m/s (default plant.toml: 30)")
+    p.add_argument("--seed", type=int, default=0, help="road and sensor-noise seed (default 0)")
+    p.add_argument("--model", choices=("rigid", "unsprung"), help="body model (default plant.toml: rigid)")
+    p.add_argument("--mode", choices=process.MODES, default="realtime", help="realtime pacing or lockstep with the controller")
+    p.add_argument("--period-ms", type=float, help="plant step = control period, ms (default plant.toml: 2)")
+    p.add_argument("--seconds", type=float, help="simulated seconds, then exit (default: until SIGTERM/SIGINT)")
+    p.add_argument("--lockstep-timeout-ms", type=float, default=200.0, help="lockstep: step anyway after this wait (default 200)")
+    p.add_argument("--record", metavar="FILE.npz", help="write per-step ground truth at exit")
+    p.add_argument("--config", metavar="FILE", help="plant TOML (default plant_sim/plant.toml)")
+    p.add_argument("--progress", action="store_true", help="print 'progress t=<s>' lines on stderr")
+    p.set_defaults(func=run)
