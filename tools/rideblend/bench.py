@@ -21,6 +21,7 @@ SECTIONS: dict[str, str] = {
     "bus": "rideblend.vbus:bus_bench",
     "codec": "rideblend.dump:bench_codec",
     "controller": "rideblend.controller:step_bench",
+    "plant": "plant_sim.plant:plant_step_bench",
 }
 
 
