@@ -1,6 +1,5 @@
 """The plant process shell: pacing with a fake clock, lockstep over the loopback bus, SIGTERM exit."""
 import json
-import os
 import signal
 import subprocess
 import sys
