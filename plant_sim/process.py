@@ -79,6 +79,12 @@ def make_plant(opts: PlantOptions) -> pm.Plant:
     if opts.speed_mps is not None:
         over["sim__speed_mps"] = opts.speed_mps
     cfg = pm.load_plant_config(opts.config, **over)
+    if opts.mode == "realtime" and opts.seconds is not None:
+        # precompute the whole run's road response at start: a chunk mid-run costs milliseconds,
+        # i.e. missed deadlines in real time
+        steps = int(round(opts.seconds * 1e9 / cfg.sim.period_ns)) + 1
+        if steps > cfg.sim.chunk_periods:
+            cfg = pm.load_plant_config(opts.config, **over, sim__chunk_periods=min(1_000_000, steps))
     speed = cfg.sim.speed_mps
     if opts.road_csv:
         road = iso8608.load_road_csv(opts.road_csv)
