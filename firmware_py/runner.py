@@ -44,6 +44,8 @@ DIAG_PERIOD_NS = 100_000_000
 MAX_DRAIN_PER_CYCLE = 256
 _U16 = 0xFFFF
 _LOG_INTERVAL_NS = 1_000_000_000
+#: Lockstep: wall time without an RB_IMU frame after which the runner steps on its own.
+LOCKSTEP_GUARD_NS = 250_000_000
 
 _INV_INDEX = {"INV_FL_Status": 0, "INV_FR_Status": 1, "INV_RL_Status": 2, "INV_RR_Status": 3}
 
@@ -309,20 +311,24 @@ class Runner:
         clock = self.clock_ns
         now = clock()
         end = now + int(duration_s * 1e9) if duration_s is not None else None
-        guard_ns = (self.cal.monitor.imu_timeout_cycles + 1) * period
-        next_guard = now + guard_ns
+        # The plant is the time master. The guard (step without an IMU frame, so the core times
+        # out when the plant dies) is armed only once the plant has been heard, and is generous
+        # in wall time: a loaded machine stalling the plant for a few periods must not inject
+        # extra cycles, or lockstep runs would stop being reproducible.
+        guard_ns = max((self.cal.monitor.imu_timeout_cycles + 1) * period, LOCKSTEP_GUARD_NS)
+        next_guard: int | None = None
         n = 0
         while not self._stop and (max_cycles is None or n < max_cycles):
             now = clock()
             if end is not None and now >= end:
                 break
-            if now >= next_guard:
+            if next_guard is not None and now >= next_guard:
                 # The plant is silent: keep stepping once per period so the core times out.
                 n += 1
                 self.cycle(n * period, 0)
                 next_guard = now + period
                 continue
-            wait_ns = next_guard - now
+            wait_ns = (next_guard - now) if next_guard is not None else 100_000_000
             if end is not None and end - now < wait_ns:
                 wait_ns = end - now
             msg = self.bus.recv(timeout=wait_ns * 1e-9)

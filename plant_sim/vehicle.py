@@ -10,12 +10,17 @@ Conventions (the paper's, reconstructed where the text extraction lost signs):
   wheel, ``e_r`` above ground), so a link carries the wheel force along the line contact patch ->
   pivot: ``A_z = +F_xf*e_f/d_f`` and ``B_z = -F_xr*e_r/d_r``.
 * With ``F_xr = -F_xf`` the body receives a pure vertical force ``F_xf*E`` with
-  ``E = e_f/d_f + e_r/d_r`` and a nose-down moment ``-F_xf*X`` with ``X = b*e_f/d_f - c*e_r/d_r``
-  (the cg height ``h`` cancels: the longitudinal forces are equal and opposite, and the paper's
-  ``N = K_p(-h - b e_f/d_f + h + c e_r/d_r)/M`` says the same).
+  ``E = e_f/d_f + e_r/d_r``; the pivot forces also pitch it, by ``X = b*e_f/d_f - c*e_r/d_r``
+  per newton (the cg height ``h`` cancels: the longitudinal forces are equal and opposite).
 * The control law ``F_xf = -K_p * z_b_ddot`` (Eq. 28) then gives the closed loop of Eqs. (29)-(31):
-  ``M = m + K_p*E`` and ``N = -K_p*X/M``. The tables of the paper pin this sign: ``M = m - K_p E``
-  would *raise* the acceleration with ``K_p``.
+  ``M = m + K_p*E``. The tables pin this sign: ``M = m - K_p E`` would *raise* the acceleration
+  with ``K_p``.
+* **The pitch sign.** Our free-body derivation (either pivot geometry that gives the heave sign
+  above: pivots inside or outside the wheelbase) gives a nose-down moment ``-X*F_xf``, i.e.
+  ``N = +K_p X/M``. The paper's tables come out with the opposite sign: ``N = -K_p X/M``
+  reproduces every a_w decrease of Tables 3-5 within 0.001 pp, the derived sign within 0.03 pp.
+  Both are available, named: ``pitch_moment="paper"`` (the default, to reproduce the paper) and
+  ``"physical"``. The difference is small because X (0.126 m) is small against the wheelbase.
 
 The printed open-loop transfer functions, Eqs. (23)-(26), check the open-loop matrices (see tests).
 """
@@ -85,7 +90,7 @@ class VehicleParams:
 
     @property
     def pitch_arm_m(self) -> float:
-        """X = b e_f/d_f - c e_r/d_r: nose-up moment per newton of front-axle force, m."""
+        """X = b e_f/d_f - c e_r/d_r, m: the pitch arm of the pivot forces (sign: see the module doc)."""
         return (
             self.cg_to_front_m * self.pivot_front_height_m / self.pivot_front_dx_m
             - self.cg_to_rear_m * self.pivot_rear_height_m / self.pivot_rear_dx_m
@@ -147,7 +152,20 @@ def _suspension_forces(p: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.nda
     return ff_x + fr_x, ff_u + fr_u, -b * ff_x + c * fr_x, -b * ff_u + c * fr_u
 
 
-def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "accel"] = "velocity") -> StateSpace:
+PITCH_MOMENTS = ("paper", "physical")
+
+
+def pitch_moment_per_n(p: VehicleParams, pitch_moment: str = "paper") -> float:
+    """Nose-down moment on the body per newton of front-axle force (F_xr = -F_xf), m (see module doc)."""
+    if pitch_moment == "paper":
+        return p.pitch_arm_m
+    if pitch_moment == "physical":
+        return -p.pitch_arm_m
+    raise ParameterError(f"pitch_moment: expected one of {', '.join(PITCH_MOMENTS)}, got {pitch_moment!r}")
+
+
+def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "accel"] = "velocity",
+                pitch_moment: str = "paper") -> StateSpace:
     """Half-car under F_xf = -kp * z_b_ddot, F_xr = -F_xf (kp = 0: open loop, Eq. A2; else Eq. A4).
 
     ``output="velocity"`` gives y = z_b_dot (the paper's C = [0 1 0 0]); ``"accel"`` gives y = z_b_ddot.
@@ -157,7 +175,8 @@ def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "
         raise ParameterError(f"kp: must be finite and >= 0, got {kp!r}")
     fh_x, fh_u, ms_x, ms_u = _suspension_forces(p)
     mass_eff = p.sprung_mass_kg + kp * p.heave_gain  # M of Eq. (29)
-    n = -kp * p.pitch_arm_m / mass_eff  # N of Eq. (31): control moment per newton of suspension heave force
+    # N of Eq. (31): control moment per newton of suspension heave force (z_b_ddot = F_heave/M)
+    n = -kp * pitch_moment_per_n(p, pitch_moment) / mass_eff
     A = np.zeros((4, 4))
     B = np.zeros((4, 4))
     A[0, 1] = 1.0
@@ -177,16 +196,16 @@ def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "
     return StateSpace(A, B, C, D)
 
 
-def plant_state_space(p: VehicleParams) -> StateSpace:
+def plant_state_space(p: VehicleParams, pitch_moment: str = "paper") -> StateSpace:
     """Open-loop rigid-wheel half-car with the front-axle force as a fifth input.
 
     u = [z_f, z_r, z_f_dot, z_r_dot, F_xf] (F_xr = -F_xf is implied); y = [z_b_ddot, theta_ddot].
     """
-    ss = state_space(p, 0.0)
+    ss = state_space(p, 0.0, pitch_moment=pitch_moment)
     A, B = ss.A, np.zeros((4, 5))
     B[:, :4] = ss.B
     B[1, 4] = p.heave_gain / p.sprung_mass_kg
-    B[3, 4] = p.pitch_arm_m / p.pitch_inertia_kgm2
+    B[3, 4] = pitch_moment_per_n(p, pitch_moment) / p.pitch_inertia_kgm2
     C = A[[1, 3]].copy()
     D = B[[1, 3]].copy()
     return StateSpace(A, B, C, D)

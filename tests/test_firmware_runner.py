@@ -224,27 +224,50 @@ def test_timer_uses_absolute_deadlines_and_counts_overruns():
     plant_bus.shutdown()
 
 
-def test_lockstep_silence_guard_steps_without_imu():
-    ctrl_bus, plant_bus = buses()
-    cal = default_cal()
-    clock = FakeClock()
-
+def _silent_bus(clock, sender, first_frames=()):
     class SilentBus:
-        """recv() waits out its timeout on the fake clock and returns nothing."""
+        """recv() returns ``first_frames``, then waits out its timeout on the fake clock."""
+
+        def __init__(self):
+            self.pending = list(first_frames)
 
         def recv(self, timeout=None):
+            if self.pending:
+                return self.pending.pop(0)
             clock.t += int(round((timeout or 0) * 1e9))
             return None
 
         def send(self, msg, timeout=None):
-            plant_bus_sender.send(msg)
+            sender.send(msg)
 
-    plant_bus_sender = ctrl_bus
-    with Runner(SilentBus(), cal, lockstep=True, clock_ns=clock, sleep_s=clock.sleep) as r:
+    return SilentBus()
+
+
+def test_lockstep_silence_guard_steps_without_imu():
+    ctrl_bus, plant_bus = buses()
+    cal = default_cal()
+    clock = FakeClock()
+    from firmware_py.codec import Codec
+
+    imu = can.Message(arbitration_id=0x0A0, is_extended_id=False, data=Codec().encode(
+        "RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.1, "RB_IMU_PitchRate": 0.0}))
+    with Runner(_silent_bus(clock, ctrl_bus, [imu]), cal, lockstep=True, clock_ns=clock, sleep_s=clock.sleep) as r:
         r.run(max_cycles=20)
         snap = r.snapshot()
-    assert snap["cycles"] == 20  # stepped on the guard, once per period after the first timeout
+    assert snap["cycles"] == 20  # one IMU cycle, then the guard: once per period after it fired
     assert snap["RB_DiagRejects_Timeout"] >= 1
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_lockstep_waits_for_the_plant_before_the_first_step():
+    # Until the first RB_IMU frame the plant has not started: stepping on the guard then would add
+    # a start-up-dependent number of cycles and make lockstep runs irreproducible.
+    ctrl_bus, plant_bus = buses()
+    clock = FakeClock()
+    with Runner(_silent_bus(clock, ctrl_bus), default_cal(), lockstep=True, clock_ns=clock, sleep_s=clock.sleep) as r:
+        r.run(duration_s=5.0)
+        assert r.snapshot()["cycles"] == 0
     ctrl_bus.shutdown()
     plant_bus.shutdown()
 

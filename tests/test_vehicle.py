@@ -117,3 +117,33 @@ def test_speed_and_gain_validation():
     with pytest.raises(ParameterError, match="kp"):
         state_space(P, -1.0)
     assert isinstance(P, VehicleParams)
+
+
+def test_pitch_moment_conventions_both_reproduce_table_3():
+    # The paper's pitch sign reproduces Table 3 within 0.001 pp; the sign of our free-body
+    # derivation within 0.03 pp (see plant_sim/vehicle.py). Both must stay inside the 0.1 pp.
+    from rideblend import study
+
+    grids = study.Grids.default()
+    paper = {300: 7.5756, 500: 12.000}
+    for convention, tol in (("paper", 0.002), ("physical", 0.05)):
+        def aw(kp):
+            f = grids.aw_f_hz
+            from plant_sim import iso2631, iso8608
+            h = road_response(P, f, 30.0, kp) if convention == "paper" else _physical_response(f, kp)
+            return iso2631.aw_from_psd(f, np.abs(h) ** 2 * iso8608.road_psd_temporal(f, 3, 30.0))
+        a0 = aw(0.0)
+        for kp, dec in paper.items():
+            assert 100 * (1 - aw(kp) / a0) == pytest.approx(dec, abs=tol), (convention, kp)
+    with pytest.raises(ParameterError, match="pitch_moment"):
+        state_space(P, 100.0, pitch_moment="sideways")
+
+
+def _physical_response(f, kp):
+    from plant_sim.vehicle import _input_responses
+
+    ss = state_space(P, kp, "velocity", pitch_moment="physical")
+    s = 2j * np.pi * f
+    g = _input_responses(ss, s)[:, 0, :]
+    e = np.exp(-P.delay_s_per_mps / 30.0 * s)
+    return s * (g[:, 0] + e * g[:, 1] + s * g[:, 2] + e * s * g[:, 3])
