@@ -115,9 +115,11 @@ class SimConfig:
     speed_mps: float = 30.0
     chunk_periods: int = 2500
     vehicle_mass_kg: float = 2275.2
+    road_band_hz: float = 200.0
 
     def __post_init__(self) -> None:
         s = "sim"
+        _num(s, "road_band_hz", self.road_band_hz, 1.0, 1e5)
         _num(s, "period_ms", self.period_ms, 0.1, 20.0)
         _int(s, "substeps", self.substeps, 1, 64)
         _choice(s, "model", self.model, MODELS)
@@ -455,9 +457,20 @@ def lag_weights(tau_s: float, h_s: float, substeps: int) -> np.ndarray:
 
 
 def road_dx_m(cfg: PlantConfig, speed_mps: float) -> float:
-    """Road grid: one sample per substep of travel; generate_road's default band n_max = 1/(4 dx)
-    then puts the temporal band at 1/(4 h) = the substep Nyquist / 2 (the iso8608 sampling trap)."""
+    """Road grid: one sample per substep of travel (the road is first-order held per substep)."""
     return speed_mps * cfg.sim.substep_s
+
+
+def road_band_hz(cfg: PlantConfig) -> float:
+    """Temporal road band: ``[sim] road_band_hz`` (tyre enveloping), at most the substep Nyquist / 2.
+
+    Half the substep Nyquist (1/(4 h)) keeps the first-order-hold road smooth on its grid (the
+    iso8608 sampling trap). Below the *period* Nyquist (default 200 Hz < 250 Hz) the true body
+    acceleration sampled once per period does not alias, so the plant's ground truth measures
+    a_w like the frequency domain does. Physically, a tyre envelops road wavelengths shorter than
+    its contact patch (~0.15 m: 200 Hz at 30 m/s).
+    """
+    return min(cfg.sim.road_band_hz, 0.25 / cfg.sim.substep_s)
 
 
 def make_road(cfg: PlantConfig, k: float, speed_mps: float, seed: int | None, seconds: float | None = None,
@@ -466,7 +479,7 @@ def make_road(cfg: PlantConfig, k: float, speed_mps: float, seed: int | None, se
     dx = road_dx_m(cfg, speed_mps)
     run_s = seconds if seconds is not None else default_seconds
     n = int(math.ceil((speed_mps * run_s + cfg.vehicle.wheelbase_m) / dx)) + 8
-    return iso8608.generate_road(k, n * dx, dx, seed)
+    return iso8608.generate_road(k, n * dx, dx, seed, n_max_cpm=road_band_hz(cfg) / speed_mps)
 
 
 def _cmat(c: np.ndarray, x: np.ndarray) -> np.ndarray:

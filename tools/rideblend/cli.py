@@ -21,6 +21,7 @@ COMMANDS = (
     "controller",
     "calibrate",
     "record",
+    "hil",
     "plant",
 )
 
