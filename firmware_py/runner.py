@@ -140,8 +140,11 @@ class Runner:
         r["RB_TorqueReq_R_Enable"] = en
         r["RB_TorqueReq_R_Left"] = out.torque_rear_nm
         r["RB_TorqueReq_R_Right"] = out.torque_rear_nm
-        self._send_safe("RB_TorqueReq_F", f, now_ns)
-        self._send_safe("RB_TorqueReq_R", r, now_ns)
+        # Timer mode: torque first (least latency). Lockstep: torque last, because the plant steps
+        # on the second torque frame; anything sent after it would race the plant's next frames
+        # and the log order would differ from run to run.
+        if not self.lockstep:
+            self._send_torque(now_ns)
         if now_ns >= self._next_status_ns:
             self._next_status_ns = max(self._next_status_ns + STATUS_PERIOD_NS, now_ns)
             k = out.k_hat if out.k_hat_valid else 0.0
@@ -156,6 +159,12 @@ class Runner:
         if now_ns >= self._next_diag_ns:
             self._next_diag_ns = max(self._next_diag_ns + DIAG_PERIOD_NS, now_ns)
             self._send_diag(now_ns)
+        if self.lockstep:
+            self._send_torque(now_ns)
+
+    def _send_torque(self, now_ns: int) -> None:
+        self._send_safe("RB_TorqueReq_F", self._tq_f, now_ns)
+        self._send_safe("RB_TorqueReq_R", self._tq_r, now_ns)
 
     def _send_diag(self, now_ns: int) -> None:
         d = self.state.monitor.diag

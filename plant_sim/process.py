@@ -203,18 +203,22 @@ class PlantProcess:
         pair[1].receive(d, now)
 
     def send_outputs(self) -> None:
-        """RB_IMU every step, ESC_VehSpeed and INV_xx_Status when due (by step index)."""
+        """ESC_VehSpeed and INV_xx_Status when due (by step index), then RB_IMU every step.
+
+        RB_IMU goes last: in lockstep it triggers the controller's step, so no plant frame of
+        this step can race the controller's reply (reproducible log order).
+        """
         p = self.plant
         n = p.n
-        z = min(65.534, max(-65.534, p.imu_zb_ddot_mps2))
-        q = min(3.2767, max(-3.2767, p.imu_pitch_rate_radps))
-        self._encode_send("RB_IMU", self.id_imu, {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": z, "RB_IMU_PitchRate": q})
         if n % self.speed_every == 0:
             v = min(100.0, max(0.0, p.speed_mps))
             self._encode_send("ESC_VehSpeed", self.id_speed, {"ESC_VehSpeed_Speed": v})
         if n % self.status_every == 0:
             for inv, fid in zip(p.inverters, self.id_status):
                 self._encode_send(f"INV_{inv.name}_Status", fid, inv.status_signals())
+        z = min(65.534, max(-65.534, p.imu_zb_ddot_mps2))
+        q = min(3.2767, max(-3.2767, p.imu_pitch_rate_radps))
+        self._encode_send("RB_IMU", self.id_imu, {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": z, "RB_IMU_PitchRate": q})
 
     def _after_step(self) -> None:
         for inv in self.plant.inverters:

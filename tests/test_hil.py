@@ -104,7 +104,9 @@ def test_lockstep_runs_are_deterministic(tmp_path):
         cfg = hil.HilConfig(road_k=4, speed_mps=25, seconds=4, seed=9, mode="lockstep", gain_mode="table",
                             phases=("closed",), out=None, log_dir=out, progress=False)
         report = hil.run_hil(cfg)
-        logs.append([line.split(" ", 1)[1] for line in Path(report["log"]).read_text().splitlines()])
+        # Ignoring timestamps and RB_DiagTiming, whose payload is the measured wall-clock step time.
+        logs.append([line.split(" ", 1)[1] for line in Path(report["log"]).read_text().splitlines()
+                     if " 210#" not in line])
     assert len(logs[0]) > 1000
     assert logs[0] == logs[1]
 
