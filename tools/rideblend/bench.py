@@ -22,6 +22,7 @@ SECTIONS: dict[str, str] = {
     "codec": "rideblend.dump:bench_codec",
     "controller": "rideblend.controller:step_bench",
     "plant": "plant_sim.plant:plant_step_bench",
+    "sil": "rideblend.sil:bench_sil",
     "hil": "rideblend.hil:bench_hil",
 }
 

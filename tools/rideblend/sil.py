@@ -1,0 +1,113 @@
+"""Software in the loop: the firmware core and the plant model in one process, no bus.
+
+The same loop as the HIL lockstep run — plant step, IMU sample, controller step, torque requests
+to the four inverters — with the frames replaced by direct calls (the codec's quantization of
+the IMU sample is kept). Used for the ``sil_speedup`` benchmark and for fast closed-loop checks.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+#: RB_IMU_ZbDdot resolution (m/s^2) in the DBC; the SIL loop quantizes like the bus would.
+IMU_LSB_MPS2 = 0.002
+
+
+@dataclass
+class SilResult:
+    t_s: np.ndarray
+    zb_ddot_mps2: np.ndarray
+    torque_front_nm: np.ndarray
+    k_hat: np.ndarray
+    kp: np.ndarray
+    wall_s: float
+    seconds: float
+    states: set
+
+
+def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0, seed: int = 1,
+            gain_mode: str = "fixed", kp: float | None = 300.0, record: bool = True) -> SilResult:
+    """Closed loop in one process; returns the true body acceleration at the plant boundaries."""
+    from firmware_py import core
+    from firmware_py.calibration import load_calibration
+    from plant_sim import plant as pm
+
+    cal = load_calibration().with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp)
+    pcfg = pm.load_plant_config()
+    road = pm.make_road(pcfg, road_k, speed_mps, seed, seconds)
+    plant = pm.Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record=record)
+    state = core.make_state(cal)
+    inp = core.Inputs()
+    period_ns = pcfg.sim.period_ns
+    n_steps = int(round(seconds / pcfg.sim.period_s))
+    speed_every = int(round(pcfg.sensor.speed_period_ms / pcfg.sim.period_ms))
+    status_every = int(round(pcfg.inverter.status_period_ms / pcfg.sim.period_ms))
+    inverters = plant.inverters
+    tq_front = np.empty(n_steps)
+    k_hat = np.full(n_steps, np.nan)
+    kp_log = np.empty(n_steps)
+    states = set()
+    step = core.step
+    lsb = IMU_LSB_MPS2
+    t0 = time.perf_counter()
+    for n in range(n_steps):
+        now = plant.now_ns
+        inp.clear()
+        inp.imu_new = True
+        inp.imu_counter = n & 15
+        inp.imu_zb_ddot_mps2 = round(plant.imu_zb_ddot_mps2 / lsb) * lsb
+        if n % speed_every == 0:
+            inp.speed_new = True
+            inp.speed_counter = (n // speed_every) & 15
+            inp.speed_mps = plant.speed_mps
+        if n % status_every == 0:
+            for j, inv in enumerate(inverters):
+                inp.inv_new[j] = True
+                inp.inv_counter[j] = (n // status_every) & 15
+                inp.inv_state[j] = inv.state
+                inp.inv_tq_actual_nm[j] = inv.torque_nm
+                inp.inv_tq_avail_nm[j] = inv.tq_avail_nm
+                inp.inv_temp_degc[j] = inv.temp_degc
+                inp.inv_faults[j] = inv.faults
+        state, out = step(state, inp, n * period_ns)
+        states.add(out.state)
+        en = out.enable
+        inverters[0].accept(en, out.torque_front_nm, now)
+        inverters[1].accept(en, out.torque_front_nm, now)
+        inverters[2].accept(en, out.torque_rear_nm, now)
+        inverters[3].accept(en, out.torque_rear_nm, now)
+        tq_front[n] = out.torque_front_nm
+        if out.k_hat_valid:
+            k_hat[n] = out.k_hat
+        kp_log[n] = out.kp
+        plant.step()
+    wall = time.perf_counter() - t0
+    if record:
+        gt = plant.ground_truth()
+        t, acc = gt["t_s"], gt["zb_ddot_mps2"]
+    else:
+        t, acc = np.empty(0), np.empty(0)
+    return SilResult(t, acc, tq_front, k_hat, kp_log, wall, seconds, states)
+
+
+def sil_aw(res: SilResult, settle_s: float = 2.0) -> float:
+    from plant_sim import iso2631
+
+    fs = 1.0 / float(np.median(np.diff(res.t_s)))
+    return iso2631.aw_from_time(res.zb_ddot_mps2, fs, discard_s=settle_s)
+
+
+def bench_sil(quick: bool) -> dict:
+    """``sil_speedup``: simulated seconds per wall second of the loop (median of repeats)."""
+    seconds = 5.0 if quick else 20.0
+    runs = [run_sil(seconds=seconds, record=False) for _ in range(3)]
+    speedups = sorted(r.seconds / r.wall_s for r in runs)
+    return {"sil_speedup": speedups[len(speedups) // 2], "sil_step_us": 1e6 * min(r.wall_s for r in runs) / (seconds / 0.002)}
+
+
+if __name__ == "__main__":  # pragma: no cover - manual check
+    r0 = run_sil(kp=0.0, gain_mode="fixed")
+    r1 = run_sil(kp=300.0)
+    print(sil_aw(r0), sil_aw(r1), 100 * (1 - sil_aw(r1) / sil_aw(r0)), r1.seconds / r1.wall_s)
