@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
 from firmware_py.codec import Codec

@@ -1,7 +1,6 @@
 """The paper's Tables 3-9 reproduced by the frequency-domain study, and time vs frequency domain."""
 import math
 
-import numpy as np
 import pytest
 
 from plant_sim import iso2631

@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from plant_sim import iso2631, iso8608
-from plant_sim.vehicle import ParameterError, accel_response, load_vehicle_params, road_response
+from plant_sim import iso8608
+from plant_sim.vehicle import accel_response, load_vehicle_params, road_response
 from rideblend import study
+from rideblend.plotting import force_limit_lines, pyplot, save
 
 log = logging.getLogger(__name__)
 
@@ -61,18 +62,9 @@ def accel_psd_data(p, ks: list[float], kps_by_k: dict, speed_mps: float, convent
 # --- plotting ------------------------------------------------------------------------------
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_report(out: Path, p, studies: list[study.RoadStudy], speed_mps: float, seed: int, convention: str) -> list[str]:
     """Write the PNG figures; returns their file names."""
-    plt = _plt()
+    plt = pyplot()
     out.mkdir(parents=True, exist_ok=True)
     names = []
     kps_all = sorted({r.kp for s in studies for r in s.rows})
@@ -84,7 +76,7 @@ def plot_report(out: Path, p, studies: list[study.RoadStudy], speed_mps: float, 
     ax.set(xlabel="frequency (Hz)", ylabel="|z̈b / road| (1/s²)", title=f"Fig. 5: open loop, v = {speed_mps:g} m/s")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    names.append(_save(fig, out, "fig05_open_loop_exact_vs_pade.png"))
+    names.append(save(fig, out, "fig05_open_loop_exact_vs_pade.png"))
 
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for ax, (lo, hi) in zip(axes, ((0.1, 1000), (5, 20), (0.1, 5))):
@@ -96,7 +88,7 @@ def plot_report(out: Path, p, studies: list[study.RoadStudy], speed_mps: float, 
     axes[0].set_ylabel("|z̈b / road| (1/s²)")
     axes[0].legend(fontsize=8)
     fig.suptitle("Fig. 6: open and closed loop")
-    names.append(_save(fig, out, "fig06_open_vs_closed.png"))
+    names.append(save(fig, out, "fig06_open_vs_closed.png"))
 
     ks = [s.k for s in studies]
     rp = road_psd_data(ks, speed_mps, seed, convention)
@@ -111,7 +103,7 @@ def plot_report(out: Path, p, studies: list[study.RoadStudy], speed_mps: float, 
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"Fig. 12: road PSD ({convention} convention; dotted: ISO 8608 nominal)")
-    names.append(_save(fig, out, "fig12_road_psd.png"))
+    names.append(save(fig, out, "fig12_road_psd.png"))
 
     ap = accel_psd_data(p, ks, {s.k: [r.kp for r in s.rows] for s in studies}, speed_mps, convention)
     fig, axes = plt.subplots(1, len(ks) + 1, figsize=(5 * (len(ks) + 1), 4), squeeze=False)
@@ -128,30 +120,18 @@ def plot_report(out: Path, p, studies: list[study.RoadStudy], speed_mps: float, 
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(f"Fig. 13: z̈b PSD ({convention} convention)")
-    names.append(_save(fig, out, "fig13_accel_psd.png"))
+    names.append(save(fig, out, "fig13_accel_psd.png"))
 
     for idx, s in enumerate(studies):
         fig, ax = plt.subplots(figsize=(9, 4))
         for kp, tr in sorted(s.time.items(), reverse=True):  # small gains drawn on top
             ax.plot(tr.t_s[::8], tr.force_front_n[::8], lw=0.5, label=f"Kp = {kp:g}")
-        cont, peak = s.force_limits_n
-        for lim, style, name in ((cont, "--", "continuous"), (peak, ":", "peak")):
-            ax.axhline(lim, color="k", ls=style, lw=1, label=f"L1500 {name} ±{lim:.0f} N")
-            ax.axhline(-lim, color="k", ls=style, lw=1)
+        force_limit_lines(ax, *s.force_limits_n)
         ax.set(xlabel="time (s)", ylabel="front axle force F_xf (N)",
                title=f"Fig. {15 + idx}: front axle force, k = {s.k:g}, selected Kp = {s.selected_kp}")
         ax.legend(fontsize=7, ncol=3)
-        names.append(_save(fig, out, f"fig{15 + idx}_force_k{s.k:g}.png"))
+        names.append(save(fig, out, f"fig{15 + idx}_force_k{s.k:g}.png"))
     return names
-
-
-def _save(fig, out: Path, name: str) -> str:
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return name
 
 
 # --- tables and report ---------------------------------------------------------------------

@@ -10,7 +10,6 @@ import argparse
 import importlib
 import json
 import logging
-import sys
 from pathlib import Path
 
 log = logging.getLogger(__name__)

@@ -19,7 +19,6 @@ import logging
 import math
 import os
 import signal
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -429,9 +428,9 @@ def predicted_decrease(cfg: HilConfig, kp: float, latency_us_p50: float | None) 
 def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult]) -> tuple[dict, dict]:
     """The HIL JSON (issue contract) and the arrays the figures need."""
     from plant_sim.vehicle import load_vehicle_params
+    from rideblend.study import axle_force_limits_n
 
-    p = load_vehicle_params()
-    cont_n, peak_n = 2 * 650.0 / p.wheel_radius_m, 2 * 1500.0 / p.wheel_radius_m
+    cont_n, peak_n = axle_force_limits_n(load_vehicle_params())
     data: dict = {}
     report: dict = {
         "road_k": cfg.road_k, "speed_mps": cfg.speed_mps, "seconds": cfg.seconds, "mode": cfg.mode, "bus": bus_desc,
@@ -495,11 +494,13 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
 
 
 def write_figures(out: Path, cfg: HilConfig, report: dict, data: dict) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from scipy import signal as sps
+
+    from plant_sim.vehicle import load_vehicle_params
+    from rideblend.plotting import force_limit_lines, pyplot, save
+    from rideblend.study import axle_force_limits_n
+
+    plt = pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     names = []
@@ -513,34 +514,22 @@ def write_figures(out: Path, cfg: HilConfig, report: dict, data: dict) -> list[s
     ax.set(xlabel="frequency (Hz)", ylabel="PSD of z̈b ((m/s²)²/Hz)", title=f"HIL: body acceleration, k = {cfg.road_k:g}, {cfg.speed_mps:g} m/s")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    names.append(_save(fig, out, "hil_zb_psd.png"))
+    names.append(save(fig, out, "hil_zb_psd.png"))
     if "closed" in data:
         rec = data["closed"]["record"]
-        p_cont, p_peak = 2 * 650 / 0.364, 2 * 1500 / 0.364
         fig, ax = plt.subplots(figsize=(9, 4))
         ax.plot(rec["t_s"], rec["force_front_n"], lw=0.4, label="front axle force F_xf (actual torques)")
-        for lim, style, lab in ((p_cont, "--", "continuous"), (p_peak, ":", "peak")):
-            ax.axhline(lim, color="k", ls=style, lw=1, label=f"L1500 {lab} ±{lim:.0f} N")
-            ax.axhline(-lim, color="k", ls=style, lw=1)
+        force_limit_lines(ax, *axle_force_limits_n(load_vehicle_params()))
         ax.set(xlabel="time (s)", ylabel="N", title="HIL: front axle force against the L1500 limits")
         ax.legend(fontsize=8)
-        names.append(_save(fig, out, "hil_force_front.png"))
+        names.append(save(fig, out, "hil_force_front.png"))
         lat = data["closed"]["stats"].latency_us
         fig, ax = plt.subplots(figsize=(7, 4))
         if lat:
             ax.hist(lat, bins=100, log=True)
         ax.set(xlabel="IMU frame -> torque request on the bus (µs)", ylabel="count", title=f"HIL latency ({cfg.mode})")
-        names.append(_save(fig, out, "hil_latency_hist.png"))
+        names.append(save(fig, out, "hil_latency_hist.png"))
     return names
-
-
-def _save(fig, out: Path, name: str) -> str:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
-    plt.close(fig)
-    return name
 
 
 def report_markdown(report: dict, figures: list[str]) -> str:
