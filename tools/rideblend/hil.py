@@ -532,9 +532,16 @@ def write_figures(out: Path, cfg: HilConfig, report: dict, data: dict) -> list[s
     return names
 
 
+def _pct_text(p: dict | None) -> str:
+    if not p or p.get("p50") is None:
+        return "n/a"
+    return f"p50 {p['p50']:.0f} / p99 {p['p99']:.0f} / max {p['max']:.0f}"
+
+
 def report_markdown(report: dict, figures: list[str]) -> str:
     cl, ol = report.get("closed_loop", {}), report.get("open_loop", {})
     t = report.get("timing", {})
+    fr = report.get("frames", {})
     lines = [
         "# rideblend HIL report", "",
         f"Road k = {report['road_k']:g}, {report['speed_mps']:g} m/s, {report['seconds']:g} s, seed {report['seed']}, "
@@ -548,10 +555,12 @@ def report_markdown(report: dict, figures: list[str]) -> str:
         f"Front axle force: RMS {cl.get('force_front_rms_n', 0):.0f} N, max {cl.get('force_front_max_n', 0):.0f} N; "
         f"torque requests max {cl.get('torque_cmd_max_nm', 0):.1f} Nm, actual max {cl.get('torque_actual_max_nm', 0):.1f} Nm "
         "(L1500: 650 Nm continuous, 1500 Nm peak).", "",
-        f"Timing: period {t.get('period_ms')} ms, {t.get('cycles')} cycles, {t.get('deadline_misses')} deadline misses; "
-        f"latency IMU->request p50/p99/max {t.get('latency_us', {})}; step {t.get('step_us', {})} µs.", "",
-        f"Frames: {report.get('frames', {})}; bus load {report.get('bus_load_pct', float('nan')):.1f} % (worst-case stuffing, "
-        "per simulated second).", "",
+        f"Timing: period {t.get('period_ms')} ms, {t.get('cycles')} cycles, {t.get('deadline_misses')} controller deadline "
+        f"misses; IMU frame -> torque request on the bus {_pct_text(t.get('latency_us'))} µs; controller step "
+        f"{_pct_text(t.get('step_us'))} µs.", "",
+        f"Frames: {fr.get('tx')} sent by the controller, {fr.get('rx')} received, {fr.get('rejected')} rejected "
+        f"(controller {fr.get('rejected_by_controller')}, inverters {fr.get('rejected_by_inverters')}); bus load "
+        f"{report.get('bus_load_pct', float('nan')):.1f} % at 500 kbit/s (worst-case bit stuffing, per simulated second).", "",
         f"Log: `{report.get('log')}` (decode with `rideblend dump`, `cantools decode`).", "",
     ]
     lines += [f"![{n}]({n})" for n in figures]
@@ -621,7 +630,7 @@ def _run(args: argparse.Namespace) -> int:
     print(f"a_w open {report['open_loop']['aw_mps2']:.4f} -> closed {cl.get('aw_mps2', float('nan')):.4f} m/s^2: "
           f"decrease {report.get('aw_decrease_pct', float('nan')):.2f} % (predicted {report.get('predicted_aw_decrease_pct', float('nan')):.2f} %)")
     t = report.get("timing", {})
-    print(f"latency p50/p99/max {t.get('latency_us')} us; deadline misses {t.get('deadline_misses')}; "
+    print(f"latency {_pct_text(t.get('latency_us'))} us; deadline misses {t.get('deadline_misses')}; "
           f"torque cmd max {cl.get('torque_cmd_max_nm', 0):.1f} Nm; bus load {report.get('bus_load_pct', 0):.1f} %")
     print(f"log {report.get('log')}" + (f"; report {cfg.out / 'report.md'}" if cfg.out else ""))
     return 0
