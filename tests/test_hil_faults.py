@@ -300,3 +300,105 @@ def test_controller_sigkill_inverters_fall_to_zero_then_restart_rearms(system):
     bound_s = _arming_time_s() + 2 * PLANT.inverter.status_period_ms * 1e-3 + SCHED_SLACK_S
     waited = s.wait_active(bound_s, restart)
     print(f"restart: ACTIVE and RUNNING {waited:.3f} s after the controller joined (bound {bound_s:.3f} s)")
+
+
+def _withdraw_bound_s(torque_nm: float) -> float:
+    """Worst time from the last RB_IMU frame until the controller requests 0 Nm, for |T|.
+
+    imu_timeout_cycles + 1 periods (the cycle that sees the timeout) + the rate-limited ramp
+    (ceil(|T| / (max_torque_rate * period)) cycles) + one period (timer phase between the IMU
+    frame and the controller's cycle) + SCHED_SLACK_S.
+    """
+    ramp_cycles = math.ceil(torque_nm / (CAL.limits.max_torque_rate_nm_per_s * PERIOD_S))
+    return (CAL.monitor.imu_timeout_cycles + 1 + ramp_cycles + 1) * PERIOD_S + SCHED_SLACK_S
+
+
+def _check_withdrawal(m: Monitor, before: int) -> tuple[float, float]:
+    """After the IMU went silent (call while it still is): the controller leaves ACTIVE and its
+    requests reach 0 Nm in time and stay there. Returns (measured s, bound s)."""
+    frames = m.frames(before)
+    imu = [f for f in frames if f.name == "RB_IMU"]
+    assert imu, "no RB_IMU frame before the stop"
+    t_last_imu = imu[-1].t_s
+    reqs = [(t, v) for t, v in torque_requests(frames)]
+    peak_nm = max([v for t, v in reqs if t <= t_last_imu] or [0.0])
+    bound_s = _withdraw_bound_s(peak_nm)
+    after = [(t, v) for t, v in reqs if t > t_last_imu]
+    first_zero = next(i for i, (_, v) in enumerate(after) if v == 0.0)
+    measured = after[first_zero][0] - t_last_imu
+    assert measured <= bound_s, (measured, bound_s)
+    assert all(v == 0.0 for _, v in after[first_zero:]), "torque came back without IMU data"
+    for f in frames:  # and the request says so: Enable = 0 once zero
+        if f.ok and f.name in ("RB_TorqueReq_F", "RB_TorqueReq_R") and f.t_s > after[first_zero][0] + PERIOD_S:
+            assert f.signals[f"{f.name}_Enable"] == 0
+    states = [(f.t_s, int(f.signals["RB_Status_State"])) for f in frames if f.ok and f.name == "RB_Status"]
+    # RB_Status is a 20-ms frame: the state change shows at the latest one status period later.
+    t_left = next(t for t, st in states if t > t_last_imu and st != ACTIVE)
+    assert t_left - t_last_imu <= (CAL.monitor.imu_timeout_cycles + 2) * PERIOD_S + 0.020 + SCHED_SLACK_S
+    return measured, bound_s
+
+
+def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
+    s, m = system, system.monitor
+    before = m.mark()
+    m.wait_until(lambda: m.last("RB_IMU", before) is not None
+                 and max(v for _, v in torque_requests(m.frames())[-50:]) >= 1.0, 5.0, s.group,
+                 "a nonzero torque request")
+    # Frozen for half the latch window: a recoverable outage (FAULT would latch after
+    # imu_timeout_cycles + fault_latch_cycles periods without IMU data).
+    outage_s = 0.5 * CAL.monitor.fault_latch_cycles * PERIOD_S
+    s.plant.proc.send_signal(signal.SIGSTOP)
+    t_stopped = time.time()
+    try:
+        m.wait_until(lambda: time.time() - t_stopped >= outage_s, outage_s + 1.0, s.group, "the outage to pass")
+        measured, bound_s = _check_withdrawal(m, before)
+    finally:
+        s.plant.proc.send_signal(signal.SIGCONT)
+    assert m.state(before) == DEGRADED
+    # Back: the plant's IMU frames resume (counter resynchronises after the timeout), then
+    # recovery_good_frames good cycles -> ACTIVE; the inverters run again once enabled.
+    resumed = m.mark()
+    bound_back_s = _arming_time_s() + 2 * PLANT.inverter.status_period_ms * 1e-3 + SCHED_SLACK_S
+    waited = s.wait_active(bound_back_s, resumed)
+    states = [int(f.signals["RB_Status_State"]) for f in m.frames(before) if f.ok and f.name == "RB_Status"]
+    assert FAULT not in states
+    print(f"SIGSTOP plant: requests 0 Nm {measured:.3f} s after the last IMU frame (bound {bound_s:.3f} s); "
+          f"ACTIVE again {waited:.3f} s after SIGCONT (bound {bound_back_s:.3f} s)")
+
+
+def test_plant_sigterm_latches_fault_then_controller_restart_rearms(system):
+    s, m = system, system.monitor
+    before = m.mark()
+    m.wait_until(lambda: m.last("RB_IMU", before) is not None
+                 and max(v for _, v in torque_requests(m.frames())[-50:]) >= 1.0, 5.0, s.group,
+                 "a nonzero torque request")
+    s.stop_plant_summary()  # SIGTERM: the plant finishes its step and exits; IMU frames stop
+    # A lost IMU latches FAULT imu_timeout_cycles + fault_latch_cycles cycles after its last frame.
+    latch_s = (CAL.monitor.imu_timeout_cycles + CAL.monitor.fault_latch_cycles) * PERIOD_S
+    m.wait_until(lambda: m.state(before) == FAULT, latch_s + 1.0, s.group, "the controller to latch FAULT")
+    measured, bound_s = _check_withdrawal(m, before)
+    frames = m.frames(before)
+    t_last_imu = [f.t_s for f in frames if f.name == "RB_IMU"][-1]
+    t_fault = next(f.t_s for f in frames if f.ok and f.name == "RB_Status" and int(f.signals["RB_Status_State"]) == FAULT)
+    # Lower side: cycles are counted, so a late machine can only latch later; the monitor may
+    # see the last IMU frame up to SCHED_SLACK_S after the controller did. Upper side: one
+    # RB_Status period to show it + SCHED_SLACK_S.
+    assert latch_s - SCHED_SLACK_S <= t_fault - t_last_imu <= latch_s + 0.020 + SCHED_SLACK_S, t_fault - t_last_imu
+
+    # The latch is by design (firmware_py/safety.py): a restarted plant alone does not re-arm.
+    s.start_plant()
+    back = m.mark()
+    m.wait_until(lambda: len([f for f in m.frames(back) if f.name == "RB_Status"])
+                 >= (_arming_time_s() + 0.2) / 0.020, 5.0, s.group, "a few RB_Status frames from the new plant on")
+    frames = m.frames(back)
+    assert {int(f.signals["RB_Status_State"]) for f in frames if f.ok and f.name == "RB_Status"} == {FAULT}
+    assert all(v == 0.0 for _, v in torque_requests(frames))
+    # Restarting the controller clears the latch: ACTIVE and RUNNING again.
+    s.group.stop(s.controller)
+    restart = m.mark()
+    s.start_controller()
+    bound_back_s = _arming_time_s() + 2 * PLANT.inverter.status_period_ms * 1e-3 + SCHED_SLACK_S
+    waited = s.wait_active(bound_back_s, restart)
+    print(f"SIGTERM plant: requests 0 Nm {measured:.3f} s after the last IMU frame (bound {bound_s:.3f} s); "
+          f"FAULT latched after {t_fault - t_last_imu:.3f} s (nominal {latch_s:.3f} s); "
+          f"controller restart ACTIVE after {waited:.3f} s (bound {bound_back_s:.3f} s)")
