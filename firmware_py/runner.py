@@ -9,6 +9,15 @@ replayed). Why a timer and not the IMU frame: the torque frames and every timeou
 their cadence exactly when the IMU is silent, which is the case the safety layer exists for.
 The cost is up to one period of extra latency between an IMU frame and its torque frame.
 
+``trigger="imu"`` (the CLI default, ``--trigger imu``) runs each cycle as soon as an RB_IMU frame
+arrives, with a timer watchdog: when no IMU frame has come for 1.5 periods the cycle runs on
+absolute deadlines (``last IMU cycle + 1.5 T``, then every period) until frames return, so the
+torque frames and every timeout keep their cadence when the IMU is silent. Why it is the default
+on a bus: the plant's and the controller's clocks are not aligned, and a free-running timer adds
+a random 0..T (mean T/2) between an IMU sample and the torque computed from it; triggered, the
+sample-to-request latency is the processing time alone (the HIL goal is p50 <= 0.5 ms at T = 2 ms),
+and a slightly slow or fast plant clock cannot beat against the controller's.
+
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as
 ``n * period`` (simulated time, not the wall clock), so a run is reproducible. If no IMU frame
@@ -44,6 +53,8 @@ DIAG_PERIOD_NS = 100_000_000
 MAX_DRAIN_PER_CYCLE = 256
 _U16 = 0xFFFF
 _LOG_INTERVAL_NS = 1_000_000_000
+#: Cycle triggers outside lockstep: a free-running timer, or each RB_IMU frame with a timer watchdog.
+TRIGGERS = ("timer", "imu")
 #: Lockstep: wall time without an RB_IMU frame after which the runner steps on its own.
 LOCKSTEP_GUARD_NS = 250_000_000
 
@@ -58,12 +69,16 @@ class Runner:
     """
 
     def __init__(self, bus: can.BusABC, cal: Calibration, *, codec: Codec | None = None,
-                 lockstep: bool = False, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 lockstep: bool = False, trigger: str = "timer", clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep_s: Callable[[float], None] = time.sleep) -> None:
         self.bus = bus
         self.cal = cal
         self.codec = codec or default_codec()
         self.lockstep = lockstep
+        if trigger not in TRIGGERS:
+            raise ValueError(f"trigger: expected one of {', '.join(TRIGGERS)}, got {trigger!r}")
+        self.trigger = trigger
+        self.watchdog_cycles = 0
         self.clock_ns = clock_ns
         self.sleep_s = sleep_s
         self.period_ns = int(round(cal.control.period_ms * 1e6))
@@ -281,6 +296,8 @@ class Runner:
         self._stop = False
         if self.lockstep:
             self._run_lockstep(duration_s, max_cycles)
+        elif self.trigger == "imu":
+            self._run_imu(duration_s, max_cycles)
         else:
             self._run_timer(duration_s, max_cycles)
         return self.snapshot()
@@ -314,6 +331,44 @@ class Runner:
                 missed = (now - deadline) // period + 1
                 if missed > 0:
                     deadline += missed * period
+
+    def _run_imu(self, duration_s: float | None, max_cycles: int | None) -> None:
+        period = self.period_ns
+        clock = self.clock_ns
+        watchdog_ns = period + period // 2
+        now = clock()
+        end = now + int(duration_s * 1e9) if duration_s is not None else None
+        deadline = now + watchdog_ns  # watchdog: absolute, re-armed by every IMU cycle
+        n = 0
+        while not self._stop and (max_cycles is None or n < max_cycles):
+            now = clock()
+            if end is not None and now >= end:
+                break
+            if now >= deadline:
+                # No IMU frame in time: run on the timer (the core counts the missing frames).
+                lateness = now - deadline
+                self._drain()
+                self.cycle(now, lateness)
+                self.watchdog_cycles += 1
+                n += 1
+                deadline += period
+                if lateness > period:
+                    self.overruns += 1
+                    self._overrun_flag = True
+                    missed = (now - deadline) // period + 1
+                    if missed > 0:
+                        deadline += missed * period
+                continue
+            wait_ns = deadline - now
+            if end is not None and end - now < wait_ns:
+                wait_ns = end - now
+            msg = self.bus.recv(timeout=wait_ns * 1e-9)
+            if msg is not None and self.ingest(msg):
+                self._drain()  # frames that came with it (speed, status) join this cycle
+                t = clock()
+                self.cycle(t, t - now if t > now else 0)
+                n += 1
+                deadline = t + watchdog_ns
 
     def _run_lockstep(self, duration_s: float | None, max_cycles: int | None) -> None:
         period = self.period_ns
@@ -367,4 +422,5 @@ class Runner:
             "RB_DiagRejects2_Dlc": d.dlc, "RB_DiagRejects2_Frozen": d.frozen,
             "RB_DiagRejects2_UnknownId": d.unknown_id, "RB_DiagRejects2_Sna": d.sna,
             "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked,
+            "watchdog_cycles": self.watchdog_cycles,
         }

@@ -282,3 +282,65 @@ def test_only_allowed_ids_are_sent():
     assert 0x0A0 not in ids and ids <= {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212}
     ctrl_bus.shutdown()
     plant_bus.shutdown()
+
+
+def _imu_msg(counter_codec):
+    return can.Message(arbitration_id=0x0A0, is_extended_id=False, data=counter_codec.encode(
+        "RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.1, "RB_IMU_PitchRate": 0.0}))
+
+
+def test_imu_trigger_runs_one_cycle_per_frame_at_once():
+    ctrl_bus, plant_bus = buses()
+    clock = FakeClock()
+    from firmware_py.codec import Codec
+
+    codec = Codec()
+    t0 = clock.t
+    # an IMU frame every 2 ms, 0.3 ms after the start: (arrival time, frame)
+    frames = [(t0 + 300_000 + i * 2_000_000, _imu_msg(codec)) for i in range(5)]
+    sent_at = []
+
+    class Bus:
+        def recv(self, timeout=None):
+            limit = clock.t + int(round((timeout or 0) * 1e9))
+            if frames and frames[0][0] <= limit:
+                arrival, msg = frames.pop(0)
+                clock.t = max(clock.t, arrival)
+                return msg
+            clock.t = limit
+            return None
+
+        def send(self, msg, timeout=None):
+            sent_at.append((clock.t, msg.arbitration_id))
+
+    with Runner(Bus(), default_cal(), trigger="imu", clock_ns=clock, sleep_s=clock.sleep) as r:
+        r.run(max_cycles=5)
+        snap = r.snapshot()
+    assert snap["cycles"] == 5 and snap["watchdog_cycles"] == 0
+    # each torque request leaves at the instant of its IMU frame (the fake clock does not move)
+    tq_times = [t for t, fid in sent_at if fid == 0x0B0][:5]
+    assert tq_times == [t0 + 300_000 + i * 2_000_000 for i in range(5)]
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_imu_trigger_watchdog_keeps_the_cadence_when_the_imu_is_silent():
+    ctrl_bus, plant_bus = buses()
+    clock = FakeClock()
+    cal = default_cal()
+    period = int(cal.control.period_ms * 1e6)
+    with Runner(_silent_bus(clock, ctrl_bus), cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep) as r:
+        r.run(max_cycles=10)
+        snap = r.snapshot()
+    assert snap["cycles"] == 10 and snap["watchdog_cycles"] == 10
+    assert snap["RB_DiagRejects_Timeout"] >= 1  # the core saw the IMU timeout
+    # watchdog cycles on absolute deadlines: 1.5 T, then every T
+    t_start = 1_000_000_000  # FakeClock's origin
+    assert clock.t - t_start == pytest.approx(period * 1.5 + 9 * period, abs=period)
+    ctrl_bus.shutdown()
+    plant_bus.shutdown()
+
+
+def test_unknown_trigger_is_rejected():
+    with pytest.raises(ValueError, match="trigger"):
+        Runner(None, default_cal(), trigger="sometimes")

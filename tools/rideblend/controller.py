@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="Kp in kg = N/(m/s^2): the gain in fixed mode, the start gain otherwise")
     p.add_argument("--period-ms", type=float, metavar="P", help="control period, 1-10 ms (default 2)")
     p.add_argument("--calibration", metavar="FILE", help="calibration TOML (default: the packaged one)")
+    p.add_argument("--trigger", choices=("imu", "timer"), default="imu",
+                   help="imu (default): a cycle per RB_IMU frame with a 1.5-period timer watchdog (least latency); "
+                        "timer: free-running absolute deadlines")
     p.add_argument("--lockstep", action="store_true",
                    help="one step per received RB_IMU frame (plant-paced, deterministic HIL)")
     p.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds")
@@ -75,14 +78,14 @@ def run(args: argparse.Namespace) -> int:
     cal = load_for_args(args)
     bus = can.Bus(interface=args.interface, channel=args.channel)
     try:
-        with Runner(bus, cal, lockstep=args.lockstep) as runner:
+        with Runner(bus, cal, lockstep=args.lockstep, trigger=args.trigger) as runner:
             previous = signal.getsignal(signal.SIGTERM)
             signal.signal(signal.SIGTERM, lambda *_: runner.stop())
             try:
                 if args.ready_file:
                     Path(args.ready_file).write_text(f"{os.getpid()}\n")
                 log.info("controller: %s ms, gain mode %s, %s", cal.control.period_ms, cal.gain.mode,
-                         "lockstep" if args.lockstep else "timer")
+                         "lockstep" if args.lockstep else f"{args.trigger}-triggered")
                 snap = runner.run(duration_s=args.duration)
             finally:
                 signal.signal(signal.SIGTERM, previous)

@@ -405,7 +405,7 @@ def percentiles(values: list[float]) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def predicted_decrease(cfg: HilConfig, kp: float, latency_us_p50: float | None) -> dict:
+def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float]) -> dict:
     """The frequency-domain model with the same chain: IMU anti-alias filter, sampling, delays, motor lag."""
     from plant_sim import plant as plant_model
     from plant_sim.vehicle import load_vehicle_params
@@ -413,15 +413,14 @@ def predicted_decrease(cfg: HilConfig, kp: float, latency_us_p50: float | None) 
 
     chain_cfg = plant_model.sensor_chain(plant_model.load_plant_config(cfg.plant_config))
     period_s = cfg.period_ms * 1e-3
-    # zero-order hold of the torque over one period: T/2; in real time the controller's timer and
-    # the plant's step are not aligned: on average another half period each way, plus the latency
-    delay_s = period_s / 2.0
-    if cfg.mode == "realtime":
-        delay_s += period_s / 2.0 + (latency_us_p50 or 0.0) * 1e-6
+    # The torque computed from the sample at boundary n acts over [n, n+1] (zero-order hold: T/2)
+    # in lockstep, and in real time too when the reply reaches the plant before its next step;
+    # a reply later than one period waits one more step.
+    frac_late = float(np.mean(np.asarray(latency_us) > period_s * 1e6)) if (cfg.mode == "realtime" and latency_us) else 0.0
+    delay_s = period_s / 2.0 + frac_late * period_s
     chain = study.LoopChain(tuple(chain_cfg["aa_b"]), tuple(chain_cfg["aa_a"]), delay_s, chain_cfg["motor_tau_s"])
     pred = study.predicted_aw_decrease_pct(load_vehicle_params(), cfg.road_k, cfg.speed_mps, kp, chain)
-    pred["delay_s"] = delay_s
-    pred["kp"] = kp
+    pred.update(delay_s=delay_s, kp=kp, frac_replies_late=frac_late)
     return pred
 
 
@@ -465,7 +464,7 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         n_settle = int(len(st.kp_values) * SETTLE_S / max(cfg.seconds, 1e-9))
         kp_used = cfg.kp if cfg.gain_mode == "fixed" else (float(np.mean(st.kp_values[n_settle:])) if st.kp_values[n_settle:] else 0.0)
         lat = percentiles(st.latency_us)
-        pred = predicted_decrease(cfg, kp_used, lat["p50"])
+        pred = predicted_decrease(cfg, kp_used, st.latency_us)
         report["predicted_aw_decrease_pct"] = pred["aw_decrease_pct"]
         report["prediction"] = pred
         plant_sum = results["closed"].plant_summary
@@ -483,8 +482,10 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         report["frames"] = {"tx": st.tx_controller, "rx": st.rx_controller, "rejected": rejected_ctrl + rejected_plant,
                             "rejected_by_controller": st.rejects, "rejected_by_inverters": plant_sum.get("rejected", {}),
                             "e2e_bad_in_log": st.e2e_bad}
-        # Bus load at the simulated rate: the worst-case bits of every logged frame per simulated second.
-        report["bus_load_pct"] = 100.0 * st.bits_worst / (cfg.seconds * 500_000.0)
+        # Worst-case bits of every logged frame per second: of simulated time in lockstep (the wall
+        # clock runs faster there), of the log's span in real time.
+        span_s = cfg.seconds if cfg.mode == "lockstep" else max(st.span_s, 1e-9)
+        report["bus_load_pct"] = 100.0 * st.bits_worst / (span_s * 500_000.0)
         report["log"] = str(results["closed"].log_path)
         report["logs"] = {k: str(v.log_path) for k, v in results.items()}
     return report, data
