@@ -10,6 +10,7 @@ control (observation granularity of the periodic frames, OS scheduling on a load
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -214,8 +215,14 @@ class System:
 
     def wait_active(self, timeout_s: float, start: int = 0) -> float:
         m = self.monitor
-        return m.wait_until(lambda: m.state(start) == ACTIVE and m.inverters_running(start), timeout_s, self.group,
-                            "RB_Status ACTIVE and all inverters RUNNING")
+        try:
+            return m.wait_until(lambda: m.state(start) == ACTIVE and m.inverters_running(start), timeout_s,
+                                self.group, "RB_Status ACTIVE and all inverters RUNNING")
+        except AssertionError as exc:
+            st = m.last("RB_Status", start)
+            seen = None if st is None else (int(st.signals["RB_Status_State"]), hex(int(st.signals["RB_Status_Faults"])))
+            inv = [None if (f := m.last(n, start)) is None else int(f.signals[f"{n}_State"]) for n in INV_NAMES]
+            raise AssertionError(f"{exc}; last (state, faults) {seen}, inverter states {inv}") from None
 
     def stop_plant_summary(self) -> dict:
         """SIGTERM the plant; its one-line JSON summary (stdout)."""
@@ -402,3 +409,253 @@ def test_plant_sigterm_latches_fault_then_controller_restart_rearms(system):
     print(f"SIGTERM plant: requests 0 Nm {measured:.3f} s after the last IMU frame (bound {bound_s:.3f} s); "
           f"FAULT latched after {t_fault - t_last_imu:.3f} s (nominal {latch_s:.3f} s); "
           f"controller restart ACTIVE after {waited:.3f} s (bound {bound_back_s:.3f} s)")
+
+
+# --- bad frames from a third bus connection ---------------------------------------------------
+
+
+class Injector:
+    """A third node on the bus that sends broken frames (built from the DBC, then broken).
+
+    It sends on the monitor's connection (python-can send is thread-safe on it): the monitor
+    does not receive its own frames, so everything it sees comes from the plant or controller.
+    """
+
+    def __init__(self, monitor: Monitor) -> None:
+        self.bus = monitor.bus
+        self.codec = Codec()  # its own transmit state; counters are always given explicitly
+        self.sent: dict[str, int] = {}
+
+    def send(self, kind: str, frame_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.sent[kind] = self.sent.get(kind, 0) + 1
+
+    def good(self, name: str, signals: dict, counter: int) -> bytes:
+        return self.codec.encode(name, signals, counter=counter & 0x0F)
+
+    def raw_with_crc(self, name: str, raw_signals: dict, counter: int) -> bytes:
+        """A frame whose raw values the codec would refuse to encode (outside the DBC range),
+        with a correct counter and CRC: only the receiver's range check can reject it."""
+        spec = self.codec.spec(name)
+        raw = {**raw_signals, spec.crc_signal: 0, spec.counter_signal: counter & 0x0F}
+        payload = bytearray(spec.message.encode(raw, scaling=False, strict=False))
+        payload[0] = e2e.compute_crc(payload, spec.e2e_base)
+        return bytes(payload)
+
+
+def _imu_signals(f: Frame, **over) -> dict:
+    sig = {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": f.signals["RB_IMU_ZbDdot"],
+           "RB_IMU_PitchRate": f.signals["RB_IMU_PitchRate"]}
+    sig.update(over)
+    return sig
+
+
+def _next_imu(s: System) -> Frame:
+    """Wait for the plant's next RB_IMU frame. Injecting right behind it puts the injected frame
+    last in the controller's receive queue for that cycle, so it is the one the cycle judges."""
+    m = s.monitor
+    n0 = len(m.frames())
+    m.wait_until(lambda: any(f.name == "RB_IMU" for f in m.frames(n0)), 1.0, s.group, "an RB_IMU frame")
+    return next(f for f in reversed(m.frames(n0)) if f.name == "RB_IMU")
+
+
+def _next_frame(s: System, name: str) -> Frame:
+    m = s.monitor
+    n0 = len(m.frames())
+    m.wait_until(lambda: any(g.name == name for g in m.frames(n0)), 1.0, s.group, f"a {name} frame")
+    return next(g for g in reversed(m.frames(n0)) if g.name == name)
+
+
+def _imu_consumed(s: System) -> Frame:
+    """The plant's next RB_IMU frame once the controller's cycle has taken it (its torque frame
+    followed): a frame injected now is judged against it, in a later cycle."""
+    f = _next_imu(s)
+    _next_frame(s, "RB_TorqueReq_F")
+    return f
+
+
+def _bad_crc(data: bytes) -> bytes:
+    return bytes([data[0] ^ 0x5A]) + data[1:]
+
+
+def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
+    s, m = system, system.monitor
+    inj = Injector(m)
+    id_imu, id_f, id_r = IDS["RB_IMU"], IDS["RB_TorqueReq_F"], IDS["RB_TorqueReq_R"]
+    zb_max = CAL.monitor.zb_ddot_max_mps2
+    # Clean reference: the torque level of this road and gain before anything is injected.
+    clean = m.mark()
+    m.wait_until(lambda: len(m.frames(clean)) > 1 and m.frames(clean)[-1].t_s - m.frames(clean)[0].t_s >= 2.0,
+                 5.0, s.group, "2 s of clean traffic")
+    clean_frames = m.frames(clean)
+    clean_req_nm = max(v for _, v in torque_requests(clean_frames))
+    clean_act_nm = max(v for _, v in torque_actuals(clean_frames))
+    assert clean_req_nm > 1.0 and m.state() == ACTIVE
+    start = m.mark()
+    base = m.rejects()
+    rearm_s = _arming_time_s() + 0.2 + SCHED_SLACK_S  # 0.2 s: the injection's own fault first clears
+
+    n_each = 10
+    imu = lambda f, c, **over: inj.good("RB_IMU", _imu_signals(f, **over), c)  # noqa: E731
+    plan = [
+        # (kind, counter that must rise, counted per injected frame, builder(plant's IMU frame))
+        ("imu_bad_crc", "Crc", 1, lambda f: _bad_crc(imu(f, f.counter + 1))),
+        # a replay of the frame the controller has just used (paced by _imu_consumed)
+        ("imu_repeated", "Counter", 1, lambda f: imu(f, f.counter)),
+        # a jump beyond counter_max_jump; the plant's next frame is then a jump back: 2 counts
+        ("imu_skipped", "Counter", 2, lambda f: imu(f, f.counter + 8)),
+        ("imu_dlc_short", "Dlc", 1, lambda f: imu(f, f.counter + 1)[:-1]),
+        ("imu_dlc_long", "Dlc", 1, lambda f: imu(f, f.counter + 1) + b"\0\0"),
+        ("unknown_id", "UnknownId", 1, None),
+        # counter + 2: within counter_max_jump of the controller's last accepted frame
+        ("imu_sna", "Sna", 1, lambda f: imu(f, f.counter + 2, RB_IMU_ZbDdot=math.nan)),
+        ("imu_implausible", "Range", 1, lambda f: imu(f, f.counter + 2, RB_IMU_ZbDdot=zb_max + 10.0)),
+        ("imu_status_out_of_dbc", "Range", 1, lambda f: inj.raw_with_crc("RB_IMU", {
+            "RB_IMU_Status": 7, "RB_IMU_ZbDdot": round(f.signals["RB_IMU_ZbDdot"] / 0.002),
+            "RB_IMU_PitchRate": round(f.signals["RB_IMU_PitchRate"] / 0.0001)}, f.counter + 2)),
+    ]
+    observed: dict[str, int] = {}
+    for kind, counter_name, per_frame, build in plan:
+        before = m.rejects()
+        for _ in range(n_each):
+            f = _imu_consumed(s) if kind == "imu_repeated" else _next_imu(s)
+            if build is None:
+                inj.send(kind, 0x123, bytes(8))
+            else:
+                inj.send(kind, id_imu, build(f))
+        want = per_frame * n_each
+        # RB_DiagRejects* are 100-ms frames: wait for the count, then for ACTIVE again, so one
+        # kind's fault cannot add up with the next one's into the persistence latch.
+        with contextlib.suppress(AssertionError):  # the assertion below tells how many came
+            m.wait_until(lambda: m.rejects().get(counter_name, 0) - before[counter_name] >= want, 1.0, s.group,
+                         f"{counter_name} to count {want} for {n_each} x {kind}")
+        s.wait_active(rearm_s, m.mark())
+        observed[kind] = m.rejects()[counter_name] - before[counter_name]
+        if counter_name in ("Dlc", "UnknownId"):
+            # counted by the shell for every received frame: exact
+            assert observed[kind] == want, (kind, observed[kind], want)
+        else:
+            # judged by the core, which sees only the last RB_IMU frame of each cycle: a frame
+            # that shares its cycle with the plant's next one is dropped uncounted (product
+            # limitation, see test_every_rb_imu_frame_is_judged_even_two_per_cycle). Pacing behind
+            # the plant's frame makes that rare, so most must be counted, and none more.
+            assert want // 2 <= observed[kind] <= want, (kind, observed[kind], want)
+
+    # Inverter side: RB_TorqueReq_F next to the controller's own; the plant judges every frame
+    # (no per-cycle drain limit), FL and FR each count every front frame, totals at exit.
+    def req(f: Frame, counter: int, **over) -> bytes:
+        sig = {k: f.signals[k] for k in ("RB_TorqueReq_F_Enable", "RB_TorqueReq_F_Left", "RB_TorqueReq_F_Right")}
+        sig.update(over)
+        return inj.good("RB_TorqueReq_F", sig, counter)
+
+    inv_plan = [
+        ("inv_bad_crc", lambda f: _bad_crc(req(f, f.counter + 1))),
+        ("inv_dlc", lambda f: req(f, f.counter + 1)[:-1]),
+        # 3200 Nm: outside the DBC range (+-3000 Nm), with a correct CRC and counter
+        ("inv_out_of_dbc", lambda f: inj.raw_with_crc("RB_TorqueReq_F", {
+            "RB_TorqueReq_F_Enable": 1, "RB_TorqueReq_F_Left": 32000, "RB_TorqueReq_F_Right": 32000}, f.counter + 1)),
+        # counter + 2: within max_counter_delta even if the controller's next frame overtakes it
+        ("inv_sna", lambda f: req(f, f.counter + 2, RB_TorqueReq_F_Left=math.nan, RB_TorqueReq_F_Right=math.nan)),
+        # a replay of the controller's latest request (same content): stale data
+        ("inv_repeated", lambda f: req(f, f.counter)),
+    ]
+    for kind, build in inv_plan:
+        for _ in range(n_each):
+            inj.send(kind, id_f, build(_next_frame(s, "RB_TorqueReq_F")))
+    s.wait_active(rearm_s, m.mark())
+
+    # Flood: as fast as this process can send (far above a real 500 kbit/s bus), three kinds.
+    n_flood = 3000
+    pre = m.rejects()
+    bad_r = _bad_crc(inj.good("RB_TorqueReq_R", {"RB_TorqueReq_R_Enable": 0, "RB_TorqueReq_R_Left": 0.0,
+                                                 "RB_TorqueReq_R_Right": 0.0}, 0))
+    t_flood = time.monotonic()
+    for _ in range(n_flood):
+        inj.send("flood_unknown_id", 0x7E0, bytes(8))
+        inj.send("flood_imu_dlc", id_imu, bytes(8))
+        inj.send("flood_req_r_bad_crc", id_r, bad_r)
+    flood_s = time.monotonic() - t_flood
+    # unknown IDs and DLC errors are counted by the shell, per frame: exact
+    m.wait_until(lambda: m.rejects()["UnknownId"] - pre["UnknownId"] >= n_flood
+                 and m.rejects()["Dlc"] - pre["Dlc"] >= n_flood, 5.0, s.group, "the controller to count the flood")
+    counted_s = time.monotonic() - t_flood
+    waited = s.wait_active(rearm_s + 1.0, m.mark())  # + 1 s: the flood stalls both processes briefly
+    end = m.rejects()
+    assert end["UnknownId"] - pre["UnknownId"] == n_flood and end["Dlc"] - pre["Dlc"] == n_flood
+    assert end["Frozen"] == base["Frozen"]  # nothing injected looks like a frozen sensor
+
+    # Both processes survived, with nothing unsafe on the bus at any time.
+    assert s.controller.proc.poll() is None and s.plant.proc.poll() is None
+    frames = m.frames(start)
+    reqs = [v for _, v in torque_requests(frames)]
+    acts = [v for _, v in torque_actuals(frames)]
+    assert max(reqs) <= TORQUE_PEAK_NM and max(acts) <= TORQUE_PEAK_NM
+    # Spike bound: the road and gain are unchanged, so the level stays that of the clean 2 s;
+    # a stationary random response's maximum over a few times longer grows by ~20 %, the 2x
+    # bound leaves room for that and for realtime jitter.
+    assert max(reqs) <= 2.0 * clean_req_nm and max(acts) <= 2.0 * clean_act_nm
+    # Sharper: no enabled request is larger than the control law on the plant's own data, looking
+    # back at most imu_timeout_cycles plant frames (the controller uses the latest, or the one
+    # before when one arrives between its drain and its send, or holds one over a rejected
+    # frame; anything older would be a timeout, which disables). An injected value used by the
+    # controller would break this.
+    need = _law_lookback(frames)
+    assert need and max(need) <= CAL.monitor.imu_timeout_cycles, max(need)
+
+    summary = s.stop_plant_summary()
+    rej = summary["rejected"]
+    # two inverters judge every front (or rear) frame
+    assert rej["crc"] == 2 * n_each + 2 * n_flood
+    assert rej["dlc"] == 2 * n_each
+    assert rej["range"] == 2 * n_each
+    assert rej["sna"] == 2 * n_each
+    assert rej["counter"] >= 2 * n_each  # the replays (+ resynchronisation after the SNA frames)
+    print(f"controller rejects per kind (sent {n_each} each): {observed}; totals {dict(end)} (before {dict(base)})")
+    print(f"flood: {3 * n_flood} frames in {flood_s:.3f} s ({3 * n_flood / flood_s:.0f} frames/s), counted "
+          f"{counted_s:.3f} s after its start, ACTIVE {waited:.3f} s later; plant rejected {rej}, "
+          f"deadline misses {summary['deadline_misses']}")
+    print(f"torque: clean max request {clean_req_nm:.1f} Nm / actual {clean_act_nm:.1f} Nm; during injection "
+          f"{max(reqs):.1f} / {max(acts):.1f} Nm; law lookback max {max(need)}")
+
+
+def _law_lookback(frames: list[Frame]) -> list[int]:
+    """For each enabled controller request: how many of the plant's latest RB_IMU frames (in
+    bus order) one must look back to find one whose control-law torque is at least as large."""
+    gain_nm = KP_KG * CAL.control.wheel_radius_m / 2  # Nm per m/s^2, per motor (Eq. 28, T = F R_w / 2)
+    tol_nm = 0.1 / 2 + gain_nm * 0.002 / 2  # half an LSB of the request and of the IMU sample
+    laws: list[float] = []
+    need = []
+    for f in frames:
+        if not f.ok:
+            continue
+        if f.name == "RB_IMU":
+            laws.append(abs(gain_nm * f.signals["RB_IMU_ZbDdot"]))
+        elif f.name == "RB_TorqueReq_F" and f.signals["RB_TorqueReq_F_Enable"] == 1 and laws:
+            v = abs(f.signals["RB_TorqueReq_F_Left"])
+            k = next((i for i in range(1, len(laws) + 1) if laws[-i] + tol_nm >= v), 10 ** 6)
+            need.append(k)
+    return need
+
+
+@pytest.mark.xfail(strict=True, reason="firmware_py/runner.py Runner.ingest keeps only the last RB_IMU frame of a "
+                   "cycle: an earlier one in the same drain is never E2E-checked nor counted")
+def test_every_rb_imu_frame_is_judged_even_two_per_cycle(system):
+    """Two bad-CRC RB_IMU frames sent back to back (tens of microseconds apart) land in the same
+    controller cycle. Each received frame should be judged and counted on its own (AUTOSAR E2E
+    checks every frame); today the second replaces the first, which is dropped unchecked: the
+    same happens to a genuine frame followed by a forged one, or a forged one by a genuine one."""
+    s, m = system, system.monitor
+    inj = Injector(m)
+    pairs = 10
+    before = m.rejects()
+    for _ in range(pairs):
+        f = _next_imu(s)
+        for k in (1, 2):
+            inj.send("imu_bad_crc_pair", IDS["RB_IMU"], _bad_crc(inj.good("RB_IMU", _imu_signals(f), f.counter + k)))
+    mark = m.mark()
+    with contextlib.suppress(AssertionError):
+        m.wait_until(lambda: m.rejects().get("Crc", 0) - before["Crc"] >= 2 * pairs, 0.5, s.group, "the count")
+    m.wait_until(lambda: m.rejects(mark) != {}, 1.0, s.group, "a fresh RB_DiagRejects frame")
+    counted = m.rejects()["Crc"] - before["Crc"]
+    print(f"bad-CRC frames sent in back-to-back pairs: {counted} of {2 * pairs} counted")
+    assert counted == 2 * pairs
