@@ -47,7 +47,7 @@ _LOG_EVERY_NS = 1_000_000_000  # rate limit of loop warnings
 class PlantOptions:
     """What `rideblend plant` was asked to do (validated by :func:`make_plant`)."""
 
-    interface: str = "rideblend"
+    interface: str | None = None  # None: python-can's configuration (CAN_INTERFACE, config file)
     channel: str | None = None
     road_k: float = 3.0
     road_csv: str | None = None
@@ -279,12 +279,14 @@ class PlantProcess:
 
     def run(self) -> dict:
         """Run until --seconds or a stop request; write the record; return the summary."""
+        t0 = self.clock_ns()
         try:
             if self.opts.mode == "lockstep":
                 self.run_lockstep()
             else:
                 self.run_realtime()
         finally:
+            self.loop_wall_s = (self.clock_ns() - t0) * 1e-9
             if self.opts.record:
                 write_record(self.opts.record, self.plant.ground_truth())
         return self.summary()
@@ -302,6 +304,7 @@ class PlantProcess:
             "max_abs_torque_nm": self.max_abs_torque_nm,
             "frames_sent": self.frames_sent, "frames_received": self.frames_received, "send_errors": self.send_errors,
             "speed_delta_mps": p.speed_delta_mps,
+            "loop_wall_s": getattr(self, "loop_wall_s", None),
         }
 
 
@@ -312,9 +315,8 @@ def run_plant(opts: PlantOptions, bus: Any | None = None, *, install_signals: bo
     if own_bus:
         import can
 
-        kwargs: dict[str, Any] = {"interface": opts.interface}
-        if opts.channel:
-            kwargs["channel"] = opts.channel
+        # only what was given: the rest comes from python-can's configuration (env, config file)
+        kwargs = {k: v for k, v in (("interface", opts.interface), ("channel", opts.channel)) if v}
         bus = can.Bus(**kwargs)
     try:
         proc = PlantProcess(plant, bus, opts)

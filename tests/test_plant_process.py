@@ -144,7 +144,7 @@ def test_sigterm_writes_record_and_summary_and_stops_imu(tmp_path):
     with vbus.Broker(port=0) as broker:
         listener = can.Bus(interface="rideblend", channel=broker.channel)
         try:
-            cmd = [sys.executable, "-m", "rideblend.cli", "plant", "--channel", broker.channel, "--mode", "realtime",
+            cmd = [sys.executable, "-m", "rideblend.cli", "plant", "--interface", "rideblend", "--channel", broker.channel, "--mode", "realtime",
                    "--record", str(rec), "--seed", "3", "--progress"]
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             try:

@@ -36,9 +36,10 @@ def _positive_float(text: str) -> float:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from rideblend.record import add_bus_args
+
     p = sub.add_parser("controller", help="run the ride-blend controller on a CAN bus")
-    p.add_argument("--interface", help="python-can interface (default: python-can configuration)")
-    p.add_argument("--channel", help="python-can channel (default: python-can configuration)")
+    add_bus_args(p)
     p.add_argument("--gain-mode", choices=("table", "budget", "fixed"),
                    help="how Kp is scheduled (default: the calibration's gain.mode)")
     p.add_argument("--kp", type=float, metavar="KG",

@@ -34,6 +34,8 @@ MODES = ("lockstep", "realtime")
 GAIN_MODES = ("table", "budget", "fixed")
 #: a_w is evaluated after this initial transient (s)
 SETTLE_S = 2.0
+#: scheduling niceness of the recorder process (see run_phase)
+RECORDER_NICE = 10
 #: how long a child may take to come up (s) — Python start-up plus bus connection
 STARTUP_TIMEOUT_S = 30.0
 
@@ -84,13 +86,13 @@ class ProcessGroup(contextlib.AbstractContextManager):
         self.workdir = workdir
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: list[str], env: dict | None = None) -> Child:
+    def start(self, name: str, argv: list[str], env: dict | None = None, nice: int = 0) -> Child:
         out = self.workdir / f"{name}.stdout"
         err = self.workdir / f"{name}.stderr"
         log.info("starting %s: %s", name, " ".join(argv))
         proc = subprocess.Popen(
             argv, stdout=open(out, "wb"), stderr=open(err, "wb"), stdin=subprocess.DEVNULL,
-            preexec_fn=_die_with_parent, env=env,
+            preexec_fn=(lambda: (_die_with_parent(), os.nice(nice))) if nice else _die_with_parent, env=env,
         )
         child = Child(name, proc, out, err)
         self.children.append(child)
@@ -212,7 +214,10 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     log_path = log_dir / f"hil_{phase}.log"
     record_path = workdir / f"plant_{phase}.npz"
     ready = workdir / f"record_{phase}.ready"
-    rec = group.start(f"record_{phase}", rideblend_argv("record", str(log_path), *bus_args, "--ready-file", str(ready)))
+    # The recorder only has to keep up on average (the bus queues 2^20 frames for it): a lower
+    # priority keeps it off the loop's critical path on a 2-core machine.
+    rec = group.start(f"record_{phase}", rideblend_argv("record", str(log_path), *bus_args, "--ready-file", str(ready)),
+                      nice=RECORDER_NICE)
     wait_for(ready.exists, STARTUP_TIMEOUT_S, group, "the recorder to join the bus")
 
     ctrl_ready = workdir / f"controller_{phase}.ready"
@@ -439,7 +444,8 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         rec = dict(np.load(res.record_path))
         stats = analyze_log(res.log_path)
         aw, rms = aw_of_record(rec)
-        entry = {"aw_mps2": aw, "rms_mps2": rms, "wall_s": res.wall_s, "log": str(res.log_path)}
+        entry = {"aw_mps2": aw, "rms_mps2": rms, "wall_s": res.wall_s, "loop_wall_s": res.plant_summary.get("loop_wall_s"),
+                 "log": str(res.log_path)}
         data[name] = {"record": rec, "stats": stats}
         key = "open_loop" if name == "open" else "closed_loop"
         if name == "closed":
@@ -681,5 +687,6 @@ def bench_hil(quick: bool) -> dict:
             "step_us": timing["step_us"],
             "seconds": seconds_rt,
         },
-        "lockstep_speedup": seconds_ls / ls["closed_loop"]["wall_s"],
+        # the plant's own loop time: process start-up (imports, road synthesis) is not the loop's speed
+        "lockstep_speedup": seconds_ls / (ls["closed_loop"].get("loop_wall_s") or ls["closed_loop"]["wall_s"]),
     }

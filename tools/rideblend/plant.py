@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from plant_sim import process
+from rideblend.record import add_bus_args
 
 
 def run(args: argparse.Namespace) -> int:
@@ -23,8 +24,7 @@ def run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plant", help="plant simulator on the bus: half-car, L1500 inverters, IMU, speed")
-    p.add_argument("--interface", default="rideblend", help="python-can interface (default rideblend)")
-    p.add_argument("--channel", help="python-can channel (rideblend: HOST:PORT of the broker)")
+    add_bus_args(p)
     p.add_argument("--road-k", type=float, default=3.0, help="Eq. (44) road exponent k (default 3: A/B boundary)")
     p.add_argument("--road-csv", metavar="FILE", help="measured road profile (columns x_m, z_m) instead of Eq. (44)")
     p.add_argument("--speed", type=float, help="vehicle speed, m/s (default plant.toml: 30)")

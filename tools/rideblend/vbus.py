@@ -65,6 +65,8 @@ _HELLO_PERIOD_S = 0.02
 # arbitration id, sender's time.time(); the CAN data bytes follow.
 _HEADER = struct.Struct("<BB8sBBId")
 _MAGIC = 0xB1  # version 1 of this framing
+#: where the sender id sits in a transport frame (after magic and kind)
+_SENDER = slice(2, 10)
 _KIND_FRAME = 0
 _KIND_PROBE = 1  # hello / flush marker: data = 8-byte nonce, seen only by its sender
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
@@ -361,6 +363,8 @@ class RideblendBus(BusABC):
                     if self._sub not in events and deadline is not None and time.monotonic() >= deadline:
                         return None, False
                     continue
+                if not self._receive_own and raw[_SENDER] == self._id and raw[1] == _KIND_FRAME:
+                    continue  # our own frame back from the broker: drop it before building a Message
                 frame = self._decode(raw)
                 if frame is None or frame.kind != _KIND_FRAME or not self._wanted(frame):
                     continue
