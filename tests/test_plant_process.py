@@ -105,7 +105,7 @@ def _lockstep_run(channel, steps, tmp_path, tag):
     stop = threading.Event()
     frames = []
     th = _fake_controller(channel, stop, frames)
-    opts = process.PlantOptions(mode="lockstep", seconds=steps * 0.002, seed=7, channel=channel,
+    opts = process.PlantOptions(mode="lockstep", seconds=steps * 0.002, seed=7, interface="rideblend", channel=channel,
                                 lockstep_timeout_ms=2000.0, record=str(tmp_path / f"rec_{tag}.npz"))
     summary = process.run_plant(opts, install_signals=False)
     stop.set()
@@ -132,7 +132,7 @@ def test_lockstep_with_fake_controller_is_deterministic(tmp_path):
 @pytest.mark.hil
 def test_lockstep_without_controller_advances_and_inverters_time_out(tmp_path):
     with vbus.Broker(port=0) as broker:
-        opts = process.PlantOptions(mode="lockstep", seconds=0.02, seed=1, channel=broker.channel,
+        opts = process.PlantOptions(mode="lockstep", seconds=0.02, seed=1, interface="rideblend", channel=broker.channel,
                                     lockstep_timeout_ms=5.0)
         summary = process.run_plant(opts, install_signals=False)
     assert summary["steps"] == 10 and summary["lockstep_timeouts"] == 10
