@@ -51,6 +51,8 @@ STATUS_PERIOD_NS = 20_000_000
 DIAG_PERIOD_NS = 100_000_000
 #: Most frames handled per cycle: a flooded bus cannot stretch a cycle without bound.
 MAX_DRAIN_PER_CYCLE = 256
+#: Fraction of the period that draining received frames may take per cycle.
+DRAIN_BUDGET_FRACTION = 0.25
 _U16 = 0xFFFF
 _LOG_INTERVAL_NS = 1_000_000_000
 #: Cycle triggers outside lockstep: a free-running timer, or each RB_IMU frame with a timer watchdog.
@@ -79,6 +81,8 @@ class Runner:
             raise ValueError(f"trigger: expected one of {', '.join(TRIGGERS)}, got {trigger!r}")
         self.trigger = trigger
         self.watchdog_cycles = 0
+        self._held: can.Message | None = None
+        self._drain_budget_ns = int(DRAIN_BUDGET_FRACTION * cal.control.period_ms * 1e6)
         self.clock_ns = clock_ns
         self.sleep_s = sleep_s
         self.period_ns = int(round(cal.control.period_ms * 1e6))
@@ -252,13 +256,36 @@ class Runner:
         # our own frames (or a second RBC) are known IDs that the controller does not consume
         return False
 
-    def _drain(self) -> None:
+    def _drain(self, one_imu_per_cycle: bool = False) -> None:
+        """Ingest the frames queued now, within a time budget (a flood must not stretch the cycle:
+        what is left stays queued for the next cycle, and the IMU timeout then withdraws torque).
+
+        ``one_imu_per_cycle`` (IMU-triggered and lockstep runs): a second RB_IMU frame is held for
+        the next cycle, which runs at once, so every IMU frame gets its own CRC/counter/range checks.
+        The timer mode keeps the newest sample of a period (latest wins).
+        """
         recv = self.bus.recv
+        clock = self.clock_ns
+        t_end = clock() + self._drain_budget_ns
+        inp = self.inputs
         for _ in range(MAX_DRAIN_PER_CYCLE):
             msg = recv(timeout=0.0)
             if msg is None:
                 return
+            if one_imu_per_cycle and inp.imu_new and msg.arbitration_id == IMU_ID and not msg.is_extended_id:
+                self._held = msg
+                return
             self.ingest(msg)
+            if clock() >= t_end:
+                return
+
+    def _next_msg(self, timeout_s: float) -> can.Message | None:
+        """The held RB_IMU frame if there is one, else the bus's next frame."""
+        held = self._held
+        if held is not None:
+            self._held = None
+            return held
+        return self.bus.recv(timeout=timeout_s)
 
     # -- one cycle --------------------------------------------------------------------------
     def cycle(self, now_ns: int, lateness_ns: int = 0) -> core.Outputs:
@@ -344,10 +371,10 @@ class Runner:
             now = clock()
             if end is not None and now >= end:
                 break
-            if now >= deadline:
+            if now >= deadline and self._held is None:
                 # No IMU frame in time: run on the timer (the core counts the missing frames).
                 lateness = now - deadline
-                self._drain()
+                self._drain(one_imu_per_cycle=True)
                 self.cycle(now, lateness)
                 self.watchdog_cycles += 1
                 n += 1
@@ -362,9 +389,9 @@ class Runner:
             wait_ns = deadline - now
             if end is not None and end - now < wait_ns:
                 wait_ns = end - now
-            msg = self.bus.recv(timeout=wait_ns * 1e-9)
+            msg = self._next_msg(wait_ns * 1e-9)
             if msg is not None and self.ingest(msg):
-                self._drain()  # frames that came with it (speed, status) join this cycle
+                self._drain(one_imu_per_cycle=True)  # frames that came with it (speed, status) join this cycle
                 t = clock()
                 self.cycle(t, t - now if t > now else 0)
                 n += 1

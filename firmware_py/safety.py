@@ -16,10 +16,9 @@ State machine (RB_Status_State)::
   to zero at the torque rate limit, then Enable = 0. Back to ACTIVE after
   ``recovery_good_frames`` consecutive good cycles; that also clears the sticky bits.
 * FAULT (latched until the controller restarts): entered from STANDBY/ACTIVE/DEGRADED when
-  (a) a degrading fault other than "speed low" stays set (sticky, i.e. not yet cleared by a
-  recovery) for ``fault_latch_cycles`` consecutive cycles (persistent or flapping loss of a
-  source; for a lost IMU: imu_timeout_cycles + fault_latch_cycles cycles after its last
-  frame), or (c) ``max_consecutive_overruns`` consecutive overrun cycles occur; and from any
+  (a) a degrading data fault (E2E, range/SNA, frozen, inverter fault: not "speed low" and not
+  a timeout) stays set (sticky, i.e. not yet cleared by a recovery) for ``fault_latch_cycles``
+  consecutive cycles (a peer that keeps talking nonsense), or (c) ``max_consecutive_overruns`` consecutive overrun cycles occur; and from any
   state (INIT included) when (b) the IMU reports Status = FAULT. Torque ramps to zero.
 * An IMU frame with Status = INIT keeps the source alive but carries no usable sample (no
   fault bit, no good cycle). Repeated alive counters are stale data: counted as counter
@@ -63,8 +62,11 @@ F_CALIBRATION = 1 << 10
 
 #: Bits that withdraw permission to actuate (ACTIVE -> DEGRADED).
 DEGRADING = 0xFF
-#: Degrading bits that latch FAULT when they persist (low speed is a normal driving condition).
-LATCHING = DEGRADING & ~F_SPEED_LOW
+#: Degrading bits that latch FAULT when they persist: bad data from a peer that is talking. Not low
+#: speed (a normal driving condition) and not a silent peer (timeouts; for the inverters, b7 set by
+#: a status timeout alone does not count): a stopped and restarted plant, IMU, ESC or inverter
+#: must bring the controller back to ACTIVE without a restart of its own.
+LATCHING = DEGRADING & ~(F_SPEED_LOW | F_IMU_TIMEOUT | F_SPEED_TIMEOUT)
 
 # --- Enumerations of the received frames -----------------------------------------------------
 IMU_OK, IMU_INIT, IMU_FAULT = 0, 1, 2
@@ -185,7 +187,7 @@ class Monitor:
         "speed_low",
         "inv_seen", "inv_age", "inv_prev_counter", "inv_good_run", "inv_bad", "inv_state", "inv_avail_nm",
         "avail_nm",
-        "good_run", "latch_run", "overrun_run", "overrun_hold", "warn_bits",
+        "good_run", "latch_run", "latch_sticky", "overrun_run", "overrun_hold", "warn_bits",
     )
 
     def __init__(self, cal: Calibration) -> None:
@@ -220,6 +222,7 @@ class Monitor:
         self.avail_nm = math.nan
         self.good_run = 0
         self.latch_run = 0
+        self.latch_sticky = 0
         self.overrun_run = 0
         self.overrun_hold = 0
         self.warn_bits = 0
@@ -419,15 +422,21 @@ class Monitor:
             now |= F_SPEED_LOW
         self._inverters(inp)
         all_inv_seen = True
+        inv_data_fault = False
         for i in range(N_INVERTERS):
             if not self.inv_seen[i]:
                 all_inv_seen = False
             if self.inv_bad[i] or self.inv_state[i] == INV_FAULT:
                 now |= F_INVERTER
+                inv_data_fault = True
             if ages[i] > cal.inverter_timeout_cycles:
                 if ages[i] == cal.inverter_timeout_cycles + 1:
                     diag.timeout += 1
                 now |= F_INVERTER
+        # what may latch FAULT this cycle: data faults, not silence
+        latch_now = now & LATCHING & ~F_INVERTER
+        if inv_data_fault:
+            latch_now |= F_INVERTER
 
         # Overruns: a warning, latching only when they come back to back.
         if inp.overrun:
@@ -447,21 +456,24 @@ class Monitor:
 
         # Sticky degrading bits: set by any violation, cleared by N consecutive good cycles.
         sticky = (self.faults | now) & DEGRADING
+        latch_sticky = self.latch_sticky | latch_now
         if now & DEGRADING:
             self.good_run = 0
         elif imu_new_ok:
             self.good_run += 1
             if self.good_run >= cal.recovery_good_frames:
                 sticky = 0
+                latch_sticky = 0
         self.faults = sticky | warn
+        self.latch_sticky = latch_sticky
 
         state = self.state
         if state != FAULT and state != INIT:
-            if sticky & LATCHING:
+            if latch_sticky:
                 self.latch_run += 1
                 if self.latch_run >= cal.fault_latch_cycles:
                     state = FAULT
-                    self.latch_reason = f"fault bits 0x{sticky & LATCHING:03x} persisted"
+                    self.latch_reason = f"fault bits 0x{latch_sticky:03x} persisted"
             else:
                 self.latch_run = 0
             if self.overrun_run >= cal.max_consecutive_overruns:

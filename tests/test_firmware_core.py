@@ -208,16 +208,25 @@ def test_inverter_fault_state_degrades():
     _recover(f, slack=10)  # the next status frame (20 ms) must report RUNNING first
 
 
-def test_persistent_fault_latches_and_never_recovers():
+def test_persistent_data_fault_latches_and_never_recovers():
     f = active_feeder()
-    # the fault bit is set on missing cycle imu_timeout_cycles + 1; it latches
-    # fault_latch_cycles - 1 more
-    out = f.run(MON.imu_timeout_cycles + MON.fault_latch_cycles - 1, None)
+    # bad CRC on every frame: b1 is set from the first one and latches fault_latch_cycles later
+    out = f.run(MON.fault_latch_cycles - 1, 0.1, imu_e2e_ok=False)
     assert out.state == DEGRADED
-    out = f.cycle(None)
+    out = f.cycle(0.1, imu_e2e_ok=False)
     assert out.state == FAULT
     out = f.run_varying(MON.recovery_good_frames * 4)
     assert out.state == FAULT and out.torque_front_nm == 0.0 and not out.enable
+
+
+def test_silent_imu_degrades_but_never_latches_and_recovers():
+    # A stopped plant or IMU (timeouts) is recoverable however long it lasts: the issue asks that
+    # restarting a peer brings the system back to ACTIVE.
+    f = active_feeder()
+    out = f.run(MON.imu_timeout_cycles + 3 * MON.fault_latch_cycles, None)
+    assert out.state == DEGRADED and out.faults & safety.F_IMU_TIMEOUT
+    assert out.torque_front_nm == 0.0 and not out.enable
+    _recover(f)
 
 
 def test_imu_status_fault_latches_immediately():
@@ -392,3 +401,16 @@ def test_good_inputs_follow_the_law_when_unsaturated(values):
         if abs(want - prev) <= STEP:  # reachable within one rate step: followed exactly
             assert out.torque_front_nm == pytest.approx(want, rel=1e-12, abs=1e-12)
         prev = out.torque_front_nm
+
+
+def test_silent_inverters_degrade_without_latching_but_a_faulty_one_latches():
+    f = active_feeder()
+    n = MON.inverter_timeout_cycles + 2 * MON.fault_latch_cycles
+    for _ in range(n):  # no INV_xx_Status at all: a stopped plant
+        out = f.cycle(wiggle(f.n), inverters=False)
+    assert out.state == DEGRADED and out.faults & safety.F_INVERTER
+    _recover(f, slack=MON.inverter_timeout_cycles)
+    f.inv_state = safety.INV_FAULT  # a live inverter that keeps reporting FAULT
+    for _ in range(MON.fault_latch_cycles + 10):
+        out = f.cycle(wiggle(f.n), inverters=True)
+    assert out.state == FAULT

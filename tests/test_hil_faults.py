@@ -376,42 +376,34 @@ def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
           f"ACTIVE again {waited:.3f} s after SIGCONT (bound {bound_back_s:.3f} s)")
 
 
-def test_plant_sigterm_latches_fault_then_controller_restart_rearms(system):
+def test_plant_sigterm_controller_stays_degraded_then_plant_restart_rearms(system):
     s, m = system, system.monitor
     before = m.mark()
     m.wait_until(lambda: m.last("RB_IMU", before) is not None
                  and max(v for _, v in torque_requests(m.frames())[-50:]) >= 1.0, 5.0, s.group,
                  "a nonzero torque request")
     s.stop_plant_summary()  # SIGTERM: the plant finishes its step and exits; IMU frames stop
-    # A lost IMU latches FAULT imu_timeout_cycles + fault_latch_cycles cycles after its last frame.
-    latch_s = (CAL.monitor.imu_timeout_cycles + CAL.monitor.fault_latch_cycles) * PERIOD_S
-    m.wait_until(lambda: m.state(before) == FAULT, latch_s + 1.0, s.group, "the controller to latch FAULT")
+    # Dead for longer than the latch window of a data fault: a silent peer must never latch FAULT
+    # (firmware_py/safety.py LATCHING excludes timeouts), so a restarted plant re-arms alone.
+    dead_s = 1.5 * (CAL.monitor.imu_timeout_cycles + CAL.monitor.fault_latch_cycles) * PERIOD_S
+    t_stop = time.time()
+    m.wait_until(lambda: time.time() - t_stop >= dead_s, dead_s + 1.0, s.group, "the plant to stay dead")
     measured, bound_s = _check_withdrawal(m, before)
     frames = m.frames(before)
-    t_last_imu = [f.t_s for f in frames if f.name == "RB_IMU"][-1]
-    t_fault = next(f.t_s for f in frames if f.ok and f.name == "RB_Status" and int(f.signals["RB_Status_State"]) == FAULT)
-    # Lower side: cycles are counted, so a late machine can only latch later; the monitor may
-    # see the last IMU frame up to SCHED_SLACK_S after the controller did. Upper side: one
-    # RB_Status period to show it + SCHED_SLACK_S.
-    assert latch_s - SCHED_SLACK_S <= t_fault - t_last_imu <= latch_s + 0.020 + SCHED_SLACK_S, t_fault - t_last_imu
+    states = {int(f.signals["RB_Status_State"]) for f in frames if f.ok and f.name == "RB_Status"}
+    assert FAULT not in states and m.state(before) == DEGRADED
+    assert all(v == 0.0 for t, v in torque_requests(frames) if t > t_stop + bound_s)
 
-    # The latch is by design (firmware_py/safety.py): a restarted plant alone does not re-arm.
     s.start_plant()
     back = m.mark()
-    m.wait_until(lambda: len([f for f in m.frames(back) if f.name == "RB_Status"])
-                 >= (_arming_time_s() + 0.2) / 0.020, 5.0, s.group, "a few RB_Status frames from the new plant on")
-    frames = m.frames(back)
-    assert {int(f.signals["RB_Status_State"]) for f in frames if f.ok and f.name == "RB_Status"} == {FAULT}
-    assert all(v == 0.0 for _, v in torque_requests(frames))
-    # Restarting the controller clears the latch: ACTIVE and RUNNING again.
-    s.group.stop(s.controller)
-    restart = m.mark()
-    s.start_controller()
+    # the new plant needs its start-up (imports, road synthesis) before its first frame
+    m.wait_until(lambda: m.last("RB_IMU", back) is not None, 30.0, s.group, "the restarted plant's first IMU frame")
+    t_first = time.time()
     bound_back_s = _arming_time_s() + 2 * PLANT.inverter.status_period_ms * 1e-3 + SCHED_SLACK_S
-    waited = s.wait_active(bound_back_s, restart)
+    waited = s.wait_active(bound_back_s, back)
     print(f"SIGTERM plant: requests 0 Nm {measured:.3f} s after the last IMU frame (bound {bound_s:.3f} s); "
-          f"FAULT latched after {t_fault - t_last_imu:.3f} s (nominal {latch_s:.3f} s); "
-          f"controller restart ACTIVE after {waited:.3f} s (bound {bound_back_s:.3f} s)")
+          f"no FAULT after {dead_s:.2f} s dead; ACTIVE {waited:.3f} s after the restart's frames "
+          f"(bound {bound_back_s:.3f} s, first frame at +{t_first - t_stop:.2f} s)")
 
 
 # --- bad frames from a third bus connection ---------------------------------------------------
@@ -628,12 +620,6 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     print(f"torque: clean max request {clean_req_nm:.1f} Nm / actual {clean_act_nm:.1f} Nm; during injection "
           f"{max(reqs):.1f} / {max(acts):.1f} Nm; law lookback max {max(need)}")
     if not_rearmed is not None:
-        log = s.controller.text()
-        if m.state() == FAULT and "consecutive overruns" in log:
-            # Product issue (reported): draining up to MAX_DRAIN_PER_CYCLE garbage frames per
-            # cycle takes longer than a period, so a flood makes max_consecutive_overruns
-            # back-to-back overruns and latches FAULT until the controller restarts.
-            pytest.xfail("flood latched FAULT by consecutive overruns (firmware_py/runner.py drain is not time-bounded)")
         raise not_rearmed
 
 
@@ -657,13 +643,10 @@ def _law_lookback(frames: list[Frame]) -> list[int]:
     return need
 
 
-@pytest.mark.xfail(strict=True, reason="firmware_py/runner.py Runner.ingest keeps only the last RB_IMU frame of a "
-                   "cycle: an earlier one in the same drain is never E2E-checked nor counted")
 def test_every_rb_imu_frame_is_judged_even_two_per_cycle(system):
     """Two bad-CRC RB_IMU frames sent back to back (tens of microseconds apart) land in the same
     controller cycle. Each received frame should be judged and counted on its own (AUTOSAR E2E
-    checks every frame); today the second replaces the first, which is dropped unchecked: the
-    same happens to a genuine frame followed by a forged one, or a forged one by a genuine one."""
+    checks every frame): the IMU-triggered runner holds the second for a cycle of its own."""
     s, m = system, system.monitor
     inj = Injector(m)
     pairs = 10

@@ -60,6 +60,40 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         pass
 
 
+def pick_cpus(spec: str) -> set[int] | None:
+    """CPU set for the HIL children: "one" (default) -> the last CPU we may use; "all" -> no pinning;
+    or a comma list like "1" or "0,1".
+
+    Why one core: bus, plant, controller and recorder pass the loop along one after another (the
+    plant waits for the controller, which waits for the plant), so a second core buys nothing, while
+    every hand-over between cores costs a cross-core wake-up. Measured on this 2-core machine,
+    lockstep ran at 5.6-5.9x real time on one core against 2.8-4.4x spread over two.
+    """
+    if spec == "all":
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if spec == "one":
+        return {allowed[-1]}
+    try:
+        cpus = {int(x) for x in spec.split(",") if x.strip()}
+    except ValueError:
+        raise OptionError(f"--cpus: expected one, all or a list like 0,1, got {spec!r}") from None
+    if not cpus or not cpus <= set(allowed):
+        raise OptionError(f"--cpus: CPUs {sorted(cpus)} not all available (allowed {allowed})")
+    return cpus
+
+
+def _child_setup(nice: int, cpus: set[int] | None) -> None:  # in the child, before exec
+    _die_with_parent()
+    if nice:
+        os.nice(nice)
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus & os.sched_getaffinity(0) or os.sched_getaffinity(0))
+        except OSError:
+            pass
+
+
 @dataclass
 class Child:
     name: str
@@ -86,13 +120,14 @@ class ProcessGroup(contextlib.AbstractContextManager):
         self.workdir = workdir
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: list[str], env: dict | None = None, nice: int = 0) -> Child:
+    def start(self, name: str, argv: list[str], env: dict | None = None, nice: int = 0,
+              cpus: set[int] | None = None) -> Child:
         out = self.workdir / f"{name}.stdout"
         err = self.workdir / f"{name}.stderr"
         log.info("starting %s: %s", name, " ".join(argv))
         proc = subprocess.Popen(
             argv, stdout=open(out, "wb"), stderr=open(err, "wb"), stdin=subprocess.DEVNULL,
-            preexec_fn=(lambda: (_die_with_parent(), os.nice(nice))) if nice else _die_with_parent, env=env,
+            preexec_fn=lambda: _child_setup(nice, cpus), env=env,
         )
         child = Child(name, proc, out, err)
         self.children.append(child)
@@ -163,6 +198,8 @@ class HilConfig:
     log_dir: Path | None = None
     phases: tuple[str, ...] = ("open", "closed")
     progress: bool = True
+    cpus: str = "one"
+    cpu_set: set[int] | None = None
     extra_plant_args: list[str] = field(default_factory=list)
     extra_controller_args: list[str] = field(default_factory=list)
 
@@ -185,6 +222,7 @@ class HilConfig:
             raise OptionError("--kp: required with --gain-mode fixed")
         if not math.isfinite(self.period_ms) or not 1.0 <= self.period_ms <= 10.0:
             raise OptionError(f"--period-ms: must be within 1..10, got {self.period_ms!r}")
+        self.cpu_set = pick_cpus(self.cpus)
 
 
 def configured_bus() -> tuple[str | None, str | None]:
@@ -217,7 +255,7 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     # The recorder only has to keep up on average (the bus queues 2^20 frames for it): a lower
     # priority keeps it off the loop's critical path on a 2-core machine.
     rec = group.start(f"record_{phase}", rideblend_argv("record", str(log_path), *bus_args, "--ready-file", str(ready)),
-                      nice=RECORDER_NICE)
+                      nice=RECORDER_NICE, cpus=cfg.cpu_set)
     wait_for(ready.exists, STARTUP_TIMEOUT_S, group, "the recorder to join the bus")
 
     ctrl_ready = workdir / f"controller_{phase}.ready"
@@ -232,7 +270,7 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
         ctrl_args.append("--lockstep")
     if cfg.calibration:
         ctrl_args += ["--calibration", cfg.calibration]
-    ctrl = group.start(f"controller_{phase}", rideblend_argv(*ctrl_args, *cfg.extra_controller_args))
+    ctrl = group.start(f"controller_{phase}", rideblend_argv(*ctrl_args, *cfg.extra_controller_args), cpus=cfg.cpu_set)
     wait_for(ctrl_ready.exists, STARTUP_TIMEOUT_S, group, "the controller to join the bus")
 
     plant_args = ["plant", *bus_args, "--road-k", f"{cfg.road_k:g}", "--speed", f"{cfg.speed_mps:g}",
@@ -241,7 +279,7 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     if cfg.plant_config:
         plant_args += ["--config", cfg.plant_config]
     t0 = time.monotonic()
-    plant = group.start(f"plant_{phase}", rideblend_argv(*plant_args, *cfg.extra_plant_args))
+    plant = group.start(f"plant_{phase}", rideblend_argv(*plant_args, *cfg.extra_plant_args), cpus=cfg.cpu_set)
     plant.expected_exit = True  # it ends by itself after --seconds
     last_shown = -1.0
     while plant.proc.poll() is None:
@@ -588,7 +626,7 @@ def run_hil(cfg: HilConfig) -> dict:
         interface, channel = configured_bus()
     with ProcessGroup(workdir) as group:
         if interface is None:
-            bus = group.start("bus", rideblend_argv("bus", "--port", "0"))
+            bus = group.start("bus", rideblend_argv("bus", "--port", "0"), cpus=cfg.cpu_set)
             wait_for(lambda: "channel" in bus.text("stdout"), STARTUP_TIMEOUT_S, group, "the bus broker")
             line = next(ln for ln in bus.text("stdout").splitlines() if "channel" in ln)
             interface, channel = "rideblend", line.split("channel", 1)[1].split()[0]
@@ -624,7 +662,7 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
         gain_mode=args.gain_mode, kp=args.kp, period_ms=args.period_ms, model=args.model,
         interface=args.interface, channel=args.channel, calibration=args.calibration, plant_config=args.plant_config,
         out=Path(args.out) if args.out else None, json_path=Path(args.json) if args.json else None,
-        log_dir=Path(args.log_dir) if args.log_dir else None, progress=not args.quiet,
+        log_dir=Path(args.log_dir) if args.log_dir else None, progress=not args.quiet, cpus=args.cpus,
     )
 
 
@@ -662,6 +700,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR", help="report.md, figures and logs (default ./hil_out when no --json)")
     p.add_argument("--json", metavar="FILE", help="write the report JSON here")
     p.add_argument("--log-dir", metavar="DIR", help="where the candump logs go (default --out)")
+    p.add_argument("--cpus", default="one", help="CPUs for the child processes: one (default: all on one core, "
+                                                "fastest for a loop that hands over from process to process), all, or a list like 0,1")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=_run)
 
