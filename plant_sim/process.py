@@ -287,6 +287,9 @@ class PlantProcess:
                 self.run_realtime()
         finally:
             self.loop_wall_s = (self.clock_ns() - t0) * 1e-9
+            if self.opts.progress:
+                # before the (slow) record is written: an orchestrator may stop the peers now
+                print(f"progress done t={self.plant.t_s:.3f}", file=sys.stderr, flush=True)
             if self.opts.record:
                 write_record(self.opts.record, self.plant.ground_truth())
         return self.summary()

@@ -282,32 +282,39 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     plant = group.start(f"plant_{phase}", rideblend_argv(*plant_args, *cfg.extra_plant_args), cpus=cfg.cpu_set)
     plant.expected_exit = True  # it ends by itself after --seconds
     last_shown = -1.0
+    ctrl_stopped = False
     while plant.proc.poll() is None:
         group.check()
-        if cfg.progress:
-            sim_t = _last_progress(plant)
-            if sim_t is not None and sim_t - last_shown >= 1.0:
-                last_shown = sim_t
-                wall = time.monotonic() - t0
-                end = "" if sys.stderr.isatty() else "\n"  # a log file gets one line per update
-                lead = "\r" if sys.stderr.isatty() else ""
-                print(f"{lead}  {phase:6s} loop: {sim_t:6.1f} / {cfg.seconds:g} s simulated, {wall:5.1f} s wall", end=end,
-                      file=sys.stderr, flush=True)
-        time.sleep(0.1)
+        sim_t, done = _last_progress(plant)
+        if done and not ctrl_stopped:
+            # The plant's loop is over (it is writing its record): stop the controller now, before
+            # its lockstep guard starts stepping on its own — the log's tail stays reproducible.
+            group.stop(ctrl)
+            ctrl_stopped = True
+        if cfg.progress and sim_t is not None and sim_t - last_shown >= 1.0:
+            last_shown = sim_t
+            wall = time.monotonic() - t0
+            end = "" if sys.stderr.isatty() else "\n"  # a log file gets one line per update
+            lead = "\r" if sys.stderr.isatty() else ""
+            print(f"{lead}  {phase:6s} loop: {sim_t:6.1f} / {cfg.seconds:g} s simulated, {wall:5.1f} s wall", end=end,
+                  file=sys.stderr, flush=True)
+        time.sleep(0.02)
     wall_s = time.monotonic() - t0
     if cfg.progress and sys.stderr.isatty():
         print(file=sys.stderr)
     if plant.proc.returncode != 0:
         tail = plant.text().strip().splitlines()[-3:]
         raise HilError(f"plant exited with code {plant.proc.returncode}: {' | '.join(tail)}")
-    group.stop(ctrl)  # SIGTERM: the controller sends zero torque on its way out
+    if not ctrl_stopped:
+        group.stop(ctrl)  # SIGTERM: the controller sends zero torque on its way out
     time.sleep(0.05)  # let the recorder take the controller's last frames
     group.stop(rec)
     summary = _last_json_line(plant.text("stdout"))
     return PhaseResult(phase, log_path, record_path, summary, wall_s)
 
 
-def _last_progress(child: Child) -> float | None:
+def _last_progress(child: Child) -> tuple[float | None, bool]:
+    """(latest simulated time the plant reported, whether its loop has finished)."""
     try:
         with open(child.stderr_path, "rb") as fh:
             fh.seek(0, os.SEEK_END)
@@ -315,14 +322,15 @@ def _last_progress(child: Child) -> float | None:
             fh.seek(max(0, size - 400))
             tail = fh.read().decode(errors="replace")
     except OSError:
-        return None
+        return None, False
     for line in reversed(tail.splitlines()):
-        if line.startswith("progress t="):
+        if line.startswith("progress "):
+            done = line.startswith("progress done")
             try:
-                return float(line.split("=", 1)[1].split()[0])
-            except ValueError:
-                return None
-    return None
+                return float(line.split("t=", 1)[1].split()[0]), done
+            except (IndexError, ValueError):
+                return None, done
+    return None, False
 
 
 def _last_json_line(text: str) -> dict:
