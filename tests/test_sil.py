@@ -1,8 +1,10 @@
 """Software in the loop: the firmware core against the plant model in one process (no bus)."""
+import math
+
 import numpy as np
 import pytest
 
-from plant_sim.plant import load_plant_config, sensor_chain
+from plant_sim.plant import Plant, load_plant_config, sensor_chain
 from plant_sim.vehicle import load_vehicle_params
 from rideblend import sil, study
 
@@ -33,3 +35,68 @@ def test_adaptive_gain_in_the_loop_finds_the_road_class(k, kp_table):
     after = r.k_hat[int(5.0 / 0.002):]
     assert np.mean(np.abs(after - k) <= 0.5) >= 0.95
     assert np.median(r.kp[int(10.0 / 0.002):]) == pytest.approx(kp_table, rel=0.10)
+
+
+def _settle_time_s(k_hat: np.ndarray, k_target: float, i0: int, period_s: float) -> float:
+    """Settle time after sample i0: the first time after which |k_hat - k_target| <= 0.5 holds for
+    >= 95 % of the remaining samples (the issue's 0.5 band and 95 % share, as in the steady test)."""
+    ok = np.abs(k_hat[i0:] - k_target) <= 0.5  # NaN (no estimate) counts as outside
+    share = np.cumsum(ok[::-1])[::-1] / np.arange(ok.size, 0, -1)
+    hit = np.flatnonzero(share >= 0.95)
+    return float(hit[0]) * period_s if hit.size else math.inf
+
+
+# switch at 8 s: k_hat is valid after 1 s (min_fill_s) and the table gain has settled long before;
+# 10 s after the switch so that a settle time <= 5 s means >= 5 s of tail inside the band.
+SWITCH_S, RUN_S = 8.0, 18.0
+
+
+@pytest.mark.parametrize("k1,k2,speed_mps,seed", [(3.0, 5.0, 30.0, 61), (5.0, 3.0, 30.0, 62), (3.0, 5.0, 20.0, 63)])
+def test_estimator_settles_within_5_s_after_a_road_class_step(k1, k2, speed_mps, seed):
+    # Issue criterion: after a step of road class, k_hat settles within 5 s. The step is under the
+    # front wheel at SWITCH_S (the rear follows a wheelbase later), with the firmware core in the
+    # loop and the table gain schedule moving Kp with k_hat.
+    pcfg = load_plant_config()
+    period_s = pcfg.sim.period_s
+    road = sil.step_road(pcfg, k1, k2, SWITCH_S, RUN_S, speed_mps, seed)
+    r = sil.run_sil(speed_mps=speed_mps, seconds=RUN_S, seed=seed, gain_mode="table", kp=None, road=road, record=False)
+    i_sw = int(round(SWITCH_S / period_s))
+    before = r.k_hat[int(4.0 / period_s):i_sw]  # from 4 s: 1 s fill + a full 2 s window + margin
+    assert np.mean(np.abs(before - k1) <= 0.5) >= 0.95
+    settle_s = _settle_time_s(r.k_hat, k2, i_sw, period_s)
+    assert settle_s <= 5.0
+    # the estimate must actually move: not settled at the switch itself (a 2-class step, 2 s window)
+    assert settle_s > 0.0
+
+
+def test_step_road_is_continuous_and_steps_under_each_wheel_on_time():
+    # The plant puts the rear wheel at x_m[0] of a non-periodic profile and the front a wheelbase
+    # ahead; step_road places the junction so the front crosses it at switch_s. Check it on the
+    # heights the plant actually applied: increment RMS over 50 ms either side of a crossing
+    # jumps by 2^(k2-k1) = 4 (road PSD level 4^(k2-k1)); accept > 2 (25 samples per side),
+    # and < 2 where the wheel has not crossed yet (rear at switch_s, 0.1 s before its crossing).
+    pcfg = load_plant_config()
+    v, sw = 30.0, 2.0
+    road = sil.step_road(pcfg, 3.0, 5.0, sw, 3.0, v, 64)
+    assert not road.periodic and road.dx_m == pytest.approx(v * pcfg.sim.substep_s)
+    assert road.x_m[-1] >= v * 3.0 + pcfg.vehicle.wheelbase_m
+    # continuous height at the junction: neighbouring samples differ by no more than elsewhere
+    dz = np.abs(np.diff(road.z_m))
+    j = int(round((pcfg.vehicle.wheelbase_m + v * sw) / road.dx_m))
+    assert max(dz[j - 1], dz[j]) <= np.max(dz[j + 1:])
+    p = Plant(pcfg, road, speed_mps=v, seed=64, record=True)
+    for _ in range(int(round(3.0 / pcfg.sim.period_s))):
+        p.step()
+    gt = p.ground_truth()
+    t = gt["t_s"]
+
+    def jump(z: np.ndarray, t_c: float) -> float:
+        w = 0.05
+        a = np.diff(z[(t >= t_c - w) & (t < t_c)])
+        b = np.diff(z[(t >= t_c) & (t < t_c + w)])
+        return float(np.sqrt(np.mean(b * b) / np.mean(a * a)))
+
+    t_rear = sw + pcfg.vehicle.wheelbase_m / v
+    assert jump(gt["road_front_m"], sw) > 2.0
+    assert jump(gt["road_rear_m"], t_rear) > 2.0
+    assert jump(gt["road_rear_m"], sw) < 2.0

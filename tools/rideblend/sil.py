@@ -6,10 +6,16 @@ the IMU sample is kept). Used for the ``sil_speedup`` benchmark and for fast clo
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from plant_sim.iso8608 import RoadProfile
+    from plant_sim.plant import PlantConfig
 
 #: RB_IMU_ZbDdot resolution (m/s^2) in the DBC; the SIL loop quantizes like the bus would.
 IMU_LSB_MPS2 = 0.002
@@ -28,15 +34,23 @@ class SilResult:
 
 
 def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0, seed: int = 1,
-            gain_mode: str = "fixed", kp: float | None = 300.0, record: bool = True) -> SilResult:
-    """Closed loop in one process; returns the true body acceleration at the plant boundaries."""
+            gain_mode: str = "fixed", kp: float | None = 300.0, record: bool = True,
+            road: RoadProfile | None = None) -> SilResult:
+    """Closed loop in one process; returns the true body acceleration at the plant boundaries.
+
+    ``road``: the profile to drive (e.g. :func:`step_road`); ``None`` builds the Eq. (44) road of
+    ``road_k`` with ``make_road`` (``road_k`` is ignored when a profile is given). The plant places
+    the wheels as it does for any profile (periodic: both start at x_m[0]; non-periodic: the rear
+    wheel at x_m[0], the front a wheelbase ahead).
+    """
     from firmware_py import core
     from firmware_py.calibration import load_calibration
     from plant_sim import plant as pm
 
     cal = load_calibration().with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp)
     pcfg = pm.load_plant_config()
-    road = pm.make_road(pcfg, road_k, speed_mps, seed, seconds)
+    if road is None:
+        road = pm.make_road(pcfg, road_k, speed_mps, seed, seconds)
     plant = pm.Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record=record)
     state = core.make_state(cal)
     inp = core.Inputs()
@@ -90,6 +104,44 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     else:
         t, acc = np.empty(0), np.empty(0)
     return SilResult(t, acc, tq_front, k_hat, kp_log, wall, seconds, states)
+
+
+def step_road(pcfg: PlantConfig, k1: float, k2: float, switch_s: float, seconds: float,
+              speed_mps: float, seed: int) -> RoadProfile:
+    """A non-periodic road that steps from class exponent ``k1`` to ``k2`` under the front wheel at ``switch_s``.
+
+    The plant starts a non-periodic profile with the rear wheel on x_m[0] and the front wheel a
+    wheelbase L ahead (``RoadDriver``), so the junction is at x_j = L + v * switch_s (m) — rounded
+    to the road grid, which moves the crossing by at most half a substep (0.25 ms); the rear
+    wheel crosses L / v later. Both parts are Eq. (44) roads on the plant's grid
+    (``road_dx_m``) with its band limit (``road_band_hz / v``), independent phases (part 2 uses
+    a seed derived from ``seed``), and part 2 is offset so the height is continuous at x_j (the
+    slope is not: a kink, no step). Long enough for ``seconds`` of driving with the front wheel
+    (plus a few samples); beyond the end ``road_at`` holds the last height.
+
+    :raises ValueError: if ``switch_s`` is not in (0, seconds) (a part would be empty).
+    """
+    from plant_sim import iso8608
+    from plant_sim import plant as pm
+
+    if not 0.0 < switch_s < seconds:
+        raise ValueError(f"switch_s must be in (0, seconds = {seconds}) s, got {switch_s}")
+    dx = pm.road_dx_m(pcfg, speed_mps)
+    n_max = pm.road_band_hz(pcfg) / speed_mps
+    wheelbase = pcfg.vehicle.wheelbase_m
+    n1 = int(round((wheelbase + speed_mps * switch_s) / dx))
+    # +8 samples: the plant reads the road up to one substep past the last boundary
+    n_total = int(math.ceil((wheelbase + speed_mps * seconds) / dx)) + 8
+    n2 = n_total - n1
+    # a seed for part 2 that differs from part 1's (same seed would repeat the phases)
+    seed2 = int(np.random.SeedSequence([int(seed), 2]).generate_state(1)[0])
+    r1 = iso8608.generate_road(k1, n1 * dx, dx, seed, n_max_cpm=n_max)
+    r2 = iso8608.generate_road(k2, n2 * dx, dx, seed2, n_max_cpm=n_max)
+    z = np.concatenate([r1.z_m, r2.z_m[1:] + (r1.z_m[-1] - r2.z_m[0])])
+    x = np.arange(n_total + 1, dtype=float) * dx
+    x.setflags(write=False)
+    z.setflags(write=False)
+    return iso8608.RoadProfile(x_m=x, z_m=z, k=None, seed=seed, dx_m=dx, n_max_cpm=n_max, periodic=False)
 
 
 def sil_aw(res: SilResult, settle_s: float = 2.0) -> float:
