@@ -51,6 +51,8 @@ STATUS_PERIOD_NS = 20_000_000
 DIAG_PERIOD_NS = 100_000_000
 #: Most frames handled per cycle: a flooded bus cannot stretch a cycle without bound.
 MAX_DRAIN_PER_CYCLE = 256
+#: Step-time histogram: 1-us bins, the last one collects everything longer.
+STEP_HIST_BINS = 4096
 #: Fraction of the period that draining received frames may take per cycle.
 DRAIN_BUDGET_FRACTION = 0.25
 _U16 = 0xFFFF
@@ -82,6 +84,8 @@ class Runner:
         self.trigger = trigger
         self.watchdog_cycles = 0
         self._held: can.Message | None = None
+        # step-time histogram, 1-us bins (preallocated: no allocation per cycle)
+        self._step_hist = [0] * STEP_HIST_BINS
         self._drain_budget_ns = int(DRAIN_BUDGET_FRACTION * cal.control.period_ms * 1e6)
         self.clock_ns = clock_ns
         self.sleep_s = sleep_s
@@ -299,6 +303,8 @@ class Runner:
         inp.clear()
         self.cycles += 1
         self.step_ns_last = dt
+        b = dt // 1000
+        self._step_hist[b if b < STEP_HIST_BINS else STEP_HIST_BINS - 1] += 1
         if dt > self.step_ns_max_window:
             self.step_ns_max_window = dt
         if dt > self.step_ns_max:
@@ -429,6 +435,22 @@ class Runner:
                 self.cycle(n * period, 0)
                 next_guard = clock() + guard_ns
 
+    def step_percentiles_us(self) -> dict:
+        """p50/p99 of every cycle's step time (1-us resolution) and the exact max, in us."""
+        hist = self._step_hist
+        total = sum(hist)
+        out = {"p50": None, "p99": None, "max": self.step_ns_max / 1000.0, "cycles": total}
+        if total:
+            for key, q in (("p50", 0.50), ("p99", 0.99)):
+                need = q * total
+                acc = 0
+                for i, c in enumerate(hist):
+                    acc += c
+                    if acc >= need:
+                        out[key] = i + 0.5  # bin centre
+                        break
+        return out
+
     def snapshot(self) -> dict:
         """Counters and timing, with the names of the diagnostic frames' signals."""
         d = self.state.monitor.diag
@@ -450,4 +472,5 @@ class Runner:
             "RB_DiagRejects2_UnknownId": d.unknown_id, "RB_DiagRejects2_Sna": d.sna,
             "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked,
             "watchdog_cycles": self.watchdog_cycles,
+            "step_us": self.step_percentiles_us(),
         }

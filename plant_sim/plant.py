@@ -111,7 +111,7 @@ class SimConfig:
     period_ms: float = 2.0
     substeps: int = 4
     model: str = "rigid"
-    pitch_moment: str = "paper"
+    pitch_moment: str = "physical"
     speed_mps: float = 30.0
     chunk_periods: int = 2500
     vehicle_mass_kg: float = 2275.2

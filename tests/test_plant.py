@@ -33,7 +33,7 @@ def flat_road(length_m=2000.0, dx_m=0.01, bump=None):
 
 def test_force_mapping_reduces_to_plant_state_space_when_forces_are_opposite():
     cm = pm.continuous_model(CFG)
-    pl = plant_state_space(P)
+    pl = plant_state_space(P, CFG.sim.pitch_moment)  # the same named pitch convention on both sides
     np.testing.assert_allclose(cm.A[:4, :4], pl.A, rtol=1e-12, atol=1e-12)
     # F_xr = -F_xf: the two force columns combine into the lead's single F_xf input exactly
     np.testing.assert_allclose(cm.BF[:4] @ np.array([1.0, -1.0]), pl.B[:, 4], rtol=1e-12, atol=1e-15)

@@ -12,6 +12,7 @@ on the wall clock, as a real vehicle would, to measure timing.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import ctypes
 import json
@@ -34,6 +35,8 @@ MODES = ("lockstep", "realtime")
 GAIN_MODES = ("table", "budget", "fixed")
 #: a_w is evaluated after this initial transient (s)
 SETTLE_S = 2.0
+#: an IMU frame older than this (s) when a torque request comes is taken as never answered
+LATENCY_MATCH_MAX_S = 0.010
 #: scheduling niceness of the recorder process (see run_phase)
 RECORDER_NICE = 10
 #: how long a child may take to come up (s) — Python start-up plus bus connection
@@ -246,6 +249,7 @@ class PhaseResult:
     record_path: Path
     plant_summary: dict
     wall_s: float
+    controller_summary: dict = field(default_factory=dict)
 
 
 def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[str], workdir: Path, log_dir: Path) -> PhaseResult:
@@ -310,7 +314,7 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     time.sleep(0.05)  # let the recorder take the controller's last frames
     group.stop(rec)
     summary = _last_json_line(plant.text("stdout"))
-    return PhaseResult(phase, log_path, record_path, summary, wall_s)
+    return PhaseResult(phase, log_path, record_path, summary, wall_s, _last_json_line(ctrl.text("stdout")))
 
 
 def _last_progress(child: Child) -> tuple[float | None, bool]:
@@ -384,7 +388,7 @@ def analyze_log(path: Path) -> LogStats:
     frames = bits = tx = rx = e2e_bad = 0
     t_first = t_last = None
     tq_max = act_max = 0.0
-    last_imu_t = None
+    pending_imu: collections.deque[float] = collections.deque()
     latency, step_us, kp_values, states = [], [], [], []
     step_max = late_max = 0.0
     overruns_first = overruns_last = None
@@ -407,14 +411,18 @@ def analyze_log(path: Path) -> LogStats:
             continue
         sig = d.signals
         if fid == imu_id:
-            last_imu_t = t
+            pending_imu.append(t)
         elif fid in tq_ids:
             for name, v in sig.items():
                 if name.endswith(("_Left", "_Right")) and not math.isnan(v):
                     tq_max = max(tq_max, abs(v))
-            if fid == ids["RB_TorqueReq_F"] and last_imu_t is not None:
-                latency.append((t - last_imu_t) * 1e6)
-                last_imu_t = None  # each IMU frame matches the first request after it
+            if fid == ids["RB_TorqueReq_F"]:
+                # In order: the oldest unanswered IMU frame, unless it is older than an IMU
+                # timeout (its reply never came: the controller dropped or missed it).
+                while pending_imu and t - pending_imu[0] > LATENCY_MATCH_MAX_S:
+                    pending_imu.popleft()
+                if pending_imu:
+                    latency.append((t - pending_imu.popleft()) * 1e6)
         elif fid in inv_ids:
             for name, v in sig.items():
                 if name.endswith("_TqActual") and not math.isnan(v):
@@ -449,6 +457,17 @@ def aw_of_record(record: dict, settle_s: float = SETTLE_S) -> tuple[float, float
     return aw, rms
 
 
+def _step_us(ctrl_summary: dict, st: "LogStats") -> dict:
+    s = ctrl_summary.get("step_us")
+    if isinstance(s, dict) and s.get("p50") is not None:
+        return {"p50": s["p50"], "p99": s["p99"], "max": s["max"], "source": "controller, every cycle"}
+    p = percentiles(st.step_us)
+    if st.step_us:
+        p["max"] = max(st.step_us_max, p["max"])
+    p["source"] = "RB_DiagTiming samples (10 Hz)"
+    return p
+
+
 def percentiles(values: list[float]) -> dict:
     if not values:
         return {"p50": None, "p99": None, "max": None}
@@ -470,7 +489,9 @@ def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float]) -> di
     frac_late = float(np.mean(np.asarray(latency_us) > period_s * 1e6)) if (cfg.mode == "realtime" and latency_us) else 0.0
     delay_s = period_s / 2.0 + frac_late * period_s
     chain = study.LoopChain(tuple(chain_cfg["aa_b"]), tuple(chain_cfg["aa_a"]), delay_s, chain_cfg["motor_tau_s"])
-    pred = study.predicted_aw_decrease_pct(load_vehicle_params(), cfg.road_k, cfg.speed_mps, kp, chain)
+    pcfg = plant_model.load_plant_config(cfg.plant_config)
+    pred = study.predicted_aw_decrease_pct(load_vehicle_params(), cfg.road_k, cfg.speed_mps, kp, chain,
+                                           pitch_moment=pcfg.sim.pitch_moment, rms_band_hz=plant_model.road_band_hz(pcfg))
     pred.update(delay_s=delay_s, kp=kp, frac_replies_late=frac_late)
     return pred
 
@@ -518,6 +539,9 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         lat = percentiles(st.latency_us)
         pred = predicted_decrease(cfg, kp_used, st.latency_us)
         report["predicted_aw_decrease_pct"] = pred["aw_decrease_pct"]
+        if "open_loop" in report:
+            report["rms_change_pct"] = 100.0 * (report["closed_loop"]["rms_mps2"] / report["open_loop"]["rms_mps2"] - 1.0)
+        report["predicted_rms_change_pct"] = pred.get("rms_change_pct")
         report["prediction"] = pred
         plant_sum = results["closed"].plant_summary
         rejected_ctrl = sum(st.rejects.values())
@@ -527,7 +551,9 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
             "cycles": int(closed["record"]["t_s"].size),
             "deadline_misses": int(st.overruns),
             "latency_us": lat,
-            "step_us": {**percentiles(st.step_us), "max": max(st.step_us_max, max(st.step_us, default=0.0)) if st.step_us else None},
+            # every cycle's step time, from the controller's own histogram (its exit summary);
+            # the 10-Hz RB_DiagTiming frames only sample it
+            "step_us": _step_us(results["closed"].controller_summary, st),
             "lateness_us_max": st.lateness_us_max,
             "plant_deadline_misses": plant_sum.get("deadline_misses"),
         }

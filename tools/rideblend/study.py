@@ -226,8 +226,11 @@ def _paper_value(table: dict[int, dict[float, float]], k: float, kp: float) -> f
 def select_gain(rows: list[StudyRow]) -> float | None:
     """Table 9 criterion: the largest Kp whose 30 s front-axle force is above the continuous limit at most
     ``SELECT_MAX_FRAC_ABOVE_CONT`` of the time and above the peak limit at most
-    ``SELECT_MAX_FRAC_ABOVE_PEAK`` (never). None when no gain > 0 qualifies."""
-    ok = [r.kp for r in rows if r.kp > 0 and r.frac_above_cont <= SELECT_MAX_FRAC_ABOVE_CONT and r.frac_above_peak <= SELECT_MAX_FRAC_ABOVE_PEAK]
+    ``SELECT_MAX_FRAC_ABOVE_PEAK`` (never). Kp = 0 commands no force, so it always qualifies: with a
+    Kp = 0 row the answer is never None (0 when no positive gain qualifies). None only without rows
+    that qualify (e.g. no Kp = 0 row and every gain over the limits)."""
+    ok = [r.kp for r in rows
+          if r.kp == 0 or (r.frac_above_cont <= SELECT_MAX_FRAC_ABOVE_CONT and r.frac_above_peak <= SELECT_MAX_FRAC_ABOVE_PEAK)]
     return max(ok) if ok else None
 
 
@@ -304,13 +307,14 @@ class LoopChain:
         return aa * np.exp(-self.delay_s * s) / (1.0 + self.motor_tau_s * s)
 
 
-def closed_loop_accel_response(p: VehicleParams, f_hz: np.ndarray, speed_mps: float, kp: float, chain: LoopChain) -> np.ndarray:
+def closed_loop_accel_response(p: VehicleParams, f_hz: np.ndarray, speed_mps: float, kp: float, chain: LoopChain,
+                               pitch_moment: str = "paper") -> np.ndarray:
     """Road -> z_b_ddot with F_xf = -kp * chain(s) * z_b_ddot (F_xr = -F_xf): H_road / (1 + kp L H_F)."""
     from plant_sim.vehicle import plant_state_space, _input_responses
 
     f_hz = np.asarray(f_hz, dtype=float)
     s = 2j * np.pi * f_hz
-    g = _input_responses(plant_state_space(p), s)[:, 0, :]
+    g = _input_responses(plant_state_space(p, pitch_moment), s)[:, 0, :]
     tau = p.delay_s_per_mps / speed_mps
     e = np.exp(-tau * s)
     h_road = g[:, 0] + e * g[:, 1] + s * g[:, 2] + e * s * g[:, 3]
@@ -318,12 +322,28 @@ def closed_loop_accel_response(p: VehicleParams, f_hz: np.ndarray, speed_mps: fl
     return h_road / (1.0 + kp * chain.response(f_hz) * h_force)
 
 
-def predicted_aw_decrease_pct(p: VehicleParams, k: float, speed_mps: float, kp: float, chain: LoopChain, grids: Grids | None = None) -> dict:
-    """a_w (physical) open and closed loop through the chain, and the percent decrease."""
+def predicted_aw_decrease_pct(p: VehicleParams, k: float, speed_mps: float, kp: float, chain: LoopChain,
+                              grids: Grids | None = None, pitch_moment: str = "paper",
+                              rms_band_hz: float | None = None) -> dict:
+    """a_w (physical) open and closed loop through the chain, and the percent decrease.
+
+    With ``rms_band_hz`` also the RMS of z_b_ddot over 0..rms_band_hz (e.g. the plant's road
+    band): the loop delay and the motor lag make the controller push *up* the acceleration above
+    ~20 Hz, so the RMS can rise while a_w (weighted to 0.5-80 Hz) falls.
+    """
     grids = grids or Grids.default()
     f = grids.aw_f_hz
     road = iso8608.road_psd_temporal(f, k, speed_mps)
     aw_open = iso2631.aw_from_psd(f, np.abs(accel_response(p, f, speed_mps, 0.0)) ** 2 * road)
-    aw_closed = iso2631.aw_from_psd(f, np.abs(closed_loop_accel_response(p, f, speed_mps, kp, chain)) ** 2 * road)
-    return {"aw_open_mps2": float(aw_open), "aw_closed_mps2": float(aw_closed),
-            "aw_decrease_pct": 100.0 * (1.0 - aw_closed / aw_open)}
+    closed = closed_loop_accel_response(p, f, speed_mps, kp, chain, pitch_moment)
+    aw_closed = iso2631.aw_from_psd(f, np.abs(closed) ** 2 * road)
+    out = {"aw_open_mps2": float(aw_open), "aw_closed_mps2": float(aw_closed),
+           "aw_decrease_pct": 100.0 * (1.0 - aw_closed / aw_open)}
+    if rms_band_hz is not None:
+        fr = rms_grid_hz(rms_band_hz)
+        road_r = iso8608.road_psd_temporal(fr, k, speed_mps)
+        rms_o = math.sqrt(float(np.trapezoid(np.abs(accel_response(p, fr, speed_mps, 0.0)) ** 2 * road_r, fr)))
+        h_c = closed_loop_accel_response(p, fr, speed_mps, kp, chain, pitch_moment)
+        rms_c = math.sqrt(float(np.trapezoid(np.abs(h_c) ** 2 * road_r, fr)))
+        out.update(rms_open_mps2=rms_o, rms_closed_mps2=rms_c, rms_change_pct=100.0 * (rms_c / rms_o - 1.0))
+    return out

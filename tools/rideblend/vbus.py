@@ -218,8 +218,14 @@ class RideblendBus(BusABC):
     :param fd: declare the bus CAN FD (frames up to 64 bytes pass either way).
     :raises CanInitializationError: no broker answered within *connect_timeout*.
 
-    Receive timestamps are the receiver's ``time.time()``; the sender's ``time.time()`` at
-    send is kept in :attr:`last_sent_time_s` for the latest received frame (one-way latency).
+    :param timestamps: ``"bus"`` (default): a received frame's timestamp is the time it was put on
+        the bus (the sender's ``time.time()``), so every receiver — a logger above all — sees the
+        same time for it, as hardware receive timestamps on a real bus would; a busy or low-priority
+        logger then cannot distort the latencies measured from its log. ``"receive"``: the
+        receiver's ``time.time()`` when the frame was taken off the socket.
+
+    The sender's ``time.time()`` at send is also kept in :attr:`last_sent_time_s` for the latest
+    received frame (one-way latency).
     ``send`` is thread-safe (periodic tasks may send concurrently); receive from one thread.
     """
 
@@ -231,8 +237,12 @@ class RideblendBus(BusABC):
         connect_timeout: float = DEFAULT_CONNECT_TIMEOUT_S,
         allow_remote: bool = False,
         fd: bool = False,
+        timestamps: str = "bus",
         **kwargs: Any,
     ) -> None:
+        if timestamps not in ("bus", "receive"):
+            raise CanInitializationError(f"timestamps: expected 'bus' or 'receive', got {timestamps!r}")
+        self._bus_timestamps = timestamps == "bus"
         host, port = parse_channel(channel, allow_remote=allow_remote)
         self.channel = _channel_string(host, port)
         self.channel_info = f"rideblend bus {self.channel} (pub {_endpoint(host, port)}, sub {_endpoint(host, port + 1)})"
@@ -309,6 +319,8 @@ class RideblendBus(BusABC):
                         if frame.sender_id == self._id and frame.nonce == nonce:
                             return True
                     elif frame.message is not None and self._wanted(frame):
+                        if self._bus_timestamps:
+                            frame.message.timestamp = frame.sent_time_s
                         self._pending.append(frame.message)
 
     def _decode(self, raw: bytes) -> DecodedFrame | None:
@@ -369,6 +381,8 @@ class RideblendBus(BusABC):
                 if frame is None or frame.kind != _KIND_FRAME or not self._wanted(frame):
                     continue
                 self.last_sent_time_s = frame.sent_time_s
+                if self._bus_timestamps:
+                    frame.message.timestamp = frame.sent_time_s
                 return frame.message, False
 
     def flush_tx_buffer(self, timeout: float = DEFAULT_FLUSH_TIMEOUT_S) -> None:
