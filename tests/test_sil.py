@@ -19,7 +19,8 @@ def test_sil_closed_loop_matches_frequency_domain_prediction():
     r0 = sil.run_sil(road_k=3, seconds=20, seed=3, gain_mode="fixed", kp=0.0)
     r1 = sil.run_sil(road_k=3, seconds=20, seed=3, gain_mode="fixed", kp=300.0)
     dec = 100 * (1 - sil.sil_aw(r1) / sil.sil_aw(r0))
-    pred = study.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, 300.0, _chain(0.002))["aw_decrease_pct"]
+    pred = study.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, 300.0, _chain(0.002),
+                                           pitch_moment=load_plant_config().sim.pitch_moment)["aw_decrease_pct"]
     # 1 pp, as for the HIL lockstep run (same loop without the bus)
     assert dec == pytest.approx(pred, abs=1.0)
     assert dec >= 5.0
