@@ -255,6 +255,26 @@ def validate_options(args: argparse.Namespace) -> None:
         raise OptionError(f"--convention: must be physical or paper, got {args.convention!r}")
 
 
+def validate_outputs(args: argparse.Namespace) -> None:
+    """Check --json and --out before the (long) computation, so a typo fails in milliseconds.
+
+    --json must name a file in an existing directory (nothing is created for it); --out is
+    created here (with parents), the same directory the report is written to afterwards.
+    """
+    if args.json:
+        js = Path(args.json)
+        if js.is_dir():
+            raise OptionError(f"--json: {js} is a directory, expected a file name")
+        if not js.parent.is_dir():
+            raise OptionError(f"--json: directory {js.parent} does not exist")
+    if args.out:
+        out = Path(args.out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OptionError(f"--out: cannot create directory {out}: {exc.strerror or exc}") from exc
+
+
 def run_study(args: argparse.Namespace, keep_time: bool) -> tuple:
     p = load_vehicle_params(args.params)
     grids = study.Grids.default()
@@ -268,12 +288,12 @@ def run_study(args: argparse.Namespace, keep_time: bool) -> tuple:
 
 def _run(args: argparse.Namespace) -> int:
     validate_options(args)
+    validate_outputs(args)
     p, studies = run_study(args, keep_time=args.out is not None)
     for s in studies:
         print("\n".join(table_lines(s, args.convention)))
     print(criterion_text(*studies[0].force_limits_n))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(studies_json(studies, args.speed, args.convention, args.seed), indent=2) + "\n")
         print(f"wrote {args.json}")
     if args.out:

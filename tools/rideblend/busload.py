@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -120,8 +121,11 @@ def run(args: argparse.Namespace) -> int:
         if not dbc_path.is_file():
             raise ValueError(f"--dbc: no such file: {dbc_path}")
     report = compute_load(dbc_path, args.bitrate, args.period_ms)
-    print(format_table(report))
-    if args.json:
+    # --json -: stdout is the JSON alone (pipeable into jq), the table goes to stderr
+    print(format_table(report), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.json == "-":
+        print(json.dumps(report, indent=2))
+    elif args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
         log.info("wrote %s", args.json)
     return 0
@@ -134,5 +138,5 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="bit rate in bit/s (default: the DBC's Baudrate attribute, else 500000)")
     p.add_argument("--period-ms", type=float, default=None, metavar="P",
                    help=f"rescale the control-rate frames ({CONTROL_CYCLE_MS} ms) to period P ms")
-    p.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE")
+    p.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE ('-': stdout, the table then goes to stderr)")
     p.set_defaults(func=run)

@@ -72,12 +72,11 @@ def load_for_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    import can
-
     from firmware_py.runner import Runner
+    from rideblend.record import open_bus
 
     cal = load_for_args(args)
-    bus = can.Bus(interface=args.interface, channel=args.channel)
+    bus = open_bus(args.interface, args.channel)
     try:
         with Runner(bus, cal, lockstep=args.lockstep, trigger=args.trigger) as runner:
             previous = signal.getsignal(signal.SIGTERM)

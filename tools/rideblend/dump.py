@@ -170,9 +170,13 @@ def run(args: argparse.Namespace) -> int:
     if args.live:
         if args.log:
             raise ValueError("give either LOG or --live, not both")
+        from rideblend.record import open_bus
+
         kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel)) if v}
         try:
-            bus = can.Bus(**kwargs)
+            bus = open_bus(args.interface, args.channel)
+        except ValueError:
+            raise  # already one clear line (e.g. no interface configured)
         except Exception as exc:  # python-can raises many types: one clear line for the user
             raise ValueError(f"--live: cannot open CAN bus {kwargs or '(python-can config)'}: {exc}") from exc
         try:
