@@ -142,3 +142,28 @@ def test_log_is_complete_after_sigterm(tmp_path):
                 rec.kill()
     msgs = list(can.LogReader(str(log)))
     assert [int.from_bytes(m.data, "little") for m in msgs] == list(range(3000))
+
+
+def _vcan0_missing_reason() -> str | None:
+    import socket
+
+    if not hasattr(socket, "AF_CAN"):
+        return "Python has no socket.AF_CAN on this platform"
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        return f"kernel has no SocketCAN ({exc})"
+    if not Path("/sys/class/net/vcan0").exists():
+        return "no vcan0 interface (modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0)"
+    return None
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(_vcan0_missing_reason() is not None, reason=f"SocketCAN vcan0 unavailable: {_vcan0_missing_reason()}")
+def test_the_same_hil_runs_unchanged_on_socketcan_vcan0(tmp_path):
+    # Only the bus configuration changes: no embedded broker is started when a bus is given.
+    cfg = hil.HilConfig(road_k=3, speed_mps=30, seconds=4, seed=5, mode="lockstep", gain_mode="fixed", kp=300,
+                        phases=("closed",), interface="socketcan", channel="vcan0", log_dir=tmp_path, progress=False)
+    report = hil.run_hil(cfg)
+    assert report["bus"] == "socketcan:vcan0"
+    assert report["timing"]["cycles"] >= 4 / 0.002 * 0.99
