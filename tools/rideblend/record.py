@@ -105,10 +105,10 @@ def format_candump_line(msg: can.Message, channel: str) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    bus = open_bus(args.interface, args.channel, receive_own_messages=False)
     stop = _StopFlag()
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    bus = open_bus(args.interface, args.channel, receive_own_messages=False)
     try:
         if args.ready_file:
             Path(args.ready_file).write_text("ready\n")
