@@ -756,8 +756,10 @@ def bench_hil(quick: bool) -> dict:
     return {
         "hil_realtime": {
             "latency_us": timing["latency_us"],
+            # the controller's missed deadlines (cycles late by more than a period)...
             "deadline_miss_pct": 100.0 * timing["deadline_misses"] / cycles,
-            "plant_deadline_misses": timing.get("plant_deadline_misses"),
+            # ...and the plant's (its real-time pacing on the same machine)
+            "plant_deadline_miss_pct": 100.0 * (timing.get("plant_deadline_misses") or 0) / cycles,
             "step_us": timing["step_us"],
             "seconds": seconds_rt,
         },
