@@ -355,15 +355,20 @@ class Runner:
             self._drain()
             self.cycle(deadline, lateness)
             n += 1
-            deadline += period
-            if lateness > period:
-                # Late by more than a period: count one overrun and skip to the next future
-                # deadline (missed cycles are not replayed).
-                self.overruns += 1
-                self._overrun_flag = True
-                missed = (now - deadline) // period + 1
-                if missed > 0:
-                    deadline += missed * period
+            deadline = self._next_deadline(deadline, now, lateness)
+
+    def _next_deadline(self, deadline: int, now: int, lateness: int) -> int:
+        """The deadline after ``deadline``. Late by more than a period: count one overrun and skip
+        to the next future deadline (missed cycles are not replayed, the grid does not drift)."""
+        period = self.period_ns
+        deadline += period
+        if lateness > period:
+            self.overruns += 1
+            self._overrun_flag = True
+            missed = (now - deadline) // period + 1
+            if missed > 0:
+                deadline += missed * period
+        return deadline
 
     def _run_imu(self, duration_s: float | None, max_cycles: int | None) -> None:
         period = self.period_ns
@@ -384,13 +389,7 @@ class Runner:
                 self.cycle(now, lateness)
                 self.watchdog_cycles += 1
                 n += 1
-                deadline += period
-                if lateness > period:
-                    self.overruns += 1
-                    self._overrun_flag = True
-                    missed = (now - deadline) // period + 1
-                    if missed > 0:
-                        deadline += missed * period
+                deadline = self._next_deadline(deadline, now, lateness)
                 continue
             wait_ns = deadline - now
             if end is not None and end - now < wait_ns:
