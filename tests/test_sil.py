@@ -101,3 +101,22 @@ def test_step_road_is_continuous_and_steps_under_each_wheel_on_time():
     assert jump(gt["road_front_m"], sw) > 2.0
     assert jump(gt["road_rear_m"], t_rear) > 2.0
     assert jump(gt["road_rear_m"], sw) < 2.0
+
+
+@pytest.mark.parametrize("k,speed,mode,kp", [
+    (2.0, 15.0, "fixed", 0.0), (2.0, 40.0, "table", None), (4.0, 40.0, "fixed", 0.0), (4.0, 15.0, "table", None),
+    (6.0, 25.0, "table", None), (6.0, 15.0, "fixed", 0.0), (7.0, 15.0, "table", None)])
+def test_estimator_in_the_loop_across_classes_and_speeds(k, speed, mode, kp):
+    # The grid (k 2-7, 15-40 m/s, open loop = Kp 0, closed loop = table schedule) with the
+    # plant's IMU chain; criterion |k_hat - k| <= 0.5 in >= 95 % of the samples after 5 s.
+    r = sil.run_sil(road_k=k, speed_mps=speed, seconds=12, seed=77, gain_mode=mode, kp=kp)
+    after = r.k_hat[int(5.0 / 0.002):]
+    assert np.mean(np.abs(after - k) <= 0.5) >= 0.95
+
+
+def test_rigid_wheels_on_a_class_e_road_at_40_mps_exceed_the_imu_bound_and_go_safe():
+    # k = 7 at 40 m/s: with the paper's rigid wheels the body sees peaks above the 40 m/s^2 (4 g)
+    # plausibility bound of the IMU sample; the controller must withdraw, never exceed its limits.
+    r = sil.run_sil(road_k=7.0, speed_mps=40.0, seconds=8, seed=77, gain_mode="fixed", kp=0.0)
+    assert {3, 4} & r.states  # DEGRADED or FAULT seen
+    assert np.max(np.abs(r.torque_front_nm)) <= 1500.0
