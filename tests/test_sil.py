@@ -117,6 +117,6 @@ def test_estimator_in_the_loop_across_classes_and_speeds(k, speed, mode, kp):
 def test_rigid_wheels_on_a_class_e_road_at_40_mps_exceed_the_imu_bound_and_go_safe():
     # k = 7 at 40 m/s: with the paper's rigid wheels the body sees peaks above the 40 m/s^2 (4 g)
     # plausibility bound of the IMU sample; the controller must withdraw, never exceed its limits.
-    r = sil.run_sil(road_k=7.0, speed_mps=40.0, seconds=8, seed=77, gain_mode="fixed", kp=0.0)
+    r = sil.run_sil(road_k=7.0, speed_mps=40.0, seconds=8, seed=77, gain_mode="table", kp=None)
     assert {3, 4} & r.states  # DEGRADED or FAULT seen
     assert np.max(np.abs(r.torque_front_nm)) <= 1500.0
