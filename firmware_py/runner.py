@@ -395,10 +395,14 @@ class Runner:
             if end is not None and end - now < wait_ns:
                 wait_ns = end - now
             msg = self._next_msg(wait_ns * 1e-9)
-            if msg is not None and self.ingest(msg):
+            if msg is None:
+                continue
+            t_rx = clock()
+            if self.ingest(msg):
                 self._drain(one_imu_per_cycle=True)  # frames that came with it (speed, status) join this cycle
                 t = clock()
-                self.cycle(t, t - now if t > now else 0)
+                # lateness: from taking the IMU frame off the bus to starting the step
+                self.cycle(t, t - t_rx)
                 n += 1
                 deadline = t + watchdog_ns
 

@@ -356,6 +356,10 @@ class LogStats:
     frames: int
     span_s: float
     bits_worst: int
+    #: worst-case bits of the frames between the first and the last RB_IMU frame, and that span (s):
+    #: the plant and the controller both on the bus
+    bits_worst_imu_span: int
+    imu_span_s: float
     tx_controller: int
     rx_controller: int
     torque_cmd_max_nm: float
@@ -389,16 +393,20 @@ def analyze_log(path: Path) -> LogStats:
     t_first = t_last = None
     tq_max = act_max = 0.0
     pending_imu: collections.deque[float] = collections.deque()
+    frame_bits: list[tuple[float, int]] = []
+    imu_first = imu_last = None
     latency, step_us, kp_values, states = [], [], [], []
     step_max = late_max = 0.0
-    overruns_first = overruns_last = None
+    overrun_samples: list[tuple[float, int]] = []
     rejects: dict[str, int] = {}
     for msg in can.LogReader(str(path)):
         frames += 1
         t = msg.timestamp
         t_first = t if t_first is None else t_first
         t_last = t
-        bits += frame_bits_worst(msg.dlc)
+        fbits = frame_bits_worst(msg.dlc)
+        bits += fbits
+        frame_bits.append((t, fbits))
         fid = msg.arbitration_id
         if fid in controller_ids:
             tx += 1
@@ -412,6 +420,8 @@ def analyze_log(path: Path) -> LogStats:
         sig = d.signals
         if fid == imu_id:
             pending_imu.append(t)
+            imu_first = t if imu_first is None else imu_first
+            imu_last = t
         elif fid in tq_ids:
             for name, v in sig.items():
                 if name.endswith(("_Left", "_Right")) and not math.isnan(v):
@@ -434,14 +444,22 @@ def analyze_log(path: Path) -> LogStats:
             step_us.append(sig["RB_DiagTiming_StepTime"])
             step_max = max(step_max, sig["RB_DiagTiming_StepTimeMax"])
             late_max = max(late_max, sig["RB_DiagTiming_LatenessMax"])
-            ov = int(sig["RB_DiagTiming_Overruns"])
-            overruns_first = ov if overruns_first is None else overruns_first
-            overruns_last = ov
+            overrun_samples.append((t, int(sig["RB_DiagTiming_Overruns"])))
         elif fid in rej_ids:
             for name, v in sig.items():
                 rejects[name.split("_", 2)[-1]] = int(v)
-    overruns = 0 if overruns_first is None else (overruns_last - overruns_first) & 0xFFFF
-    return LogStats(frames, (t_last - t_first) if frames else 0.0, bits, tx, rx, tq_max, act_max, latency,
+    # Deadline misses while the plant runs (first to last IMU frame): a controller that waits for
+    # a plant still starting up is not missing the loop's deadlines.
+    inside = [ov for t, ov in overrun_samples if imu_first is not None and imu_first <= t <= imu_last + 0.1]
+    before = [ov for t, ov in overrun_samples if imu_first is not None and t < imu_first]
+    if inside:
+        base = before[-1] if before else inside[0]
+        overruns = (inside[-1] - base) & 0xFFFF
+    else:
+        overruns = 0
+    imu_bits = sum(b for t, b in frame_bits if imu_first is not None and imu_first <= t <= imu_last)
+    imu_span = (imu_last - imu_first) if imu_first is not None else 0.0
+    return LogStats(frames, (t_last - t_first) if frames else 0.0, bits, imu_bits, imu_span, tx, rx, tq_max, act_max, latency,
                     step_us, step_max, overruns, late_max, rejects, kp_values, states, e2e_bad)
 
 
@@ -560,10 +578,12 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         report["frames"] = {"tx": st.tx_controller, "rx": st.rx_controller, "rejected": rejected_ctrl + rejected_plant,
                             "rejected_by_controller": st.rejects, "rejected_by_inverters": plant_sum.get("rejected", {}),
                             "e2e_bad_in_log": st.e2e_bad}
-        # Worst-case bits of every logged frame per second: of simulated time in lockstep (the wall
-        # clock runs faster there), of the log's span in real time.
-        span_s = cfg.seconds if cfg.mode == "lockstep" else max(st.span_s, 1e-9)
-        report["bus_load_pct"] = 100.0 * st.bits_worst / (span_s * 500_000.0)
+        # Worst-case bits of the logged frames per second: of simulated time in lockstep (the wall
+        # clock runs faster there), of the span between the first and last IMU frame in real time.
+        if cfg.mode == "lockstep":
+            report["bus_load_pct"] = 100.0 * st.bits_worst / (cfg.seconds * 500_000.0)
+        else:  # while plant and controller both run: start-up and shutdown would dilute it
+            report["bus_load_pct"] = 100.0 * st.bits_worst_imu_span / (max(st.imu_span_s, 1e-9) * 500_000.0)
         report["log"] = str(results["closed"].log_path)
         report["logs"] = {k: str(v.log_path) for k, v in results.items()}
     return report, data
