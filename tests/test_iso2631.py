@@ -138,9 +138,10 @@ def test_aw_invalid_inputs():
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.lists(st.floats(min_value=0.0, max_value=1e3), min_size=11, max_size=11),
+@given(st.lists(st.one_of(st.just(0.0), st.floats(min_value=1e-100, max_value=1e3)), min_size=11, max_size=11),
        st.floats(min_value=1e-6, max_value=1e6))
 def test_aw_is_nonnegative_and_homogeneous(levels, gain):
+    # levels are 0 or normal floats: a subnormal level (5e-324) times a gain < 1 underflows to 0
     f = np.linspace(0.0, 100.0, 11)
     psd = np.asarray(levels)
     aw = c.aw_from_psd(f, psd)
