@@ -120,3 +120,25 @@ def test_rigid_wheels_on_a_class_e_road_at_40_mps_exceed_the_imu_bound_and_go_sa
     r = sil.run_sil(road_k=7.0, speed_mps=40.0, seconds=8, seed=77, gain_mode="table", kp=None)
     assert {3, 4} & r.states  # DEGRADED or FAULT seen
     assert np.max(np.abs(r.torque_front_nm)) <= 1500.0
+
+
+def test_plant_model_prediction_equals_the_half_car_chain_for_rigid_wheels():
+    # Two independent routes to the same prediction: the half-car transfer functions closed through
+    # the chain (study.LoopChain) and the plant simulator's own state-space model with its IMU filter.
+    pcfg = load_plant_config()
+    for kp, delay in ((300.0, 0.001), (150.0, 0.003)):
+        a = study.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, kp, _chain(2 * delay),
+                                            pitch_moment=pcfg.sim.pitch_moment, rms_band_hz=200.0)
+        b = study.predicted_plant_decrease(pcfg, 3, 30.0, kp, delay, 200.0)
+        assert b["aw_decrease_pct"] == pytest.approx(a["aw_decrease_pct"], abs=1e-9)
+        assert b["rms_change_pct"] == pytest.approx(a["rms_change_pct"], abs=1e-9)
+
+
+def test_unsprung_model_sil_matches_its_own_prediction():
+    pu = load_plant_config(sim__model="unsprung")
+    pred = study.predicted_plant_decrease(pu, 3, 30.0, 300.0, 0.001, 200.0)["aw_decrease_pct"]
+    assert 1.0 < pred < 5.0  # the wheels' own dynamics take part of the force: less than rigid (6.1 %)
+    r0 = sil.run_sil(road_k=3, seconds=20, seed=4, gain_mode="fixed", kp=0.0, model="unsprung")
+    r1 = sil.run_sil(road_k=3, seconds=20, seed=4, gain_mode="fixed", kp=300.0, model="unsprung")
+    dec = 100 * (1 - sil.sil_aw(r1) / sil.sil_aw(r0))
+    assert dec == pytest.approx(pred, abs=1.0)  # 1 pp, as for the rigid model

@@ -496,20 +496,18 @@ def percentiles(values: list[float]) -> dict:
 def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float]) -> dict:
     """The frequency-domain model with the same chain: IMU anti-alias filter, sampling, delays, motor lag."""
     from plant_sim import plant as plant_model
-    from plant_sim.vehicle import load_vehicle_params
     from rideblend import study
 
-    chain_cfg = plant_model.sensor_chain(plant_model.load_plant_config(cfg.plant_config))
     period_s = cfg.period_ms * 1e-3
     # The torque computed from the sample at boundary n acts over [n, n+1] (zero-order hold: T/2)
     # in lockstep, and in real time too when the reply reaches the plant before its next step;
     # a reply later than one period waits one more step.
     frac_late = float(np.mean(np.asarray(latency_us) > period_s * 1e6)) if (cfg.mode == "realtime" and latency_us) else 0.0
     delay_s = period_s / 2.0 + frac_late * period_s
-    chain = study.LoopChain(tuple(chain_cfg["aa_b"]), tuple(chain_cfg["aa_a"]), delay_s, chain_cfg["motor_tau_s"])
-    pcfg = plant_model.load_plant_config(cfg.plant_config)
-    pred = study.predicted_aw_decrease_pct(load_vehicle_params(), cfg.road_k, cfg.speed_mps, kp, chain,
-                                           pitch_moment=pcfg.sim.pitch_moment, rms_band_hz=plant_model.road_band_hz(pcfg))
+    # The plant's own continuous model (rigid or unsprung, its pitch convention, its IMU filter),
+    # closed through the loop delay and the motor lag.
+    pcfg = plant_model.load_plant_config(cfg.plant_config, sim__model=cfg.model)
+    pred = study.predicted_plant_decrease(pcfg, cfg.road_k, cfg.speed_mps, kp, delay_s, plant_model.road_band_hz(pcfg))
     pred.update(delay_s=delay_s, kp=kp, frac_replies_late=frac_late)
     return pred
 

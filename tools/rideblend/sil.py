@@ -35,7 +35,7 @@ class SilResult:
 
 def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0, seed: int = 1,
             gain_mode: str = "fixed", kp: float | None = 300.0, record: bool = True,
-            road: RoadProfile | None = None) -> SilResult:
+            road: RoadProfile | None = None, model: str | None = None) -> SilResult:
     """Closed loop in one process; returns the true body acceleration at the plant boundaries.
 
     ``road``: the profile to drive (e.g. :func:`step_road`); ``None`` builds the Eq. (44) road of
@@ -48,7 +48,7 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     from plant_sim import plant as pm
 
     cal = load_calibration().with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp)
-    pcfg = pm.load_plant_config()
+    pcfg = pm.load_plant_config() if model is None else pm.load_plant_config(sim__model=model)
     if road is None:
         road = pm.make_road(pcfg, road_k, speed_mps, seed, seconds)
     plant = pm.Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record=record)

@@ -347,3 +347,46 @@ def predicted_aw_decrease_pct(p: VehicleParams, k: float, speed_mps: float, kp: 
         rms_c = math.sqrt(float(np.trapezoid(np.abs(h_c) ** 2 * road_r, fr)))
         out.update(rms_open_mps2=rms_o, rms_closed_mps2=rms_c, rms_change_pct=100.0 * (rms_c / rms_o - 1.0))
     return out
+
+
+def plant_closed_loop_accel_response(pcfg, f_hz: np.ndarray, speed_mps: float, kp: float, delay_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(open, closed) road -> z_b_ddot responses of the plant simulator's own continuous model.
+
+    ``pcfg`` is a :class:`plant_sim.plant.PlantConfig`: its body model (rigid or unsprung), pitch
+    convention and IMU anti-alias filter are used as they are; the loop closes on the IMU filter
+    output with F_xf = -kp * exp(-delay s)/(1 + tau_motor s) * imu, F_xr = -F_xf.
+    """
+    from plant_sim import plant as pm
+
+    cm = pm.continuous_model(pcfg)
+    f_hz = np.asarray(f_hz, dtype=float)
+    s = 2j * np.pi * f_hz
+    n = cm.A.shape[0]
+    tau = pcfg.vehicle.delay_s_per_mps / speed_mps
+    zvec = np.stack([np.ones_like(s), np.exp(-tau * s)], axis=1)  # front, rear road per unit front road
+    rhs_road = (cm.Bz[None] + s[:, None, None] * cm.Bs[None]) @ zvec[:, :, None]  # (f, n, 1)
+    rhs_force = (cm.BF @ np.array([1.0, -1.0]))[None, :, None].repeat(len(s), axis=0)
+    m = s[:, None, None] * np.eye(n)[None] - cm.A[None]
+    sol = np.linalg.solve(m, np.concatenate([rhs_road, rhs_force], axis=2))  # (f, n, 2)
+    g_road, g_force = sol[:, :, 0], sol[:, :, 1]
+    acc_road = g_road @ cm.acc_x + zvec @ cm.acc_z + s * (zvec @ cm.acc_s)
+    acc_force = g_force @ cm.acc_x + cm.acc_F @ np.array([1.0, -1.0])
+    loop = kp * np.exp(-delay_s * s) / (1.0 + pcfg.inverter.torque_tau_ms * 1e-3 * s)
+    f_xf = -loop * g_road[:, cm.i_imu_z] / (1.0 + loop * g_force[:, cm.i_imu_z])
+    return acc_road, acc_road + acc_force * f_xf
+
+
+def predicted_plant_decrease(pcfg, k: float, speed_mps: float, kp: float, delay_s: float, rms_band_hz: float) -> dict:
+    """a_w decrease (and RMS change over 0..rms_band_hz) predicted for the plant simulator's model."""
+    grids = Grids.default()
+    f = grids.aw_f_hz
+    road = iso8608.road_psd_temporal(f, k, speed_mps)
+    h_o, h_c = plant_closed_loop_accel_response(pcfg, f, speed_mps, kp, delay_s)
+    aw_o = iso2631.aw_from_psd(f, np.abs(h_o) ** 2 * road)
+    aw_c = iso2631.aw_from_psd(f, np.abs(h_c) ** 2 * road)
+    fr = rms_grid_hz(rms_band_hz)
+    road_r = iso8608.road_psd_temporal(fr, k, speed_mps)
+    r_o, r_c = (math.sqrt(float(np.trapezoid(np.abs(h) ** 2 * road_r, fr)))
+                for h in plant_closed_loop_accel_response(pcfg, fr, speed_mps, kp, delay_s))
+    return {"aw_open_mps2": float(aw_o), "aw_closed_mps2": float(aw_c), "aw_decrease_pct": 100.0 * (1 - aw_c / aw_o),
+            "rms_open_mps2": r_o, "rms_closed_mps2": r_c, "rms_change_pct": 100.0 * (r_c / r_o - 1.0)}
