@@ -70,7 +70,8 @@ frame = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=int(__import__("os").environ.get("RB_FUZZ_EXAMPLES", "300")), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.lists(frame, max_size=4), min_size=1, max_size=160))
 def test_any_frames_keep_torque_within_limits_and_mirrored(cycles):
     clock = Clock()
