@@ -276,7 +276,7 @@ def _parse_table(path: Path, est: EstimatorCal) -> EstimatorCal:
 
 def validate(cal: Calibration, require_table: bool = True) -> None:
     """Cross-parameter checks (single-value bounds are checked while parsing)."""
-    c, lim, mon, g, rc, est = cal.control, cal.limits, cal.monitor, cal.gain, cal.road_class, cal.estimator
+    c, lim, g, est = cal.control, cal.limits, cal.gain, cal.estimator
     if not PERIOD_MS_MIN <= c.period_ms <= PERIOD_MS_MAX:
         raise CalibrationError("control.period_ms", f"in [{PERIOD_MS_MIN}, {PERIOD_MS_MAX}]", c.period_ms)
     if not lim.torque_cont_nm < lim.torque_peak_nm:
