@@ -348,12 +348,19 @@ def _check_withdrawal(m: Monitor, before: int) -> tuple[float, float]:
     return measured, bound_s
 
 
-def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
-    s, m = system, system.monitor
+def _wait_for_actuation(s) -> int:
+    """Wait until the plant talks and the controller requests >= 1 Nm; returns the monitor mark."""
+    m = s.monitor
     before = m.mark()
     m.wait_until(lambda: m.last("RB_IMU", before) is not None
                  and max(v for _, v in torque_requests(m.frames())[-50:]) >= 1.0, 5.0, s.group,
                  "a nonzero torque request")
+    return before
+
+
+def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
+    s, m = system, system.monitor
+    before = _wait_for_actuation(s)
     # Frozen for half the latch window: a recoverable outage (FAULT would latch after
     # imu_timeout_cycles + fault_latch_cycles periods without IMU data).
     outage_s = 0.5 * CAL.monitor.fault_latch_cycles * PERIOD_S
@@ -378,10 +385,7 @@ def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
 
 def test_plant_sigterm_controller_stays_degraded_then_plant_restart_rearms(system):
     s, m = system, system.monitor
-    before = m.mark()
-    m.wait_until(lambda: m.last("RB_IMU", before) is not None
-                 and max(v for _, v in torque_requests(m.frames())[-50:]) >= 1.0, 5.0, s.group,
-                 "a nonzero torque request")
+    before = _wait_for_actuation(s)
     s.stop_plant_summary()  # SIGTERM: the plant finishes its step and exits; IMU frames stop
     # Dead for longer than the latch window of a data fault: a silent peer must never latch FAULT
     # (firmware_py/safety.py LATCHING excludes timeouts), so a restarted plant re-arms alone.
