@@ -168,3 +168,11 @@ def test_busload_json_dash_writes_stdout(tmp_path, monkeypatch, capsys):
     assert 0 < report["total_pct"] < 100
     assert "total" in captured.err  # the table went to stderr
     assert not (tmp_path / "-").exists()
+
+
+def test_hil_refuses_an_unknown_configured_interface_instead_of_ignoring_it(no_can_config, monkeypatch, capsys):
+    # A configured bus wins over the embedded one; a misspelt one must not silently fall back to it.
+    monkeypatch.setenv("CAN_INTERFACE", "nosuchbus")
+    assert main(["hil", "--seconds", "4", "-q", "--json", str(no_can_config / "h.json")]) == 2
+    err = _one_line_error(capsys)
+    assert "nosuchbus" in err and not (no_can_config / "h.json").exists()

@@ -229,13 +229,22 @@ class HilConfig:
 
 
 def configured_bus() -> tuple[str | None, str | None]:
-    """The bus python-can's own configuration names (env or config file), or (None, None)."""
-    try:
-        import can.util
+    """The bus python-can's own configuration names (env or config file), or (None, None).
 
-        cfg = can.util.load_config()
-    except Exception:  # no configuration at all
+    A configuration naming an interface python-can does not know is an error, not "no bus": the
+    user meant a bus, and silently starting the embedded one instead would hide that.
+    """
+    import can.util
+
+    from rideblend.record import configured_interface
+
+    name = configured_interface()
+    if name is None:
         return None, None
+    try:
+        cfg = can.util.load_config()
+    except can.CanInterfaceNotImplementedError as exc:
+        raise OptionError(f"CAN interface {name!r} from python-can's configuration: {exc}") from exc
     return cfg.get("interface"), cfg.get("channel")
 
 

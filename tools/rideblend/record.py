@@ -34,7 +34,7 @@ NO_INTERFACE_HINT = ("pass -i/--interface and -c/--channel, or set CAN_INTERFACE
                      "config file (e.g. rideblend bus, then -i rideblend -c 127.0.0.1:29536)")
 
 
-def _configured_interface() -> str | None:
+def configured_interface() -> str | None:
     """The interface named by python-can's own sources (can.rc, env, config files), or None."""
     for source in (can.rc, can.util.load_environment_config(), can.util.load_file_config()):
         name = source.get("interface") or source.get("bustype")
@@ -58,7 +58,7 @@ def open_bus(interface: str | None, channel: str | None, **kwargs) -> can.BusABC
     try:
         can.util.load_config(config=dict(cfg))  # what can.Bus would resolve, without opening anything
     except can.CanInterfaceNotImplementedError as exc:
-        configured = _configured_interface()
+        configured = configured_interface()
         if configured is None:
             raise ValueError(f"no CAN interface configured: {NO_INTERFACE_HINT}") from None
         raise ValueError(f"CAN interface {configured!r} from python-can's configuration: {exc}") from exc
