@@ -41,7 +41,7 @@ import can
 
 from firmware_py import core
 from firmware_py.calibration import Calibration
-from firmware_py.codec import Codec, DecodeFault, default_codec
+from rideblend_dbc.codec import Codec, DecodeFault, default_codec
 from firmware_py.safety import STATE_NAMES, tx_allowed
 
 log = logging.getLogger(__name__)

@@ -49,8 +49,8 @@ from typing import Any
 import numpy as np
 from scipy import linalg, signal
 
-from firmware_py import e2e
-from firmware_py.codec import DecodeFault, Decoded
+from rideblend_dbc import e2e
+from rideblend_dbc.codec import DecodeFault, Decoded
 from plant_sim import iso8608
 from plant_sim.vehicle import GRAVITY_MPS2, VehicleParams, load_vehicle_params, state_space
 
@@ -684,7 +684,7 @@ class Inverter:
     """One Elaphe L1500 inverter (pure; time is passed in as ``now_ns``).
 
     Requests: :meth:`receive` (a decoded CAN frame: CRC/DLC/range via the codec, alive counter via
-    :func:`firmware_py.e2e.check_counter`, SNA) or :meth:`accept` (an already checked request, SIL).
+    :func:`rideblend_dbc.e2e.check_counter`, SNA) or :meth:`accept` (an already checked request, SIL).
     :meth:`step` then runs one period: thermal model -> TqAvail, state machine, target (rate
     limit, then the thermal limit; ramp to zero on timeout/over-temperature, zero when disabled),
     first-order lag. ``start_nm``/``target_nm`` describe the period for the body model,

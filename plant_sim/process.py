@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from plant_sim import iso8608
 from plant_sim import plant as pm
 

@@ -11,9 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import rideblend_dbc
-from firmware_py import codec as codec_mod
-from firmware_py import e2e
-from firmware_py.codec import Codec, DecodeFault, Msg, SignalRangeError, SignalSetError, UnknownMessageError
+from rideblend_dbc import codec as codec_mod
+from rideblend_dbc import e2e
+from rideblend_dbc.codec import Codec, DecodeFault, Msg, SignalRangeError, SignalSetError, UnknownMessageError
 
 # The frame contract (dbc_contract.md), written out independently of the DBC on purpose.
 CONTRACT = {

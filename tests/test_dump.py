@@ -11,7 +11,7 @@ import can
 import pytest
 
 import rideblend_dbc
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from rideblend import dump
 
 IMU = {"RB_IMU_Status": "OK", "RB_IMU_ZbDdot": -1.5, "RB_IMU_PitchRate": math.nan}

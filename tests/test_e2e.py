@@ -7,8 +7,8 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given
 from hypothesis import strategies as st
 
-from firmware_py import e2e
-from firmware_py.e2e import E2EStatus
+from rideblend_dbc import e2e
+from rideblend_dbc.e2e import E2EStatus
 
 
 def test_crc8h2f_published_check_value():

@@ -13,7 +13,7 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from firmware_py.runner import Runner
 from test_firmware_support import default_cal
 

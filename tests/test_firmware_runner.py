@@ -6,7 +6,7 @@ import itertools
 import can
 import pytest
 
-from firmware_py.codec import default_codec
+from rideblend_dbc.codec import default_codec
 from firmware_py.runner import Runner
 from test_firmware_support import cal_with, default_cal
 
@@ -40,7 +40,7 @@ class Plant:
     """Sends well-formed sensor frames (its own Codec instance: its own alive counters)."""
 
     def __init__(self, bus: can.BusABC) -> None:
-        from firmware_py.codec import Codec
+        from rideblend_dbc.codec import Codec
         self.bus = bus
         self.codec = Codec()
         self.n = 0
@@ -247,7 +247,7 @@ def test_lockstep_silence_guard_steps_without_imu():
     ctrl_bus, plant_bus = buses()
     cal = default_cal()
     clock = FakeClock()
-    from firmware_py.codec import Codec
+    from rideblend_dbc.codec import Codec
 
     imu = can.Message(arbitration_id=0x0A0, is_extended_id=False, data=Codec().encode(
         "RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.1, "RB_IMU_PitchRate": 0.0}))
@@ -292,7 +292,7 @@ def _imu_msg(counter_codec):
 def test_imu_trigger_runs_one_cycle_per_frame_at_once():
     ctrl_bus, plant_bus = buses()
     clock = FakeClock()
-    from firmware_py.codec import Codec
+    from rideblend_dbc.codec import Codec
 
     codec = Codec()
     t0 = clock.t

@@ -17,7 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from rideblend import hil, vbus
 
 pytestmark = pytest.mark.hil

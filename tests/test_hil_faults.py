@@ -22,9 +22,9 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_py import e2e
+from rideblend_dbc import e2e
 from firmware_py.calibration import load_calibration
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from plant_sim.plant import load_plant_config
 from rideblend import hil, vbus
 

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from plant_sim import iso2631, iso8608
 from plant_sim import plant as pm
 from plant_sim.vehicle import GRAVITY_MPS2, plant_state_space

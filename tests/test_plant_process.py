@@ -10,7 +10,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_py.codec import Codec
+from rideblend_dbc.codec import Codec
 from plant_sim import process
 from rideblend import vbus
 

@@ -24,9 +24,9 @@ from typing import Any, TextIO
 
 import can
 
-from firmware_py import e2e
-from firmware_py.codec import Codec, DecodeFault
-from firmware_py.e2e import E2EStatus
+from rideblend_dbc import e2e
+from rideblend_dbc.codec import Codec, DecodeFault
+from rideblend_dbc.e2e import E2EStatus
 
 log = logging.getLogger(__name__)
 

@@ -388,7 +388,7 @@ def analyze_log(path: Path) -> LogStats:
     """Decode a candump log with the DBC and measure what the HIL report needs."""
     import can
 
-    from firmware_py.codec import Codec
+    from rideblend_dbc.codec import Codec
     from rideblend.busload import frame_bits_worst
 
     codec = Codec()

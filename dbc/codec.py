@@ -29,7 +29,7 @@ from typing import Any
 
 import cantools
 
-from firmware_py import e2e
+from rideblend_dbc import e2e
 
 __all__ = [
     "Codec",
@@ -124,7 +124,7 @@ class Decoded:
     ``e2e_ok`` is None for frames without E2E. ``fault``/``error`` are None when the
     frame decoded cleanly; on a bad CRC or range fault ``signals`` are still filled (for
     display), but a controller must not use them. Counter sequence (repeated/skipped) is
-    the receiver's business: :func:`firmware_py.e2e.check_counter`.
+    the receiver's business: :func:`rideblend_dbc.e2e.check_counter`.
     """
 
     frame_id: int
