@@ -1,7 +1,8 @@
 """The one place where rideblend CAN frames are built and parsed, by signal name, from the DBC.
 
-Used by the firmware shell, the plant process and the tools. Frames are packed by
-cantools (no hand-written byte layouts); this module adds what the DBC alone does not do:
+Used by the firmware shell, the plant process and the tools (as opendbc keeps its packer beside its
+DBCs). Frames are packed by cantools (no hand-written byte layouts); this module adds what the DBC
+alone does not do:
 
 * E2E frames (those with an ``E2EDataIDBase`` attribute, and ``<Msg>_CRC`` /
   ``<Msg>_Counter`` signals) get their alive counter and Profile 2 CRC filled in here, and only here.
@@ -12,9 +13,11 @@ cantools (no hand-written byte layouts); this module adds what the DBC alone doe
   garbage: unknown ID, wrong DLC, bad CRC and out-of-range values are reported in the
   returned :class:`Decoded` so that the caller can count them.
 
-Frame IDs, names and cycle times are derived from the DBC: ``Codec.frame_ids`` etc., or the
-module attributes :data:`FRAME_IDS`, :data:`FRAME_NAMES`, :data:`CYCLE_MS`, :data:`DLC`
-(loaded lazily from the default DBC on first access; importing this module reads no file).
+Frame IDs, names, cycle times and the bit rate are derived from the DBC: ``Codec.frame_ids``,
+``Codec.bitrate_bps`` etc., or the module attributes :data:`FRAME_IDS`, :data:`FRAME_NAMES`,
+:data:`CYCLE_MS`, :data:`DLC` (loaded lazily from the default DBC on first access; importing this
+module reads no file). So are the signal ranges a sender clamps to (:meth:`Codec.clip`) and the
+frames a node may send (:meth:`Codec.sent_by`, the controller's transmit allow-list).
 """
 from __future__ import annotations
 
@@ -181,6 +184,8 @@ class MessageSpec:
     crc_signal: str | None
     counter_signal: str | None
     comment: str | None
+    #: DBC nodes that transmit this message (``BO_ ... SENDER``)
+    senders: tuple[str, ...]
     message: Any  # cantools Message (kept for its compiled bit packer)
 
 
@@ -219,6 +224,7 @@ class Codec:
         self._by_name: dict[str, MessageSpec] = {s.name: s for s in specs}
         self._by_id: dict[int, MessageSpec] = {s.frame_id: s for s in specs}
         self._tx_counter: dict[str, int] = {s.name: 0 for s in specs if s.e2e_base is not None}
+        self._signals: dict[str, SignalSpec] = {sig.name: sig for s in specs for sig in s.signals}
         #: message name -> frame ID
         self.frame_ids: Mapping[str, int] = MappingProxyType({s.name: s.frame_id for s in specs})
         #: frame ID -> message name
@@ -283,7 +289,7 @@ class Codec:
             e2e_base=e2e_base, signals=tuple(sigs),
             crc_signal=crc_name if e2e_base is not None else None,
             counter_signal=ctr_name if e2e_base is not None else None,
-            comment=msg.comment, message=msg,
+            comment=msg.comment, senders=tuple(msg.senders), message=msg,
         )
 
     # ------------------------------------------------------------ lookups
@@ -298,6 +304,31 @@ class Codec:
     def signal_names(self, name: str) -> tuple[str, ...]:
         """Application signal names of a message (what :meth:`encode` wants), DBC order."""
         return tuple(s.name for s in self.spec(name).signals)
+
+    def signal(self, name: str) -> SignalSpec:
+        """The :class:`SignalSpec` of an application signal (``UnknownMessageError`` if none)."""
+        sig = self._signals.get(name)
+        if sig is None:
+            raise UnknownMessageError(f"signal {name!r} is not in {self.dbc_path.name}")
+        return sig
+
+    def clip(self, signal: str, value: float) -> float:
+        """``value`` limited to the DBC range of ``signal``, so a sender never hand-types a range.
+
+        NaN passes unchanged (it encodes as the signal's SNA value, or is refused where there is none).
+        """
+        sig = self._signals.get(signal)
+        if sig is None:
+            raise UnknownMessageError(f"signal {signal!r} is not in {self.dbc_path.name}")
+        if value < sig.minimum:
+            return sig.minimum
+        if value > sig.maximum:
+            return sig.maximum
+        return value
+
+    def sent_by(self, node: str) -> frozenset[int]:
+        """Frame IDs the DBC lets ``node`` transmit (its ``BO_`` sender entries): a transmit allow-list."""
+        return frozenset(s.frame_id for s in self._by_name.values() if node in s.senders)
 
     def next_counter(self, name: str) -> int:
         """Alive counter the next :meth:`encode` of ``name`` (with ``counter=None``) will use."""

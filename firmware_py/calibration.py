@@ -4,100 +4,49 @@ The default file is ``firmware_py/calibration.toml``; the road-estimator band-pa
 ``rms_ref(speed, Kp)`` table live in a generated companion file (``estimator_table.toml``,
 written by ``rideblend calibrate``) referenced from ``[estimator] table_file``.
 
-Everything is validated at load. A violation raises :class:`CalibrationError` (a
-``ValueError``) whose message names the parameter, the bound and the offending value, so the
-firmware loops never have to re-check a calibration value.
+Everything is validated at load with the contract's one reader (:mod:`rideblend_dbc.config`):
+each field carries its bound, torque limits are bounded by the motor's ratings
+(:mod:`rideblend_dbc.hardware`) and signal-carried values by their DBC ranges. A violation raises
+:class:`CalibrationError` (a ``ValueError``) naming the file, the parameter, the value and the
+bound, so the firmware loops never have to re-check a calibration value.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+
+from rideblend_dbc.codec import default_codec
+from rideblend_dbc.config import (ConfigError, check, choice, fail, from_table, integer, load_toml, number, recheck,
+                                  text, vector)
+from rideblend_dbc.enums import GAIN_MODES, RoadClass
+from rideblend_dbc.hardware import motor
 
 #: Default calibration file shipped with the package.
 DEFAULT_CALIBRATION_PATH = Path(__file__).with_name("calibration.toml")
 
-GAIN_MODES = ("fixed", "table", "budget")
-#: Numeric code of each gain mode as sent in RB_Status_GainMode.
-GAIN_MODE_CODE = {"fixed": 0, "table": 1, "budget": 2}
-
-#: Allowed control periods (ms), from the task: 1..10 ms.
+#: Control periods (ms) the firmware runs at: 1..10 ms (at 1 ms the cyclic frames load the
+#: 500 kbit/s bus to 78.5 %, `rideblend busload --period-ms 1`). The one definition of the range.
 PERIOD_MS_MIN = 1.0
 PERIOD_MS_MAX = 10.0
 
+#: ISO 8608 classes A..H have 7 boundaries.
+N_ROAD_CLASS_BOUNDARIES = len([c for c in RoadClass if c is not RoadClass.UNKNOWN]) - 1
 
-class CalibrationError(ValueError):
+
+class CalibrationError(ConfigError):
     """A calibration value is missing, of the wrong type or outside its bound."""
 
-    def __init__(self, parameter: str, bound: str, value: Any) -> None:
-        super().__init__(f"calibration parameter {parameter} = {value!r} violates {bound}")
-        self.parameter = parameter
-        self.bound = bound
-        self.value = value
 
-
-def _num(section: dict, sec: str, key: str, lo: float | None = None, hi: float | None = None,
-         lo_open: bool = False) -> float:
-    name = f"{sec}.{key}"
-    if key not in section:
-        raise CalibrationError(name, "required (missing)", None)
-    v = section[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise CalibrationError(name, "must be a number", v)
-    v = float(v)
-    if not math.isfinite(v):
-        raise CalibrationError(name, "must be finite", v)
-    if lo is not None:
-        if lo_open and not v > lo:
-            raise CalibrationError(name, f"> {lo}", v)
-        if not lo_open and v < lo:
-            raise CalibrationError(name, f">= {lo}", v)
-    if hi is not None and v > hi:
-        raise CalibrationError(name, f"<= {hi}", v)
-    return v
-
-
-def _int(section: dict, sec: str, key: str, lo: int, hi: int) -> int:
-    name = f"{sec}.{key}"
-    if key not in section:
-        raise CalibrationError(name, "required (missing)", None)
-    v = section[key]
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise CalibrationError(name, "must be an integer", v)
-    if not lo <= v <= hi:
-        raise CalibrationError(name, f"in [{lo}, {hi}]", v)
-    return v
-
-
-def _vec(section: dict, sec: str, key: str, min_len: int = 1, increasing: bool = False,
-         lo: float | None = None) -> tuple[float, ...]:
-    name = f"{sec}.{key}"
-    if key not in section:
-        raise CalibrationError(name, "required (missing)", None)
-    v = section[key]
-    if not isinstance(v, list) or len(v) < min_len:
-        raise CalibrationError(name, f"a list of >= {min_len} numbers", v)
-    out = []
-    for i, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
-            raise CalibrationError(f"{name}[{i}]", "a finite number", x)
-        if lo is not None and x < lo:
-            raise CalibrationError(f"{name}[{i}]", f">= {lo}", x)
-        out.append(float(x))
-    if increasing:
-        for i in range(1, len(out)):
-            if not out[i] > out[i - 1]:
-                raise CalibrationError(f"{name}[{i}]", f"strictly increasing (> {out[i - 1]})", out[i])
-    return tuple(out)
+def _dbc_max(signal: str):
+    """A bound read from the DBC: the largest value ``signal`` can carry."""
+    return lambda _values: default_codec().signal(signal).maximum
 
 
 @dataclass(frozen=True)
 class ControlCal:
-    period_ms: float
-    wheel_radius_m: float
+    period_ms: float = field(metadata=number(PERIOD_MS_MIN, PERIOD_MS_MAX))
+    wheel_radius_m: float = field(metadata=number(0.1, 1.0))
 
     @property
     def period_s(self) -> float:
@@ -108,11 +57,13 @@ class ControlCal:
 class LimitsCal:
     """Per-motor torque limits (Nm) and the I^2t thermal budget."""
 
-    torque_peak_nm: float
-    torque_cont_nm: float
-    peak_duration_s: float
-    thermal_recover_fraction: float
-    max_torque_rate_nm_per_s: float
+    torque_peak_nm: float = field(metadata=number(0.0, lambda v: motor().peak_torque_nm, lo_open=True,
+                                                  why="the motor's peak torque, dbc/hardware.toml"))
+    torque_cont_nm: float = field(metadata=number(0.0, lambda v: motor().continuous_torque_nm, lo_open=True,
+                                                  why="the motor's continuous torque, dbc/hardware.toml"))
+    peak_duration_s: float = field(metadata=number(0.0, 600.0, lo_open=True))
+    thermal_recover_fraction: float = field(metadata=number(0.0, 0.99))
+    max_torque_rate_nm_per_s: float = field(metadata=number(0.0, 1e7, lo_open=True))
 
     @property
     def thermal_budget_nm2s(self) -> float:
@@ -124,36 +75,38 @@ class LimitsCal:
 class MonitorCal:
     """Input plausibility, timeouts (in control cycles) and fault-latching thresholds."""
 
-    imu_timeout_cycles: int
-    speed_timeout_cycles: int
-    inverter_timeout_cycles: int
-    recovery_good_frames: int
-    recovery_good_frames_slow: int
-    counter_max_jump: int
-    frozen_frames: int
-    zb_ddot_max_mps2: float
-    speed_min_mps: float
-    speed_hysteresis_mps: float
-    fault_latch_cycles: int
-    max_consecutive_overruns: int
+    imu_timeout_cycles: int = field(metadata=integer(1, 10_000))
+    speed_timeout_cycles: int = field(metadata=integer(1, 10_000))
+    inverter_timeout_cycles: int = field(metadata=integer(1, 10_000))
+    recovery_good_frames: int = field(metadata=integer(1, 100_000))
+    recovery_good_frames_slow: int = field(metadata=integer(1, 100_000))
+    counter_max_jump: int = field(metadata=integer(1, 14))
+    frozen_frames: int = field(metadata=integer(2, 100_000))
+    zb_ddot_max_mps2: float = field(metadata=number(0.0, _dbc_max("RB_IMU_ZbDdot"), lo_open=True,
+                                                    why="the range of RB_IMU_ZbDdot"))
+    speed_min_mps: float = field(metadata=number(0.0, _dbc_max("ESC_VehSpeed_Speed")))
+    speed_hysteresis_mps: float = field(metadata=number(0.0, 10.0))
+    fault_latch_cycles: int = field(metadata=integer(1, 10_000_000))
+    max_consecutive_overruns: int = field(metadata=integer(1, 10_000))
 
 
 @dataclass(frozen=True)
 class GainCal:
-    mode: str
-    table_k: tuple[float, ...]
-    table_kp: tuple[float, ...]
-    budget_kp_times_2k: float
-    kp_min: float
-    kp_max: float
-    kp_initial: float
-    kp_rate_kg_per_s: float
+    mode: str = field(metadata=choice(GAIN_MODES))
+    table_k: tuple[float, ...] = field(metadata=vector(1, increasing=True))
+    table_kp: tuple[float, ...] = field(metadata=vector(1, lo=0.0))
+    budget_kp_times_2k: float = field(metadata=number(0.0, 1e6, lo_open=True))
+    kp_min: float = field(metadata=number(0.0, _dbc_max("RB_Status_Kp")))
+    kp_max: float = field(metadata=number(0.0, _dbc_max("RB_Status_Kp"), lo_open=True,
+                                          why="the range of RB_Status_Kp"))
+    kp_initial: float = field(metadata=number(0.0, lambda v: v["kp_max"], why="<= gain.kp_max"))
+    kp_rate_kg_per_s: float = field(metadata=number(0.0, 1e6, lo_open=True))
 
 
 @dataclass(frozen=True)
 class RoadClassCal:
-    boundaries_k: tuple[float, ...]
-    hysteresis_k: float
+    boundaries_k: tuple[float, ...] = field(metadata=vector(N_ROAD_CLASS_BOUNDARIES, increasing=True))
+    hysteresis_k: float = field(metadata=number(0.0, 0.49))
 
 
 @dataclass(frozen=True)
@@ -171,13 +124,14 @@ class EstimatorDesign:
 
 @dataclass(frozen=True)
 class EstimatorCal:
-    window_s: float
-    min_fill_s: float
-    band_lo_hz: float
-    band_hi_hz: float
-    k_hat_min: float
-    k_hat_max: float
-    table_file: str
+    window_s: float = field(metadata=number(0.05, 60.0))
+    min_fill_s: float = field(metadata=number(0.0, lambda v: v["window_s"], why="<= estimator.window_s"))
+    band_lo_hz: float = field(metadata=number(0.0, 500.0, lo_open=True))
+    band_hi_hz: float = field(metadata=number(0.0, 500.0, lo_open=True))
+    k_hat_min: float = field(metadata=number(0.0, _dbc_max("RB_Status_KHat")))
+    k_hat_max: float = field(metadata=number(0.0, _dbc_max("RB_Status_KHat"), why="the range of RB_Status_KHat"))
+    table_file: str = field(metadata=text())
+    # from the table file, not from [estimator]
     speed_bp_mps: tuple[float, ...] = ()
     kp_bp: tuple[float, ...] = ()
     designs: tuple[EstimatorDesign, ...] = ()
@@ -189,8 +143,13 @@ class EstimatorCal:
                 return d
         have = ", ".join(f"{d.period_ms:g}" for d in self.designs) or "none"
         raise CalibrationError(
-            "estimator.table_file designs", f"one for period_ms={period_ms:g} (have: {have}; "
-            "run `rideblend calibrate --periods-ms ...`)", period_ms)
+            "estimator.table_file designs", period_ms, f"one for period_ms={period_ms:g} (have: {have}; "
+            "run `rideblend calibrate --periods-ms ...`)")
+
+
+#: Sections of a calibration file, in file order: section name -> dataclass.
+SECTIONS = {"control": ControlCal, "limits": LimitsCal, "monitor": MonitorCal, "gain": GainCal,
+            "road_class": RoadClassCal, "estimator": EstimatorCal}
 
 
 @dataclass(frozen=True)
@@ -213,98 +172,88 @@ class Calibration:
             cal = dataclasses.replace(cal, gain=dataclasses.replace(cal.gain, mode=gain_mode))
         if kp_initial is not None:
             cal = dataclasses.replace(cal, gain=dataclasses.replace(cal.gain, kp_initial=float(kp_initial)))
+        for name in SECTIONS:
+            recheck(getattr(cal, name), section=name, error=CalibrationError)
         validate(cal, require_table=bool(cal.estimator.designs))
         return cal
 
 
-def _section(doc: dict, name: str) -> dict:
-    sec = doc.get(name)
-    if not isinstance(sec, dict):
-        raise CalibrationError(f"[{name}]", "required table (missing)", None)
-    return sec
+_STABLE_BIQUAD = "a stable section [b0, b1, b2, a1, a2] (|a2| < 1, |a1| < 1 + a2)"
 
 
 def _parse_table(path: Path, est: EstimatorCal) -> EstimatorCal:
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError("estimator.table_file", "an existing file (run `rideblend calibrate`)",
-                               str(path)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CalibrationError("estimator.table_file", f"valid TOML ({exc})", str(path)) from None
+    doc = load_toml(path, CalibrationError, hint=" (run `rideblend calibrate`)")
     sec = "estimator_table"
-    speed_bp = _vec(doc, sec, "speed_bp_mps", 2, increasing=True, lo=0.0)
-    kp_bp = _vec(doc, sec, "kp_bp", 2, increasing=True, lo=0.0)
+
+    def get(key: str, meta: dict, table: dict = doc, prefix: str = sec):
+        return check(meta, f"{prefix}.{key}", table.get(key), error=CalibrationError, file=path)
+
+    speed_bp = get("speed_bp_mps", vector(2, increasing=True, lo=0.0))
+    kp_bp = get("kp_bp", vector(2, increasing=True, lo=0.0))
     for key, want in (("band_lo_hz", est.band_lo_hz), ("band_hi_hz", est.band_hi_hz)):
-        got = _num(doc, sec, key)
+        got = get(key, number())
         if abs(got - want) > 1e-9:
-            raise CalibrationError(f"{sec}.{key}", f"== estimator.{key} ({want}); regenerate with "
-                                   "`rideblend calibrate`", got)
+            fail(CalibrationError, f"{sec}.{key}", got, f"== estimator.{key} ({want}); regenerate with "
+                 "`rideblend calibrate`", path)
     designs_raw = doc.get("design")
     if not isinstance(designs_raw, list) or not designs_raw:
-        raise CalibrationError(f"{sec}.design", "a non-empty array of tables", designs_raw)
+        fail(CalibrationError, f"{sec}.design", designs_raw, "a non-empty array of tables", path)
     designs = []
     for n, d in enumerate(designs_raw):
         dsec = f"{sec}.design[{n}]"
-        period = _num(d, dsec, "period_ms", PERIOD_MS_MIN, PERIOD_MS_MAX)
+        period = get("period_ms", number(PERIOD_MS_MIN, PERIOD_MS_MAX), d, dsec)
         sos_raw = d.get("sos")
         if not isinstance(sos_raw, list) or not sos_raw:
-            raise CalibrationError(f"{dsec}.sos", "a non-empty list of [b0, b1, b2, a1, a2]", sos_raw)
+            fail(CalibrationError, f"{dsec}.sos", sos_raw, "a non-empty list of [b0, b1, b2, a1, a2]", path)
         sos = []
         for i, row in enumerate(sos_raw):
-            vals = _vec({"r": row}, f"{dsec}.sos[{i}]", "r", 5)
-            if len(vals) != 5:
-                raise CalibrationError(f"{dsec}.sos[{i}]", "exactly 5 coefficients [b0, b1, b2, a1, a2]", row)
-            b0, b1, b2, a1, a2 = vals
-            # Biquad stability triangle: |a2| < 1 and |a1| < 1 + a2.
-            if not (abs(a2) < 1.0 and abs(a1) < 1.0 + a2):
-                raise CalibrationError(f"{dsec}.sos[{i}]", "a stable section (|a2| < 1, |a1| < 1 + a2)", row)
+            vals = check(vector(5), f"{dsec}.sos[{i}]", row, error=CalibrationError, file=path)
+            # Exactly 5 coefficients, inside the biquad stability triangle |a2| < 1, |a1| < 1 + a2.
+            if len(vals) != 5 or not (abs(vals[4]) < 1.0 and abs(vals[3]) < 1.0 + vals[4]):
+                fail(CalibrationError, f"{dsec}.sos[{i}]", row, _STABLE_BIQUAD, path)
             sos.append(vals)
         rms_raw = d.get("rms_ref")
         if not isinstance(rms_raw, list) or len(rms_raw) != len(speed_bp):
-            raise CalibrationError(f"{dsec}.rms_ref", f"{len(speed_bp)} rows (one per speed breakpoint)",
-                                   rms_raw)
+            fail(CalibrationError, f"{dsec}.rms_ref", rms_raw, f"{len(speed_bp)} rows (one per speed breakpoint)", path)
         rows = []
         for i, row in enumerate(rms_raw):
-            vals = _vec({"r": row}, f"{dsec}.rms_ref[{i}]", "r", len(kp_bp))
+            vals = check(vector(len(kp_bp), lo=0.0), f"{dsec}.rms_ref[{i}]", row, error=CalibrationError, file=path)
             if len(vals) != len(kp_bp) or min(vals) <= 0.0:
-                raise CalibrationError(f"{dsec}.rms_ref[{i}]", f"{len(kp_bp)} positive values", row)
+                fail(CalibrationError, f"{dsec}.rms_ref[{i}]", row, f"{len(kp_bp)} positive values", path)
             rows.append(vals)
         designs.append(EstimatorDesign(period, tuple(sos), tuple(rows)))
     return dataclasses.replace(est, speed_bp_mps=speed_bp, kp_bp=kp_bp, designs=tuple(designs))
 
 
 def validate(cal: Calibration, require_table: bool = True) -> None:
-    """Cross-parameter checks (single-value bounds are checked while parsing)."""
+    """Checks across parameters (each parameter's own bound is checked while reading it)."""
     c, lim, g, est = cal.control, cal.limits, cal.gain, cal.estimator
-    if not PERIOD_MS_MIN <= c.period_ms <= PERIOD_MS_MAX:
-        raise CalibrationError("control.period_ms", f"in [{PERIOD_MS_MIN}, {PERIOD_MS_MAX}]", c.period_ms)
+    file = cal.source or None
+
+    def bad(key: str, value, bound: str) -> None:
+        fail(CalibrationError, key, value, bound, file)
+
     if not lim.torque_cont_nm < lim.torque_peak_nm:
-        raise CalibrationError("limits.torque_cont_nm", f"< limits.torque_peak_nm ({lim.torque_peak_nm})",
-                               lim.torque_cont_nm)
-    if g.mode not in GAIN_MODES:
-        raise CalibrationError("gain.mode", f"one of {GAIN_MODES}", g.mode)
+        bad("limits.torque_cont_nm", lim.torque_cont_nm, f"< limits.torque_peak_nm ({lim.torque_peak_nm})")
     if len(g.table_k) != len(g.table_kp):
-        raise CalibrationError("gain.table_kp", f"same length as gain.table_k ({len(g.table_k)})", g.table_kp)
+        bad("gain.table_kp", g.table_kp, f"the same length as gain.table_k ({len(g.table_k)})")
     if not g.kp_min <= g.kp_max:
-        raise CalibrationError("gain.kp_min", f"<= gain.kp_max ({g.kp_max})", g.kp_min)
-    if not 0.0 <= g.kp_initial <= g.kp_max:
-        raise CalibrationError("gain.kp_initial", f"in [0, gain.kp_max={g.kp_max}]", g.kp_initial)
+        bad("gain.kp_min", g.kp_min, f"<= gain.kp_max ({g.kp_max})")
     for i, kp in enumerate(g.table_kp):
         if not g.kp_min <= kp <= g.kp_max:
-            raise CalibrationError(f"gain.table_kp[{i}]", f"in [gain.kp_min={g.kp_min}, gain.kp_max={g.kp_max}]", kp)
+            bad(f"gain.table_kp[{i}]", kp, f"in [gain.kp_min={g.kp_min}, gain.kp_max={g.kp_max}]")
+    if len(cal.road_class.boundaries_k) != N_ROAD_CLASS_BOUNDARIES:
+        bad("road_class.boundaries_k", cal.road_class.boundaries_k,
+            f"exactly {N_ROAD_CLASS_BOUNDARIES} boundaries (A|B ... G|H)")
     if not est.band_lo_hz < est.band_hi_hz:
-        raise CalibrationError("estimator.band_lo_hz", f"< estimator.band_hi_hz ({est.band_hi_hz})", est.band_lo_hz)
+        bad("estimator.band_lo_hz", est.band_lo_hz, f"< estimator.band_hi_hz ({est.band_hi_hz})")
     nyquist = 0.5e3 / c.period_ms
     if not est.band_hi_hz < nyquist:
-        raise CalibrationError("estimator.band_hi_hz", f"< Nyquist of the control period ({nyquist:g} Hz)",
-                               est.band_hi_hz)
-    if not est.min_fill_s <= est.window_s:
-        raise CalibrationError("estimator.min_fill_s", f"<= estimator.window_s ({est.window_s})", est.min_fill_s)
+        bad("estimator.band_hi_hz", est.band_hi_hz, f"< the Nyquist frequency of the control period ({nyquist:g} Hz)")
     if not est.k_hat_min < est.k_hat_max:
-        raise CalibrationError("estimator.k_hat_min", f"< estimator.k_hat_max ({est.k_hat_max})", est.k_hat_min)
+        bad("estimator.k_hat_min", est.k_hat_min, f"< estimator.k_hat_max ({est.k_hat_max})")
     if est.window_s / c.period_s > 100_000:
-        raise CalibrationError("estimator.window_s", "<= 100000 control periods (ring buffer size)", est.window_s)
+        bad("estimator.window_s", est.window_s, "<= 100000 control periods (ring buffer size)")
     if require_table:
         est.design_for(c.period_ms)
 
@@ -316,80 +265,17 @@ def load_calibration(path: str | Path | None = None, require_table: bool = True)
     which generates it).
     """
     path = Path(path) if path is not None else DEFAULT_CALIBRATION_PATH
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError("calibration file", "an existing file", str(path)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CalibrationError("calibration file", f"valid TOML ({exc})", str(path)) from None
-
-    s = _section(doc, "control")
-    control = ControlCal(
-        period_ms=_num(s, "control", "period_ms", PERIOD_MS_MIN, PERIOD_MS_MAX),
-        wheel_radius_m=_num(s, "control", "wheel_radius_m", 0.1, 1.0),
-    )
-    s = _section(doc, "limits")
-    limits = LimitsCal(
-        torque_peak_nm=_num(s, "limits", "torque_peak_nm", 0.0, 3000.0, lo_open=True),
-        torque_cont_nm=_num(s, "limits", "torque_cont_nm", 0.0, 3000.0, lo_open=True),
-        peak_duration_s=_num(s, "limits", "peak_duration_s", 0.0, 600.0, lo_open=True),
-        thermal_recover_fraction=_num(s, "limits", "thermal_recover_fraction", 0.0, 0.99),
-        max_torque_rate_nm_per_s=_num(s, "limits", "max_torque_rate_nm_per_s", 0.0, 1e7, lo_open=True),
-    )
-    s = _section(doc, "monitor")
-    monitor = MonitorCal(
-        imu_timeout_cycles=_int(s, "monitor", "imu_timeout_cycles", 1, 10_000),
-        speed_timeout_cycles=_int(s, "monitor", "speed_timeout_cycles", 1, 10_000),
-        inverter_timeout_cycles=_int(s, "monitor", "inverter_timeout_cycles", 1, 10_000),
-        recovery_good_frames=_int(s, "monitor", "recovery_good_frames", 1, 100_000),
-        recovery_good_frames_slow=_int(s, "monitor", "recovery_good_frames_slow", 1, 100_000),
-        counter_max_jump=_int(s, "monitor", "counter_max_jump", 1, 14),
-        frozen_frames=_int(s, "monitor", "frozen_frames", 2, 100_000),
-        zb_ddot_max_mps2=_num(s, "monitor", "zb_ddot_max_mps2", 0.0, 65.0, lo_open=True),
-        speed_min_mps=_num(s, "monitor", "speed_min_mps", 0.0, 100.0),
-        speed_hysteresis_mps=_num(s, "monitor", "speed_hysteresis_mps", 0.0, 10.0),
-        fault_latch_cycles=_int(s, "monitor", "fault_latch_cycles", 1, 10_000_000),
-        max_consecutive_overruns=_int(s, "monitor", "max_consecutive_overruns", 1, 10_000),
-    )
-    s = _section(doc, "gain")
-    mode = s.get("mode")
-    if mode not in GAIN_MODES:
-        raise CalibrationError("gain.mode", f"one of {GAIN_MODES}", mode)
-    gain = GainCal(
-        mode=mode,
-        table_k=_vec(s, "gain", "table_k", 1, increasing=True),
-        table_kp=_vec(s, "gain", "table_kp", 1, lo=0.0),
-        budget_kp_times_2k=_num(s, "gain", "budget_kp_times_2k", 0.0, 1e6, lo_open=True),
-        kp_min=_num(s, "gain", "kp_min", 0.0, 6500.0),
-        kp_max=_num(s, "gain", "kp_max", 0.0, 6500.0, lo_open=True),
-        kp_initial=_num(s, "gain", "kp_initial", 0.0, 6500.0),
-        kp_rate_kg_per_s=_num(s, "gain", "kp_rate_kg_per_s", 0.0, 1e6, lo_open=True),
-    )
-    s = _section(doc, "road_class")
-    road_class = RoadClassCal(
-        boundaries_k=_vec(s, "road_class", "boundaries_k", 7, increasing=True),
-        hysteresis_k=_num(s, "road_class", "hysteresis_k", 0.0, 0.49),
-    )
-    if len(road_class.boundaries_k) != 7:
-        raise CalibrationError("road_class.boundaries_k", "exactly 7 boundaries (A|B ... G|H)",
-                               road_class.boundaries_k)
-    s = _section(doc, "estimator")
-    table_file = s.get("table_file")
-    if not isinstance(table_file, str) or not table_file:
-        raise CalibrationError("estimator.table_file", "a file name", table_file)
-    est = EstimatorCal(
-        window_s=_num(s, "estimator", "window_s", 0.05, 60.0),
-        min_fill_s=_num(s, "estimator", "min_fill_s", 0.0, 60.0),
-        band_lo_hz=_num(s, "estimator", "band_lo_hz", 0.0, 500.0, lo_open=True),
-        band_hi_hz=_num(s, "estimator", "band_hi_hz", 0.0, 500.0, lo_open=True),
-        k_hat_min=_num(s, "estimator", "k_hat_min", 0.0, 12.7),
-        k_hat_max=_num(s, "estimator", "k_hat_max", 0.0, 12.7),
-        table_file=table_file,
-    )
+    doc = load_toml(path, CalibrationError)
+    sections = {name: from_table(cls, doc.get(name), section=name, file=path, error=CalibrationError)
+                for name, cls in SECTIONS.items()}
+    unknown = [k for k in doc if k not in SECTIONS]
+    if unknown:
+        fail(CalibrationError, f"[{unknown[0]}]", doc[unknown[0]], f"a known section ({', '.join(SECTIONS)})", path)
+    est = sections["estimator"]
     table_path = table_path_of(path, est)
     if require_table or table_path.exists():
-        est = _parse_table(table_path, est)
-    cal = Calibration(control, limits, monitor, gain, road_class, est, source=str(path))
+        sections["estimator"] = _parse_table(table_path, est)
+    cal = Calibration(**sections, source=str(path))
     validate(cal, require_table=require_table)
     return cal
 

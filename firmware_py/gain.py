@@ -13,8 +13,9 @@ target by at most ``kp_rate_kg_per_s * period`` per cycle.
 """
 from __future__ import annotations
 
-from firmware_py.calibration import GAIN_MODE_CODE, Calibration
+from firmware_py.calibration import Calibration
 from firmware_py.estimator import interp1
+from rideblend_dbc.enums import GainMode
 
 
 def target_kp(mode: str, k_hat: float, cal: Calibration) -> float:
@@ -39,7 +40,7 @@ class GainSchedule:
     def __init__(self, cal: Calibration) -> None:
         g = cal.gain
         self.mode = g.mode
-        self.mode_code = GAIN_MODE_CODE[g.mode]
+        self.mode_code = GainMode[g.mode.upper()]
         self.kp_initial = g.kp_initial
         self.kp = g.kp_initial
         self.target = g.kp_initial

@@ -33,6 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from rideblend_dbc.busconfig import open_bus
 from rideblend_dbc.codec import Codec
 from plant_sim import iso8608
 from plant_sim import plant as pm
@@ -316,24 +317,8 @@ def run_plant(opts: PlantOptions, bus: Any | None = None, *, install_signals: bo
     plant = make_plant(opts)
     own_bus = bus is None
     if own_bus:
-        import can
-
         # only what was given: the rest comes from python-can's configuration (env, config file)
-        kwargs = {k: v for k, v in (("interface", opts.interface), ("channel", opts.channel)) if v}
-        try:
-            bus = can.Bus(**kwargs)
-        except can.CanInterfaceNotImplementedError as exc:
-            if opts.interface:
-                raise ValueError(f"--interface {opts.interface!r}: {exc}") from exc
-            sources = (can.rc, can.util.load_environment_config(), can.util.load_file_config())
-            configured = next((str(v) for src in sources if (v := src.get("interface") or src.get("bustype"))), None)
-            if configured is not None:
-                raise ValueError(f"CAN interface {configured!r} from python-can's configuration: {exc}") from exc
-            # same advice as rideblend.record.open_bus (plant_sim does not import rideblend)
-            raise ValueError(
-                "no CAN interface configured: pass -i/--interface and -c/--channel, "
-                "or set CAN_INTERFACE/CAN_CHANNEL or a python-can config file "
-                "(e.g. rideblend bus, then -i rideblend -c 127.0.0.1:29536)") from None
+        bus = open_bus(opts.interface, opts.channel)
     try:
         proc = PlantProcess(plant, bus, opts)
         if install_signals:

@@ -10,7 +10,7 @@ import pytest
 
 from rideblend import study
 from rideblend.cli import main
-from rideblend.record import open_bus
+from rideblend_dbc.busconfig import open_bus
 
 BUS_COMMANDS = [
     ["controller", "--duration", "0.1"],

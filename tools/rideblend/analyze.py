@@ -18,15 +18,12 @@ import numpy as np
 from plant_sim import iso8608
 from plant_sim.vehicle import accel_response, load_vehicle_params, road_response
 from rideblend import study
+from rideblend.options import OptionError
 from rideblend.plotting import force_limit_lines, pyplot, save
 
 log = logging.getLogger(__name__)
 
 K_RANGE = (2.0, 9.0)
-
-
-class OptionError(ValueError):
-    """A command-line option is out of range; the message names it."""
 
 
 # --- figure data (compute apart from plot) -------------------------------------------------

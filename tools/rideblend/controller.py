@@ -36,7 +36,7 @@ def _positive_float(text: str) -> float:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rideblend.record import add_bus_args
+    from rideblend.options import add_bus_args
 
     p = sub.add_parser("controller", help="run the ride-blend controller on a CAN bus")
     add_bus_args(p)
@@ -73,7 +73,7 @@ def load_for_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from firmware_py.runner import Runner
-    from rideblend.record import open_bus
+    from rideblend_dbc.busconfig import open_bus
 
     cal = load_for_args(args)
     bus = open_bus(args.interface, args.channel)

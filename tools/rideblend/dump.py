@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     if args.live:
         if args.log:
             raise ValueError("give either LOG or --live, not both")
-        from rideblend.record import open_bus
+        from rideblend_dbc.busconfig import open_bus
 
         kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel)) if v}
         try:

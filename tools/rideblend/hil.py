@@ -29,6 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from rideblend.options import OptionError
+from rideblend_dbc.busconfig import configured_bus
+
 log = logging.getLogger(__name__)
 
 MODES = ("lockstep", "realtime")
@@ -45,10 +48,6 @@ STARTUP_TIMEOUT_S = 30.0
 
 class HilError(RuntimeError):
     """A HIL run could not complete (a child died, timed out, or an option is invalid)."""
-
-
-class OptionError(ValueError):
-    pass
 
 
 # --- process management --------------------------------------------------------------------
@@ -226,26 +225,6 @@ class HilConfig:
         if not math.isfinite(self.period_ms) or not 1.0 <= self.period_ms <= 10.0:
             raise OptionError(f"--period-ms: must be within 1..10, got {self.period_ms!r}")
         self.cpu_set = pick_cpus(self.cpus)
-
-
-def configured_bus() -> tuple[str | None, str | None]:
-    """The bus python-can's own configuration names (env or config file), or (None, None).
-
-    A configuration naming an interface python-can does not know is an error, not "no bus": the
-    user meant a bus, and silently starting the embedded one instead would hide that.
-    """
-    import can.util
-
-    from rideblend.record import configured_interface
-
-    name = configured_interface()
-    if name is None:
-        return None, None
-    try:
-        cfg = can.util.load_config()
-    except can.CanInterfaceNotImplementedError as exc:
-        raise OptionError(f"CAN interface {name!r} from python-can's configuration: {exc}") from exc
-    return cfg.get("interface"), cfg.get("channel")
 
 
 # --- one phase -----------------------------------------------------------------------------

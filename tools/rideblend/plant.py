@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from plant_sim import process
-from rideblend.record import add_bus_args
+from rideblend.options import add_bus_args
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,6 +15,9 @@ from pathlib import Path
 
 import can
 
+from rideblend.options import add_bus_args
+from rideblend_dbc.busconfig import open_bus
+
 log = logging.getLogger(__name__)
 
 #: Flush the log at least this often, so a reader (or a crash) sees at most this much missing.
@@ -27,42 +30,6 @@ class _StopFlag:
 
     def __call__(self, signum, frame) -> None:  # signal handler
         self.stop = True
-
-
-#: What to do when no bus is configured (shared with plant_sim.process, which cannot import this).
-NO_INTERFACE_HINT = ("pass -i/--interface and -c/--channel, or set CAN_INTERFACE/CAN_CHANNEL or a python-can "
-                     "config file (e.g. rideblend bus, then -i rideblend -c 127.0.0.1:29536)")
-
-
-def configured_interface() -> str | None:
-    """The interface named by python-can's own sources (can.rc, env, config files), or None."""
-    for source in (can.rc, can.util.load_environment_config(), can.util.load_file_config()):
-        name = source.get("interface") or source.get("bustype")
-        if name:
-            return str(name)
-    return None
-
-
-def open_bus(interface: str | None, channel: str | None, **kwargs) -> can.BusABC:
-    """A python-can bus from flags, falling back to python-can's own configuration (env, config file).
-
-    Raises ValueError with one line naming what to do when neither gives an interface, or when
-    the configured interface is unknown to python-can.
-    """
-    cfg = {k: v for k, v in (("interface", interface), ("channel", channel)) if v}
-    if interface:
-        try:
-            return can.Bus(**cfg, **kwargs)
-        except can.CanInterfaceNotImplementedError as exc:
-            raise ValueError(f"--interface {interface!r}: {exc}") from exc
-    try:
-        can.util.load_config(config=dict(cfg))  # what can.Bus would resolve, without opening anything
-    except can.CanInterfaceNotImplementedError as exc:
-        configured = configured_interface()
-        if configured is None:
-            raise ValueError(f"no CAN interface configured: {NO_INTERFACE_HINT}") from None
-        raise ValueError(f"CAN interface {configured!r} from python-can's configuration: {exc}") from exc
-    return can.Bus(**cfg, **kwargs)
 
 
 def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFlag, channel_name: str = "can0") -> int:
@@ -117,12 +84,6 @@ def _run(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(f"rideblend record: {n} frames -> {args.log}", file=sys.stderr)
     return 0
-
-
-def add_bus_args(p: argparse.ArgumentParser) -> None:
-    """--interface/--channel: flags win, else python-can's configuration (CAN_INTERFACE, CAN_CHANNEL, config file)."""
-    p.add_argument("-i", "--interface", help="python-can interface (default: python-can's configuration)")
-    p.add_argument("-c", "--channel", help="python-can channel (default: python-can's configuration)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

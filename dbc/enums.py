@@ -1,0 +1,106 @@
+"""The DBC's value tables and bit fields as Python types: one definition each, for every node.
+
+Each :class:`enum.IntEnum` here mirrors a ``VAL_`` table of ``rideblend.dbc`` (member name = the
+DBC label in upper case, value = its raw value) and each :class:`enum.IntFlag` the bit list in a
+fault signal's comment; ``tests/test_dbc.py`` checks both against the DBC, so a renumbered table
+fails a test instead of silently meaning something else on one side of the bus.
+"""
+from __future__ import annotations
+
+import enum
+
+__all__ = [
+    "GAIN_MODES",
+    "WHEELS",
+    "ControllerFault",
+    "ControllerState",
+    "GainMode",
+    "ImuStatus",
+    "InverterFault",
+    "InverterState",
+    "RoadClass",
+]
+
+#: The four in-wheel motors and their inverters, in the order of every array (nodes INV_FL ... INV_RR).
+WHEELS = ("FL", "FR", "RL", "RR")
+
+
+class ControllerState(enum.IntEnum):
+    """RB_Status_State: the controller's state machine (torque only in ACTIVE, ramp-out in DEGRADED)."""
+
+    INIT = 0
+    STANDBY = 1
+    ACTIVE = 2
+    DEGRADED = 3
+    FAULT = 4
+
+
+class GainMode(enum.IntEnum):
+    """RB_Status_GainMode: how Kp is chosen (``--gain-mode`` and calibration ``gain.mode`` use the
+    lower-case names)."""
+
+    FIXED = 0
+    TABLE = 1
+    BUDGET = 2
+
+
+#: Gain-mode names as the CLI and the calibration spell them, in RB_Status_GainMode order.
+GAIN_MODES = tuple(m.name.lower() for m in GainMode)
+
+
+class RoadClass(enum.IntEnum):
+    """RB_Status_RoadClass: the estimated ISO 8608 class, or UNKNOWN before an estimate."""
+
+    A = 0
+    B = 1
+    C = 2
+    D = 3
+    E = 4
+    F = 5
+    G = 6
+    H = 7
+    UNKNOWN = 15
+
+
+class ImuStatus(enum.IntEnum):
+    """RB_IMU_Status: the IMU's self-test state; only OK samples may be used for control."""
+
+    OK = 0
+    INIT = 1
+    FAULT = 2
+
+
+class InverterState(enum.IntEnum):
+    """INV_xx_Status_State: the L1500 inverter's state machine."""
+
+    OFF = 0
+    READY = 1
+    RUNNING = 2
+    DERATED = 3
+    FAULT = 4
+
+
+class ControllerFault(enum.IntFlag):
+    """RB_Status_Faults bits (b0-b7 withdraw permission to actuate, b8-b10 are warnings)."""
+
+    IMU_TIMEOUT = 1 << 0
+    IMU_E2E = 1 << 1
+    IMU_RANGE = 1 << 2
+    IMU_FROZEN = 1 << 3
+    SPEED_TIMEOUT = 1 << 4
+    SPEED_E2E = 1 << 5
+    SPEED_LOW = 1 << 6
+    INVERTER = 1 << 7
+    OVERRUN = 1 << 8
+    THERMAL = 1 << 9
+    CALIBRATION = 1 << 10
+
+
+class InverterFault(enum.IntFlag):
+    """INV_xx_Status_Faults bits."""
+
+    REQUEST_TIMEOUT = 1 << 0
+    E2E = 1 << 1
+    OVER_TEMPERATURE = 1 << 2
+    DERATING = 1 << 3
+    RANGE = 1 << 4
