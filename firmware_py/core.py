@@ -8,11 +8,13 @@ cycle (ns), supplied by the shell (or a fake clock in tests).
 Control law, paper Eq. (28): F_xf = -Kp * zb_ddot, F_xr = -F_xf. Per motor (two per axle)
 T = F * R_w / 2, so front torque = -Kp * zb_ddot * R_w / 2 and rear = -front. Every limit acts
 on the front per-motor torque (one axle force magnitude) before mirroring
-(:class:`firmware_py.safety.TorqueLimiter`), so rear == -front exactly and there is never a
-net longitudinal force.
+(:class:`firmware_py.safety.TorqueLimiter`, then :func:`firmware_py.safety.mirror`), so
+rear == -front exactly and there is never a net longitudinal force.
 
-Between IMU frames (timer-driven shell) the last accepted sample is held; fault handling and
-the state machine are :class:`firmware_py.safety.Monitor`.
+In a cycle without a new accepted IMU sample (a watchdog or timer cycle of the shell) the last
+accepted sample is held; fault handling and the state machine are
+:class:`firmware_py.safety.Monitor`. Frames become :class:`Inputs` and :class:`Outputs` become
+frames in :mod:`firmware_py.frames`.
 """
 from __future__ import annotations
 
@@ -21,7 +23,10 @@ import math
 from firmware_py.calibration import Calibration
 from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator
 from firmware_py.gain import GainSchedule
-from firmware_py.safety import ACTIVE, N_INVERTERS, Monitor, TorqueLimiter
+from firmware_py.safety import Monitor, TorqueLimiter, mirror
+from rideblend_dbc.enums import WHEELS, ControllerState
+
+N_INVERTERS = len(WHEELS)
 
 
 class Inputs:
@@ -31,13 +36,12 @@ class Inputs:
     its value fields are then valid for this cycle. ``*_e2e_ok`` is the codec's CRC verdict.
     ``rej_*`` are rejections the shell saw before decoding finished (counted this cycle).
     ``overrun`` marks a cycle that follows a skipped deadline. Call :meth:`clear` per cycle.
+    Only what a check or the law reads is here (inverter arrays in :data:`WHEELS` order).
     """
 
     __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2",
-                 "imu_pitch_rate_radps",
                  "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps",
-                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_actual_nm",
-                 "inv_tq_avail_nm", "inv_temp_degc", "inv_faults",
+                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm",
                  "rej_dlc", "rej_unknown_id", "rej_crc", "overrun")
 
     def __init__(self) -> None:
@@ -46,7 +50,6 @@ class Inputs:
         self.imu_counter = 0
         self.imu_status = 0
         self.imu_zb_ddot_mps2 = 0.0
-        self.imu_pitch_rate_radps = 0.0
         self.speed_new = False
         self.speed_e2e_ok = True
         self.speed_counter = 0
@@ -55,10 +58,7 @@ class Inputs:
         self.inv_e2e_ok = [True] * N_INVERTERS
         self.inv_counter = [0] * N_INVERTERS
         self.inv_state = [0] * N_INVERTERS
-        self.inv_tq_actual_nm = [0.0] * N_INVERTERS
         self.inv_tq_avail_nm = [0.0] * N_INVERTERS
-        self.inv_temp_degc = [0.0] * N_INVERTERS
-        self.inv_faults = [0] * N_INVERTERS
         self.rej_dlc = 0
         self.rej_unknown_id = 0
         self.rej_crc = 0
@@ -88,7 +88,7 @@ class Outputs:
         self.torque_front_nm = 0.0
         self.torque_rear_nm = 0.0
         self.enable = False
-        self.state = 0
+        self.state = ControllerState.INIT
         self.faults = 0
         self.kp = 0.0
         self.k_hat = math.nan
@@ -158,8 +158,7 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     front = limiter.step(request, mon.permitted, mon.avail_nm, dt_s)
 
     out = state.outputs
-    out.torque_front_nm = front
-    out.torque_rear_nm = -front
+    out.torque_front_nm, out.torque_rear_nm = mirror(front)
     out.enable = mon.permitted or front != 0.0
     out.state = mon.state
     out.faults = mon.faults
@@ -173,4 +172,4 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     return state, out
 
 
-__all__ = ["ACTIVE", "Inputs", "Outputs", "State", "make_state", "step"]
+__all__ = ["N_INVERTERS", "Inputs", "Outputs", "State", "make_state", "step"]

@@ -5,7 +5,7 @@ designed for the control period) -> square -> sliding-window mean square (ring b
 running sum) -> ``k_hat = log2(rms / rms_ref(speed, Kp))``. ``rms_ref`` is the RMS of the same
 band-passed signal predicted on the plant model for road k = 0; since the plant is linear and
 G_d(n0) = 2^(2k-1) 1e-6 m^3, the RMS scales with 2^k exactly. The table is bilinearly
-interpolated (clamped at its edges) in pure Python.
+interpolated (clamped at its edges, :mod:`firmware_py.lookup`) in pure Python.
 
 All state is preallocated; :meth:`RoadEstimator.push` and :meth:`RoadEstimator.estimate`
 allocate nothing and never raise for finite inputs.
@@ -15,52 +15,11 @@ from __future__ import annotations
 import math
 
 from firmware_py.calibration import Calibration
+from firmware_py.lookup import bilinear
+from rideblend_dbc.enums import RoadClass
 
 #: RB_Status_RoadClass value when no estimate is available yet.
-ROAD_CLASS_UNKNOWN = 15
-ROAD_CLASS_LETTERS = "ABCDEFGH"
-
-
-def interp1(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
-    """Piecewise-linear interpolation of (xs, ys) at x, clamped outside [xs[0], xs[-1]]."""
-    if x <= xs[0]:
-        return ys[0]
-    n = len(xs)
-    if x >= xs[n - 1]:
-        return ys[n - 1]
-    i = 1
-    while xs[i] < x:
-        i += 1
-    x0 = xs[i - 1]
-    t = (x - x0) / (xs[i] - x0)
-    return ys[i - 1] + t * (ys[i] - ys[i - 1])
-
-
-def _locate(x: float, xs: tuple[float, ...]) -> tuple[int, float, bool]:
-    """(index i, fraction t, clamped) with x = xs[i] + t (xs[i+1] - xs[i]), t in [0, 1]."""
-    n = len(xs)
-    if x <= xs[0]:
-        return 0, 0.0, x < xs[0]
-    if x >= xs[n - 1]:
-        return n - 2, 1.0, x > xs[n - 1]
-    i = 1
-    while xs[i] < x:
-        i += 1
-    x0 = xs[i - 1]
-    return i - 1, (x - x0) / (xs[i] - x0), False
-
-
-def bilinear(x: float, y: float, xs: tuple[float, ...], ys: tuple[float, ...],
-             table: tuple[tuple[float, ...], ...]) -> tuple[float, bool]:
-    """Bilinear interpolation of ``table[i][j]`` over (xs[i], ys[j]), clamped at the edges.
-    Returns (value, clamped)."""
-    i, tx, cx = _locate(x, xs)
-    j, ty, cy = _locate(y, ys)
-    r0 = table[i]
-    r1 = table[i + 1]
-    a = r0[j] + ty * (r0[j + 1] - r0[j])
-    b = r1[j] + ty * (r1[j + 1] - r1[j])
-    return a + tx * (b - a), cx or cy
+ROAD_CLASS_UNKNOWN = RoadClass.UNKNOWN.value
 
 
 def classify(k: float, prev: int, boundaries: tuple[float, ...], hysteresis: float) -> int:

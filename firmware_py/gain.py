@@ -1,6 +1,6 @@
 """Gain schedule: Kp (kg = N/(m/s^2)) from the road estimate, slew-rate limited.
 
-Modes (calibration ``gain.mode``, CLI ``--gain-mode``):
+Modes (calibration ``gain.mode``, CLI ``--gain-mode``; RB_Status_GainMode, :class:`GainMode`):
 
 * ``table``: paper Table 9 as breakpoints over k_hat (k 3, 4, 5 -> Kp 300, 150, 75), linear
   interpolation, clamped outside the breakpoints.
@@ -9,28 +9,16 @@ Modes (calibration ``gain.mode``, CLI ``--gain-mode``):
 * ``fixed``: Kp = ``kp_initial`` (``--kp``), regardless of the road.
 
 Until the estimator is valid the target is ``kp_initial``. The applied Kp moves toward its
-target by at most ``kp_rate_kg_per_s * period`` per cycle.
+target by at most ``kp_rate_kg_per_s * period`` per cycle. :meth:`GainSchedule.target_for` is the
+schedule itself (the one the loop runs and the tests check against Table 9).
 """
 from __future__ import annotations
 
 from firmware_py.calibration import Calibration
-from firmware_py.estimator import interp1
+from firmware_py.lookup import interp1
 from rideblend_dbc.enums import GainMode
 
-
-def target_kp(mode: str, k_hat: float, cal: Calibration) -> float:
-    """Scheduled Kp (kg) for roughness k_hat in the given mode (no slew limit)."""
-    g = cal.gain
-    if mode == "fixed":
-        return g.kp_initial
-    if mode == "table":
-        return interp1(k_hat, g.table_k, g.table_kp)
-    kp = g.budget_kp_times_2k / 2.0 ** k_hat
-    if kp < g.kp_min:
-        return g.kp_min
-    if kp > g.kp_max:
-        return g.kp_max
-    return kp
+_FIXED, _TABLE = GainMode.FIXED, GainMode.TABLE
 
 
 class GainSchedule:
@@ -51,20 +39,26 @@ class GainSchedule:
         self.kp_min = g.kp_min
         self.kp_max = g.kp_max
 
+    def target_for(self, k_hat: float) -> float:
+        """Scheduled Kp (kg) for roughness ``k_hat`` in this schedule's mode (no slew limit)."""
+        mode = self.mode_code
+        if mode == _FIXED:
+            return self.kp_initial
+        if mode == _TABLE:
+            return interp1(k_hat, self.table_k, self.table_kp)
+        kp = self.budget / 2.0 ** k_hat
+        if kp < self.kp_min:
+            return self.kp_min
+        if kp > self.kp_max:
+            return self.kp_max
+        return kp
+
     def update(self, k_hat: float, valid: bool) -> float:
-        """Advance one cycle; returns the applied Kp (kg)."""
-        mode = self.mode
-        if mode == "fixed" or not valid:
-            target = self.target  # fixed gain, or hold the last scheduled gain (kp_initial at start)
-        elif mode == "table":
-            target = interp1(k_hat, self.table_k, self.table_kp)
-        else:
-            target = self.budget / 2.0 ** k_hat
-            if target < self.kp_min:
-                target = self.kp_min
-            elif target > self.kp_max:
-                target = self.kp_max
-        self.target = target
+        """Advance one cycle; returns the applied Kp (kg). An invalid estimate holds the last target
+        (``kp_initial`` at start)."""
+        if valid:
+            self.target = self.target_for(k_hat)
+        target = self.target
         kp = self.kp
         step = self.step_kg
         if target > kp + step:

@@ -1,39 +1,41 @@
 """Runner: the thin I/O shell around the pure step core.
 
-Timing model (decided): **timer-driven** by default. The runner keeps absolute deadlines
-``t0 + n * period`` on ``time.monotonic_ns`` and sleeps until each one (no spinning, no drift:
-the next deadline never depends on when the previous cycle ran). Lateness (wake-up minus
-deadline) is measured every cycle; a cycle later than one full period counts an overrun, runs
-once, and the schedule skips to the next deadline in the future (missed cycles are not
-replayed). Why a timer and not the IMU frame: the torque frames and every timeout must keep
-their cadence exactly when the IMU is silent, which is the case the safety layer exists for.
-The cost is up to one period of extra latency between an IMU frame and its torque frame.
+Per cycle: drain the received frames (non-blocking, within a time budget), decode them into
+:class:`~firmware_py.core.Inputs` (:class:`~firmware_py.frames.FrameReader`), call
+:func:`~firmware_py.core.step` (timed with ``monotonic_ns``), then send RB_TorqueReq_F/R every
+cycle, RB_Status every 20 ms and the three diagnostic frames every 100 ms
+(:class:`~firmware_py.frames.FrameWriter`), all through the transmit allow-list. The Runner is a
+context manager: on exit -- normal, Ctrl-C or error -- it sends Enable = 0 with zero torque.
 
-``trigger="imu"`` (the CLI default, ``--trigger imu``) runs each cycle as soon as an RB_IMU frame
-arrives, with a timer watchdog: when no IMU frame has come for 1.5 periods the cycle runs on
-absolute deadlines (``last IMU cycle + 1.5 T``, then every period) until frames return, so the
-torque frames and every timeout keep their cadence when the IMU is silent. Why it is the default
-on a bus: the plant's and the controller's clocks are not aligned, and a free-running timer adds
-a random 0..T (mean T/2) between an IMU sample and the torque computed from it; triggered, the
-sample-to-request latency is the processing time alone (the HIL goal is p50 <= 0.5 ms at T = 2 ms),
-and a slightly slow or fast plant clock cannot beat against the controller's.
+What starts a cycle (:data:`TRIGGERS`; the default, :data:`DEFAULT_TRIGGER`, is the same for this
+class and for ``rideblend controller --trigger``):
+
+* ``"imu"`` (default): each cycle runs as soon as an RB_IMU frame arrives, with a timer watchdog:
+  when no IMU frame has come for 1.5 periods the cycle runs on absolute deadlines (``last IMU
+  cycle + 1.5 T``, then every period) until frames return, so the torque frames and every timeout
+  keep their cadence when the IMU is silent -- the case the safety layer exists for. Why it is the
+  default on a bus: the plant's and the controller's clocks are not aligned, and a free-running
+  timer adds a random 0..T (mean T/2) between an IMU sample and the torque computed from it;
+  triggered, the sample-to-request latency is the processing time alone (the HIL goal is
+  p50 <= 0.5 ms at T = 2 ms), and a slightly slow or fast plant clock cannot beat against the
+  controller's. Every IMU frame gets its own cycle and checks: a second one that arrives while a
+  cycle drains is held for the next cycle, which runs at once.
+* ``"timer"``: a free-running timer on absolute deadlines ``t0 + n * period``; a period's frames
+  are taken together (the newest IMU sample of the period wins).
+
+Both pace with :class:`rideblend_dbc.timing.Pacer`: sleep to the deadline (never spin), lateness
+measured every cycle, a cycle later than one full period counts an overrun, runs once, and the
+schedule skips to the next deadline in the future (missed cycles are not replayed).
 
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
-RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as
-``n * period`` (simulated time, not the wall clock), so a run is reproducible. If no IMU frame
-arrives for ``imu_timeout_cycles + 1`` periods of wall time, the runner steps without one
-(one cycle per period), so the core still sees the timeout.
-
-Per cycle: drain received frames (non-blocking), decode them with the Codec, fill
-:class:`~firmware_py.core.Inputs`, call :func:`~firmware_py.core.step` (timed with
-``monotonic_ns``), then send RB_TorqueReq_F/R every cycle, RB_Status every 20 ms and the
-three diagnostic frames every 100 ms, all through the safety allow-list. The Runner is a
-context manager: on exit -- normal, Ctrl-C or error -- it sends Enable = 0 with zero torque.
+RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
+(simulated time, not the wall clock), so a run is reproducible. If no IMU frame arrives for
+``max(imu_timeout_cycles + 1 periods, LOCKSTEP_GUARD_NS)`` of wall time once the plant has been
+heard, the runner steps without one (one cycle per period), so the core still sees the timeout.
 """
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
 
@@ -41,12 +43,14 @@ import can
 
 from firmware_py import core
 from firmware_py.calibration import Calibration
-from rideblend_dbc.codec import Codec, DecodeFault, default_codec
-from firmware_py.safety import STATE_NAMES, tx_allowed
+from firmware_py.frames import FrameReader, FrameWriter
+from firmware_py.safety import tx_allowed
+from rideblend_dbc.codec import Codec, default_codec
+from rideblend_dbc.enums import ControllerState
+from rideblend_dbc.timing import Histogram, Pacer
 
 log = logging.getLogger(__name__)
 
-IMU_ID = 0x0A0
 STATUS_PERIOD_NS = 20_000_000
 DIAG_PERIOD_NS = 100_000_000
 #: Most frames handled per cycle: a flooded bus cannot stretch a cycle without bound.
@@ -55,14 +59,13 @@ MAX_DRAIN_PER_CYCLE = 256
 STEP_HIST_BINS = 4096
 #: Fraction of the period that draining received frames may take per cycle.
 DRAIN_BUDGET_FRACTION = 0.25
-_U16 = 0xFFFF
 _LOG_INTERVAL_NS = 1_000_000_000
 #: Cycle triggers outside lockstep: a free-running timer, or each RB_IMU frame with a timer watchdog.
 TRIGGERS = ("timer", "imu")
+#: The trigger of the Runner and of ``rideblend controller`` unless told otherwise.
+DEFAULT_TRIGGER = "imu"
 #: Lockstep: wall time without an RB_IMU frame after which the runner steps on its own.
 LOCKSTEP_GUARD_NS = 250_000_000
-
-_INV_INDEX = {"INV_FL_Status": 0, "INV_FR_Status": 1, "INV_RL_Status": 2, "INV_RR_Status": 3}
 
 
 class Runner:
@@ -73,19 +76,22 @@ class Runner:
     """
 
     def __init__(self, bus: can.BusABC, cal: Calibration, *, codec: Codec | None = None,
-                 lockstep: bool = False, trigger: str = "timer", clock_ns: Callable[[], int] = time.monotonic_ns,
+                 lockstep: bool = False, trigger: str = DEFAULT_TRIGGER,
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep_s: Callable[[float], None] = time.sleep) -> None:
+        if trigger not in TRIGGERS:
+            raise ValueError(f"trigger: expected one of {', '.join(TRIGGERS)}, got {trigger!r}")
         self.bus = bus
         self.cal = cal
         self.codec = codec or default_codec()
         self.lockstep = lockstep
-        if trigger not in TRIGGERS:
-            raise ValueError(f"trigger: expected one of {', '.join(TRIGGERS)}, got {trigger!r}")
         self.trigger = trigger
+        self.reader = FrameReader(self.codec)
+        self.writer = FrameWriter(self.codec)
         self.watchdog_cycles = 0
         self._held: can.Message | None = None
         # step-time histogram, 1-us bins (preallocated: no allocation per cycle)
-        self._step_hist = [0] * STEP_HIST_BINS
+        self.step_hist = Histogram(STEP_HIST_BINS, 1.0)
         self._drain_budget_ns = int(DRAIN_BUDGET_FRACTION * cal.control.period_ms * 1e6)
         self.clock_ns = clock_ns
         self.sleep_s = sleep_s
@@ -107,10 +113,6 @@ class Runner:
         self._last_state = -1
         self._last_log_ns = -_LOG_INTERVAL_NS
         self._stop = False
-        names = {m: self.codec.signal_names(m) for m in ("RB_TorqueReq_F", "RB_TorqueReq_R")}
-        assert names["RB_TorqueReq_F"] == ("RB_TorqueReq_F_Enable", "RB_TorqueReq_F_Left", "RB_TorqueReq_F_Right")
-        self._tq_f = {"RB_TorqueReq_F_Enable": 0, "RB_TorqueReq_F_Left": 0.0, "RB_TorqueReq_F_Right": 0.0}
-        self._tq_r = {"RB_TorqueReq_R_Enable": 0, "RB_TorqueReq_R_Left": 0.0, "RB_TorqueReq_R_Right": 0.0}
         self._ids = {name: self.codec.spec(name).frame_id for name in
                      ("RB_TorqueReq_F", "RB_TorqueReq_R", "RB_Status", "RB_DiagTiming",
                       "RB_DiagRejects", "RB_DiagRejects2")}
@@ -124,8 +126,8 @@ class Runner:
 
     def send_zero_torque(self) -> None:
         """Enable = 0, 0 Nm on both axles (never raises: it runs on the way out of errors)."""
-        for name, key in (("RB_TorqueReq_F", "RB_TorqueReq_F"), ("RB_TorqueReq_R", "RB_TorqueReq_R")):
-            sig = {f"{key}_Enable": 0, f"{key}_Left": 0.0, f"{key}_Right": 0.0}
+        front, rear = self.writer.zero_torque()
+        for name, sig in (("RB_TorqueReq_F", front), ("RB_TorqueReq_R", rear)):
             try:
                 self._send(name, sig)
             except Exception:  # the exit path must reach the second axle too
@@ -154,129 +156,56 @@ class Runner:
                 log.warning("send %s failed (%d so far): %s", name, self.tx_errors, exc)
 
     def _send_outputs(self, out: core.Outputs, now_ns: int) -> None:
-        en = 1 if out.enable else 0
-        f = self._tq_f
-        f["RB_TorqueReq_F_Enable"] = en
-        f["RB_TorqueReq_F_Left"] = out.torque_front_nm
-        f["RB_TorqueReq_F_Right"] = out.torque_front_nm
-        r = self._tq_r
-        r["RB_TorqueReq_R_Enable"] = en
-        r["RB_TorqueReq_R_Left"] = out.torque_rear_nm
-        r["RB_TorqueReq_R_Right"] = out.torque_rear_nm
-        # Timer mode: torque first (least latency). Lockstep: torque last, because the plant steps
-        # on the second torque frame; anything sent after it would race the plant's next frames
-        # and the log order would differ from run to run.
+        front, rear = self.writer.torque(out)
+        # Timer/IMU trigger: torque first (least latency). Lockstep: torque last, because the plant
+        # steps on the second torque frame; anything sent after it would race the plant's next
+        # frames and the log order would differ from run to run.
         if not self.lockstep:
-            self._send_torque(now_ns)
+            self._send_safe("RB_TorqueReq_F", front, now_ns)
+            self._send_safe("RB_TorqueReq_R", rear, now_ns)
         if now_ns >= self._next_status_ns:
             self._next_status_ns = max(self._next_status_ns + STATUS_PERIOD_NS, now_ns)
-            k = out.k_hat if out.k_hat_valid else 0.0
-            self._send_safe("RB_Status", {
-                "RB_Status_State": out.state,
-                "RB_Status_GainMode": out.gain_mode,
-                "RB_Status_RoadClass": out.road_class,
-                "RB_Status_KHat": min(max(k, 0.0), 12.7),
-                "RB_Status_Kp": min(max(out.kp, 0.0), 6500.0),
-                "RB_Status_Faults": out.faults & _U16,
-            }, now_ns)
+            self._send_safe("RB_Status", self.writer.status_signals(out), now_ns)
         if now_ns >= self._next_diag_ns:
             self._next_diag_ns = max(self._next_diag_ns + DIAG_PERIOD_NS, now_ns)
             self._send_diag(now_ns)
         if self.lockstep:
-            self._send_torque(now_ns)
-
-    def _send_torque(self, now_ns: int) -> None:
-        self._send_safe("RB_TorqueReq_F", self._tq_f, now_ns)
-        self._send_safe("RB_TorqueReq_R", self._tq_r, now_ns)
+            self._send_safe("RB_TorqueReq_F", front, now_ns)
+            self._send_safe("RB_TorqueReq_R", rear, now_ns)
 
     def _send_diag(self, now_ns: int) -> None:
-        d = self.state.monitor.diag
-        self._send_safe("RB_DiagTiming", {
-            "RB_DiagTiming_StepTime": min(self.step_ns_last // 1000, _U16),
-            "RB_DiagTiming_StepTimeMax": min(self.step_ns_max_window // 1000, _U16),
-            "RB_DiagTiming_LatenessMax": min(self.lateness_ns_max_window // 1000, _U16),
-            "RB_DiagTiming_Overruns": self.overruns & _U16,
-        }, now_ns)
+        w = self.writer
+        self._send_safe("RB_DiagTiming", w.timing_signals(self.step_ns_last // 1000, self.step_ns_max_window // 1000,
+                                                          self.lateness_ns_max_window // 1000, self.overruns), now_ns)
         self.step_ns_max_window = 0
         self.lateness_ns_max_window = 0
-        self._send_safe("RB_DiagRejects", {
-            "RB_DiagRejects_Crc": d.crc & _U16, "RB_DiagRejects_Counter": d.counter & _U16,
-            "RB_DiagRejects_Timeout": d.timeout & _U16, "RB_DiagRejects_Range": d.range & _U16,
-        }, now_ns)
-        self._send_safe("RB_DiagRejects2", {
-            "RB_DiagRejects2_Dlc": d.dlc & _U16, "RB_DiagRejects2_Frozen": d.frozen & _U16,
-            "RB_DiagRejects2_UnknownId": d.unknown_id & _U16, "RB_DiagRejects2_Sna": d.sna & _U16,
-        }, now_ns)
+        rejects, rejects2 = w.reject_signals(self.state.monitor.diag)
+        self._send_safe("RB_DiagRejects", rejects, now_ns)
+        self._send_safe("RB_DiagRejects2", rejects2, now_ns)
 
     # -- receiving --------------------------------------------------------------------------
     def ingest(self, msg: can.Message) -> bool:
         """Decode one received frame into the Inputs; True if it was an RB_IMU frame."""
-        inp = self.inputs
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            inp.rej_unknown_id += 1
-            return False
-        d = self.codec.decode(msg.arbitration_id, msg.data)
-        fault = d.fault
-        if fault is DecodeFault.UNKNOWN_ID:
-            inp.rej_unknown_id += 1
-            return False
-        if fault is DecodeFault.DLC:
-            inp.rej_dlc += 1
-            return False
-        name = d.name
-        sig = d.signals
-        e2e_ok = bool(d.e2e_ok)
-        if name == "RB_IMU":
-            inp.imu_new = True
-            inp.imu_e2e_ok = e2e_ok
-            inp.imu_counter = d.counter
-            st = sig.get("RB_IMU_Status", 2)
-            inp.imu_status = int(st) if st == st else 15
-            zb = sig.get("RB_IMU_ZbDdot", math.nan)
-            # a value outside the DBC range is implausible: the core counts it as a range reject
-            inp.imu_zb_ddot_mps2 = math.inf if fault is DecodeFault.RANGE else zb
-            inp.imu_pitch_rate_radps = sig.get("RB_IMU_PitchRate", math.nan)
-            return True
-        if name == "ESC_VehSpeed":
-            inp.speed_new = True
-            inp.speed_e2e_ok = e2e_ok
-            inp.speed_counter = d.counter
-            v = sig.get("ESC_VehSpeed_Speed", math.nan)
-            inp.speed_mps = math.inf if fault is DecodeFault.RANGE else v
-            return False
-        i = _INV_INDEX.get(name)
-        if i is not None:
-            inp.inv_new[i] = True
-            inp.inv_e2e_ok[i] = e2e_ok
-            inp.inv_counter[i] = d.counter
-            stv = sig.get(f"{name}_State", math.nan)
-            # out-of-range content from an inverter is treated like an inverter fault
-            inp.inv_state[i] = int(stv) if stv == stv and fault is None else 255
-            inp.inv_tq_actual_nm[i] = sig.get(f"{name}_TqActual", math.nan)
-            inp.inv_tq_avail_nm[i] = sig.get(f"{name}_TqAvail", math.nan)
-            inp.inv_temp_degc[i] = sig.get(f"{name}_Temp", math.nan)
-            fl = sig.get(f"{name}_Faults", 0)
-            inp.inv_faults[i] = int(fl) if fl == fl else 0
-        # our own frames (or a second RBC) are known IDs that the controller does not consume
-        return False
+        return self.reader.ingest(msg, self.inputs)
 
     def _drain(self, one_imu_per_cycle: bool = False) -> None:
         """Ingest the frames queued now, within a time budget (a flood must not stretch the cycle:
         what is left stays queued for the next cycle, and the IMU timeout then withdraws torque).
 
-        ``one_imu_per_cycle`` (IMU-triggered and lockstep runs): a second RB_IMU frame is held for
-        the next cycle, which runs at once, so every IMU frame gets its own CRC/counter/range checks.
+        ``one_imu_per_cycle`` (IMU-triggered runs): a second RB_IMU frame is held for the next
+        cycle, which runs at once, so every IMU frame gets its own CRC/counter/range checks.
         The timer mode keeps the newest sample of a period (latest wins).
         """
         recv = self.bus.recv
         clock = self.clock_ns
         t_end = clock() + self._drain_budget_ns
         inp = self.inputs
+        imu_id = self.reader.imu_id
         for _ in range(MAX_DRAIN_PER_CYCLE):
             msg = recv(timeout=0.0)
             if msg is None:
                 return
-            if one_imu_per_cycle and inp.imu_new and msg.arbitration_id == IMU_ID and not msg.is_extended_id:
+            if one_imu_per_cycle and inp.imu_new and msg.arbitration_id == imu_id and not msg.is_extended_id:
                 self._held = msg
                 return
             self.ingest(msg)
@@ -303,8 +232,7 @@ class Runner:
         inp.clear()
         self.cycles += 1
         self.step_ns_last = dt
-        b = dt // 1000
-        self._step_hist[b if b < STEP_HIST_BINS else STEP_HIST_BINS - 1] += 1
+        self.step_hist.add(dt / 1000.0)
         if dt > self.step_ns_max_window:
             self.step_ns_max_window = dt
         if dt > self.step_ns_max:
@@ -316,11 +244,17 @@ class Runner:
         self._send_outputs(out, now_ns)
         if out.state != self._last_state:  # state changes are rare: no rate limit needed
             log.info("state %s -> %s (faults 0x%03x%s)",
-                     STATE_NAMES[self._last_state] if self._last_state >= 0 else "-",
-                     STATE_NAMES[out.state], out.faults,
-                     f", {self.state.monitor.latch_reason}" if out.state == 4 else "")
+                     ControllerState(self._last_state).name if self._last_state >= 0 else "-",
+                     ControllerState(out.state).name, out.faults,
+                     f", {self.state.monitor.latch_reason}" if out.state == ControllerState.FAULT else "")
             self._last_state = out.state
         return out
+
+    def _paced(self, pacer: Pacer, now_ns: int) -> None:
+        """Move ``pacer`` past a cycle that started at ``now_ns``; a skipped deadline is an overrun."""
+        if pacer.advance(now_ns):
+            self.overruns += 1
+            self._overrun_flag = True
 
     # -- loops ------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, max_cycles: int | None = None) -> dict:
@@ -336,39 +270,19 @@ class Runner:
         return self.snapshot()
 
     def _run_timer(self, duration_s: float | None, max_cycles: int | None) -> None:
-        period = self.period_ns
         clock = self.clock_ns
         start = clock()
         end = start + int(duration_s * 1e9) if duration_s is not None else None
-        deadline = start + period
+        pacer = Pacer(self.period_ns, start_ns=start, clock_ns=clock, sleep_s=self.sleep_s)
         n = 0
         while not self._stop and (max_cycles is None or n < max_cycles):
-            now = clock()
-            if now < deadline:
-                self.sleep_s((deadline - now) * 1e-9)
-                now = clock()
+            now = pacer.wait()
             if end is not None and now >= end:
                 break
-            lateness = now - deadline
-            if lateness < 0:  # woke early (coarse sleep): the deadline is still the reference
-                lateness = 0
             self._drain()
-            self.cycle(deadline, lateness)
+            self.cycle(pacer.deadline_ns, pacer.lateness_ns(now))
             n += 1
-            deadline = self._next_deadline(deadline, now, lateness)
-
-    def _next_deadline(self, deadline: int, now: int, lateness: int) -> int:
-        """The deadline after ``deadline``. Late by more than a period: count one overrun and skip
-        to the next future deadline (missed cycles are not replayed, the grid does not drift)."""
-        period = self.period_ns
-        deadline += period
-        if lateness > period:
-            self.overruns += 1
-            self._overrun_flag = True
-            missed = (now - deadline) // period + 1
-            if missed > 0:
-                deadline += missed * period
-        return deadline
+            self._paced(pacer, now)
 
     def _run_imu(self, duration_s: float | None, max_cycles: int | None) -> None:
         period = self.period_ns
@@ -376,22 +290,24 @@ class Runner:
         watchdog_ns = period + period // 2
         now = clock()
         end = now + int(duration_s * 1e9) if duration_s is not None else None
-        deadline = now + watchdog_ns  # watchdog: absolute, re-armed by every IMU cycle
+        # watchdog: absolute deadlines, re-armed by every IMU cycle
+        pacer = Pacer(period, start_ns=now - period, clock_ns=clock, sleep_s=self.sleep_s)
+        pacer.rearm(now + watchdog_ns)
         n = 0
         while not self._stop and (max_cycles is None or n < max_cycles):
             now = clock()
             if end is not None and now >= end:
                 break
-            if now >= deadline and self._held is None:
+            if now >= pacer.deadline_ns and self._held is None:
                 # No IMU frame in time: run on the timer (the core counts the missing frames).
-                lateness = now - deadline
+                lateness = now - pacer.deadline_ns
                 self._drain(one_imu_per_cycle=True)
                 self.cycle(now, lateness)
                 self.watchdog_cycles += 1
                 n += 1
-                deadline = self._next_deadline(deadline, now, lateness)
+                self._paced(pacer, now)
                 continue
-            wait_ns = deadline - now
+            wait_ns = pacer.deadline_ns - now
             if end is not None and end - now < wait_ns:
                 wait_ns = end - now
             msg = self._next_msg(wait_ns * 1e-9)
@@ -404,7 +320,7 @@ class Runner:
                 # lateness: from taking the IMU frame off the bus to starting the step
                 self.cycle(t, t - t_rx)
                 n += 1
-                deadline = t + watchdog_ns
+                pacer.rearm(t + watchdog_ns)
 
     def _run_lockstep(self, duration_s: float | None, max_cycles: int | None) -> None:
         period = self.period_ns
@@ -439,19 +355,10 @@ class Runner:
                 next_guard = clock() + guard_ns
 
     def step_percentiles_us(self) -> dict:
-        """p50/p99 of every cycle's step time (1-us resolution) and the exact max, in us."""
-        hist = self._step_hist
-        total = sum(hist)
-        out = {"p50": None, "p99": None, "max": self.step_ns_max / 1000.0, "cycles": total}
-        if total:
-            for key, q in (("p50", 0.50), ("p99", 0.99)):
-                need = q * total
-                acc = 0
-                for i, c in enumerate(hist):
-                    acc += c
-                    if acc >= need:
-                        out[key] = i + 0.5  # bin centre
-                        break
+        """p50/p99 of every cycle's step time (1-us bins, nearest rank), the exact max and the count, us."""
+        out = self.step_hist.percentiles()
+        out["max"] = self.step_ns_max / 1000.0
+        out["cycles"] = self.step_hist.total
         return out
 
     def snapshot(self) -> dict:
@@ -460,7 +367,7 @@ class Runner:
         out = self.state.outputs
         return {
             "cycles": self.cycles,
-            "state": STATE_NAMES[out.state],
+            "state": ControllerState(out.state).name,
             "faults": out.faults,
             "kp": out.kp,
             "k_hat": out.k_hat if out.k_hat_valid else None,

@@ -7,12 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_py import core, safety
+from firmware_py import core
 from firmware_py.estimator import classify
-from firmware_py.gain import GainSchedule, target_kp
-from firmware_py.safety import ACTIVE, DEGRADED, FAULT, INIT, STANDBY
+from firmware_py.gain import GainSchedule
+from rideblend_dbc.enums import ControllerFault, ControllerState, ImuStatus, InverterState
 from test_firmware_support import Feeder, cal_with, default_cal, wiggle
 
+INIT, STANDBY, ACTIVE, DEGRADED, FAULT = ControllerState
 CAL = default_cal()
 MON = CAL.monitor
 R_W = CAL.control.wheel_radius_m
@@ -97,7 +98,7 @@ def test_imu_timeout_enters_degraded_after_stated_cycles_and_recovers():
         out = f.cycle(None)
         assert out.state == ACTIVE, f"degraded too early at missing cycle {i + 1}"
     out = f.cycle(None)  # imu_timeout_cycles + 1 cycles without a frame
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_TIMEOUT
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_TIMEOUT
     _assert_ramps_to_zero(f, None)
     assert not f.out.enable
     assert f.state.monitor.diag.timeout == 1
@@ -109,7 +110,7 @@ def test_bad_crc_degrades_in_the_same_cycle():
     f = active_feeder()
     f.run(10, -2.0)
     out = f.cycle(-2.0, imu_e2e_ok=False)
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_E2E
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_E2E
     assert f.state.monitor.diag.crc == 1
     assert abs(out.torque_front_nm) < 2.0 * 300 * R_W / 2  # already ramping down
     _recover(f)
@@ -122,7 +123,7 @@ def test_counter_jump_over_limit_degrades_and_within_limit_does_not():
     assert out.state == ACTIVE
     f.imu_counter = (f.imu_counter + MON.counter_max_jump) & 15  # delta == max jump + 1
     out = f.cycle(wiggle(2))
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_E2E
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_E2E
     assert f.state.monitor.diag.counter == 1
 
 
@@ -134,8 +135,8 @@ def test_repeated_counter_is_ignored_then_times_out():
         out = f.cycle(wiggle(i), imu_counter=ctr)  # repeats: stale data, no fault by itself
         assert out.state == ACTIVE
     out = f.cycle(wiggle(9), imu_counter=ctr)
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_TIMEOUT
-    assert not out.faults & safety.F_IMU_E2E
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_TIMEOUT
+    assert not out.faults & ControllerFault.IMU_E2E
     assert f.state.monitor.diag.counter == MON.imu_timeout_cycles + 1
 
 
@@ -148,7 +149,7 @@ def test_repeated_counter_is_ignored_then_times_out():
 def test_bad_value_degrades_immediately(value, counter_attr):
     f = active_feeder()
     out = f.cycle(value)
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_RANGE
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_RANGE
     assert getattr(f.state.monitor.diag, counter_attr) == 1
     _recover(f)
 
@@ -165,7 +166,7 @@ def test_frozen_sensor_detected_at_stated_frame():
         out = f.cycle(0.123)
         assert out.state == ACTIVE, f"frozen too early at {i + 1}"
     out = f.cycle(0.123)
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_FROZEN
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_FROZEN
     assert f.state.monitor.diag.frozen == 1
     _recover(f)
 
@@ -177,7 +178,7 @@ def test_speed_low_withdraws_and_hysteresis_rearms():
     assert out.state == ACTIVE
     f.speed_mps = MON.speed_min_mps - 0.01
     out = f.cycle(wiggle(4), speed=True)  # withdrawn on the first low-speed frame
-    assert out.state == DEGRADED and out.faults & safety.F_SPEED_LOW
+    assert out.state == DEGRADED and out.faults & ControllerFault.SPEED_LOW
     f.speed_mps = MON.speed_min_mps + 0.5 * MON.speed_hysteresis_mps  # inside the hysteresis
     out = f.run_varying(MON.recovery_good_frames + 10)
     assert out.state == DEGRADED
@@ -196,15 +197,15 @@ def test_speed_timeout():
         out = f.cycle(wiggle(i), speed=False)
     assert out.state == ACTIVE
     out = f.cycle(wiggle(2), speed=False)
-    assert out.state == DEGRADED and out.faults & safety.F_SPEED_TIMEOUT
+    assert out.state == DEGRADED and out.faults & ControllerFault.SPEED_TIMEOUT
 
 
 def test_inverter_fault_state_degrades():
     f = active_feeder()
-    f.inv_state = safety.INV_FAULT
+    f.inv_state = InverterState.FAULT
     out = f.cycle(wiggle(1), inverters=True)
-    assert out.state == DEGRADED and out.faults & safety.F_INVERTER
-    f.inv_state = safety.INV_RUNNING
+    assert out.state == DEGRADED and out.faults & ControllerFault.INVERTER
+    f.inv_state = InverterState.RUNNING
     _recover(f, slack=10)  # the next status frame (20 ms) must report RUNNING first
 
 
@@ -224,14 +225,14 @@ def test_silent_imu_degrades_but_never_latches_and_recovers():
     # restarting a peer brings the system back to ACTIVE.
     f = active_feeder()
     out = f.run(MON.imu_timeout_cycles + 3 * MON.fault_latch_cycles, None)
-    assert out.state == DEGRADED and out.faults & safety.F_IMU_TIMEOUT
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_TIMEOUT
     assert out.torque_front_nm == 0.0 and not out.enable
     _recover(f)
 
 
 def test_imu_status_fault_latches_immediately():
     f = active_feeder()
-    out = f.cycle(wiggle(1), imu_status=safety.IMU_FAULT)
+    out = f.cycle(wiggle(1), imu_status=ImuStatus.FAULT)
     assert out.state == FAULT
     out = f.run_varying(MON.recovery_good_frames * 2)
     assert out.state == FAULT
@@ -240,9 +241,9 @@ def test_imu_status_fault_latches_immediately():
 def test_consecutive_overruns_latch_single_ones_warn():
     f = active_feeder()
     out = f.cycle(wiggle(1), overrun=True)
-    assert out.state == ACTIVE and out.faults & safety.F_OVERRUN
+    assert out.state == ACTIVE and out.faults & ControllerFault.OVERRUN
     out = f.run_varying(MON.recovery_good_frames)
-    assert not out.faults & safety.F_OVERRUN
+    assert not out.faults & ControllerFault.OVERRUN
     out = f.run_varying(MON.max_consecutive_overruns - 1, overrun=True)
     assert out.state == ACTIVE
     out = f.cycle(wiggle(4), overrun=True)
@@ -262,6 +263,11 @@ def test_shell_rejections_end_in_diagnostics():
 
 
 # --- gain schedule ------------------------------------------------------------------------
+
+def target_kp(mode: str, k: float, cal=None) -> float:
+    """The schedule the loop runs (GainSchedule.target_for), in a given mode."""
+    return GainSchedule(cal_with(cal, gain=dict(mode=mode))).target_for(k)
+
 
 @pytest.mark.parametrize("k, kp", [(3.0, 300.0), (4.0, 150.0), (5.0, 75.0)])
 def test_table_mode_reproduces_table9(k, kp):
@@ -408,9 +414,9 @@ def test_silent_inverters_degrade_without_latching_but_a_faulty_one_latches():
     n = MON.inverter_timeout_cycles + 2 * MON.fault_latch_cycles
     for _ in range(n):  # no INV_xx_Status at all: a stopped plant
         out = f.cycle(wiggle(f.n), inverters=False)
-    assert out.state == DEGRADED and out.faults & safety.F_INVERTER
+    assert out.state == DEGRADED and out.faults & ControllerFault.INVERTER
     _recover(f, slack=MON.inverter_timeout_cycles)
-    f.inv_state = safety.INV_FAULT  # a live inverter that keeps reporting FAULT
+    f.inv_state = InverterState.FAULT  # a live inverter that keeps reporting FAULT
     for _ in range(MON.fault_latch_cycles + 10):
         out = f.cycle(wiggle(f.n), inverters=True)
     assert out.state == FAULT

@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator, bilinear, interp1
+from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator
+from firmware_py.lookup import bilinear, interp1
 from test_firmware_support import cal_with, default_cal
 
 CAL = default_cal()

@@ -125,7 +125,7 @@ def test_rejections_are_counted_and_reported():
     plant.send("RB_IMU", {}, data=bytes(bad))  # CRC
     plant.send("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": float("nan"), "RB_IMU_PitchRate": 0.0})
     clock = FakeClock()
-    with Runner(ctrl_bus, default_cal(), clock_ns=clock, sleep_s=clock.sleep) as r:
+    with Runner(ctrl_bus, default_cal(), trigger="timer", clock_ns=clock, sleep_s=clock.sleep) as r:
         r.run(max_cycles=1)  # timer mode: one cycle drains all of them (latest IMU frame wins)
         snap = r.snapshot()
     assert snap["RB_DiagRejects2_UnknownId"] == 1
@@ -186,7 +186,7 @@ def test_zero_torque_when_the_loop_itself_fails():
         sleep(s)
 
     with pytest.raises(Boom):
-        with Runner(ctrl_bus, default_cal(), clock_ns=clock, sleep_s=sleeper) as r:
+        with Runner(ctrl_bus, default_cal(), trigger="timer", clock_ns=clock, sleep_s=sleeper) as r:
             r.run()
     front, _ = torque_frames(received(plant_bus))
     assert len(front) == 5 and front[-1]["RB_TorqueReq_F_Enable"] == 0 and front[-1]["RB_TorqueReq_F_Left"] == 0.0
@@ -201,7 +201,7 @@ def test_timer_uses_absolute_deadlines_and_counts_overruns():
     clock = FakeClock({10: 5_000_000, 20: 1_000_000})
     start = clock.t
     seen = []
-    with Runner(ctrl_bus, default_cal(), clock_ns=clock, sleep_s=clock.sleep) as r:
+    with Runner(ctrl_bus, default_cal(), trigger="timer", clock_ns=clock, sleep_s=clock.sleep) as r:
         orig = r.cycle
 
         def spy(now_ns, lateness_ns=0):
@@ -274,7 +274,7 @@ def test_lockstep_waits_for_the_plant_before_the_first_step():
 
 def test_only_allowed_ids_are_sent():
     ctrl_bus, plant_bus = buses()
-    with Runner(ctrl_bus, default_cal(), clock_ns=FakeClock(), sleep_s=lambda s: None) as r:
+    with Runner(ctrl_bus, default_cal(), trigger="timer", clock_ns=FakeClock(), sleep_s=lambda s: None) as r:
         r._ids["RB_Status"] = 0x0A0  # corrupt the table: the allow-list must stop the frame
         r.run(max_cycles=3)
         assert r.tx_blocked >= 1

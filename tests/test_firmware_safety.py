@@ -7,6 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import cantools
+
+import rideblend_dbc
 from firmware_py import safety
 from firmware_py.safety import TorqueLimiter
 from test_firmware_support import default_cal
@@ -31,9 +34,14 @@ def settle(lim: TorqueLimiter, request: float, cycles: int = 100, avail: float =
     return out
 
 
-def test_allow_list_is_exactly_the_rbc_frames():
-    assert safety.ALLOWED_TX_IDS == {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212}
-    for fid in (0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212):
+def test_allow_list_is_exactly_the_frames_the_dbc_gives_the_controller():
+    # against the DBC read by cantools itself, not against the codec that derives the list
+    db = cantools.database.load_file(str(rideblend_dbc.DBC_PATH), strict=True)
+    rbc = {m.frame_id for m in db.messages if m.senders == ["RBC"]}
+    assert safety.ALLOWED_TX_IDS == rbc
+    # and that is the contract's six frames: torque requests, status, diagnostics
+    assert rbc == {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212}
+    for fid in rbc:
         assert safety.tx_allowed(fid)
     # received frames (IMU, ESC, inverter status) and neighbours must never be sent by the RBC
     for fid in (0x0A0, 0x0C0, 0x1A0, 0x1A1, 0x1A2, 0x1A3, 0x0B2, 0x201, 0x213, 0x7FF, 0):

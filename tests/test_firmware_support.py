@@ -6,7 +6,8 @@ import math
 
 from firmware_py import core
 from firmware_py.calibration import Calibration, load_calibration
-from firmware_py.safety import INV_RUNNING, N_INVERTERS
+from firmware_py.core import N_INVERTERS
+from rideblend_dbc.enums import InverterState
 
 _CAL = None
 
@@ -41,7 +42,7 @@ class Feeder:
         self.inv_counter = [0] * N_INVERTERS
         self.speed_mps = speed_mps
         self.tq_avail_nm = 1500.0
-        self.inv_state = INV_RUNNING
+        self.inv_state = InverterState.RUNNING
         self.out = self.state.outputs
 
     def cycle(self, zb: float | None = 0.1, *, imu_e2e_ok: bool = True, imu_counter: int | None = None,

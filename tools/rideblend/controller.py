@@ -36,19 +36,21 @@ def _positive_float(text: str) -> float:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from firmware_py.runner import DEFAULT_TRIGGER, TRIGGERS
     from rideblend.options import add_bus_args
+    from rideblend_dbc.enums import GAIN_MODES
 
     p = sub.add_parser("controller", help="run the ride-blend controller on a CAN bus")
     add_bus_args(p)
-    p.add_argument("--gain-mode", choices=("table", "budget", "fixed"),
+    p.add_argument("--gain-mode", choices=GAIN_MODES,
                    help="how Kp is scheduled (default: the calibration's gain.mode)")
     p.add_argument("--kp", type=float, metavar="KG",
                    help="Kp in kg = N/(m/s^2): the gain in fixed mode, the start gain otherwise")
     p.add_argument("--period-ms", type=float, metavar="P", help="control period, 1-10 ms (default 2)")
     p.add_argument("--calibration", metavar="FILE", help="calibration TOML (default: the packaged one)")
-    p.add_argument("--trigger", choices=("imu", "timer"), default="imu",
-                   help="imu (default): a cycle per RB_IMU frame with a 1.5-period timer watchdog (least latency); "
-                        "timer: free-running absolute deadlines")
+    p.add_argument("--trigger", choices=TRIGGERS, default=DEFAULT_TRIGGER,
+                   help=f"imu: a cycle per RB_IMU frame with a 1.5-period timer watchdog (least latency); "
+                        f"timer: free-running absolute deadlines (default {DEFAULT_TRIGGER})")
     p.add_argument("--lockstep", action="store_true",
                    help="one step per received RB_IMU frame (plant-paced, deterministic HIL)")
     p.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds")
@@ -59,14 +61,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def load_for_args(args: argparse.Namespace):
     """Calibration with the CLI overrides applied (CalibrationError names the bad value)."""
-    from firmware_py.calibration import load_calibration
+    from firmware_py.calibration import PERIOD_MS_MAX, PERIOD_MS_MIN, load_calibration
+    from rideblend.options import OptionError, check_range
 
-    if args.period_ms is not None and not 1.0 <= args.period_ms <= 10.0:
-        raise ValueError(f"--period-ms: {args.period_ms:g} outside [1, 10] ms")
-    if args.kp is not None and not (math.isfinite(args.kp) and args.kp >= 0):
-        raise ValueError(f"--kp: must be a finite number >= 0, got {args.kp!r}")
+    if args.period_ms is not None:
+        check_range("--period-ms", args.period_ms, PERIOD_MS_MIN, PERIOD_MS_MAX, unit="ms")
+    if args.kp is not None:
+        check_range("--kp", args.kp, 0.0)
     if args.gain_mode == "fixed" and args.kp is None:
-        raise ValueError("--gain-mode fixed needs --kp")
+        raise OptionError("--gain-mode fixed needs --kp")
     cal = load_calibration(args.calibration)
     return cal.with_overrides(period_ms=args.period_ms, gain_mode=args.gain_mode, kp_initial=args.kp)
 

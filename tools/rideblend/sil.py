@@ -81,10 +81,7 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
                 inp.inv_new[j] = True
                 inp.inv_counter[j] = (n // status_every) & 15
                 inp.inv_state[j] = inv.state
-                inp.inv_tq_actual_nm[j] = inv.torque_nm
                 inp.inv_tq_avail_nm[j] = inv.tq_avail_nm
-                inp.inv_temp_degc[j] = inv.temp_degc
-                inp.inv_faults[j] = inv.faults
         state, out = step(state, inp, n * period_ns)
         states.add(out.state)
         en = out.enable

@@ -1,0 +1,150 @@
+"""Frames to Inputs, Outputs to frames: the controller's two ends of the bus (openpilot's
+carstate / carcontroller split).
+
+:class:`FrameReader` turns each received python-can message into fields of
+:class:`firmware_py.core.Inputs` (through the contract's codec: CRC, DLC and ranges are judged
+there, counters and plausibility in the safety layer). :class:`FrameWriter` turns
+:class:`firmware_py.core.Outputs` and the runner's diagnostics into the signal dicts of the frames
+the controller sends, clipped to the DBC's ranges. Neither sends, sleeps or reads a clock.
+"""
+from __future__ import annotations
+
+import math
+
+import can
+
+from firmware_py.core import Inputs, Outputs
+from firmware_py.safety import Diagnostics
+from rideblend_dbc.codec import Codec, DecodeFault
+from rideblend_dbc.enums import WHEELS
+
+#: RB_IMU_Status given to the core for an SNA status (not a value of the DBC table: implausible).
+_IMU_STATUS_SNA = 15
+#: INV_xx_Status_State given to the core for an implausible or SNA state (treated as FAULT).
+_INV_STATE_BAD = 255
+
+
+class FrameReader:
+    """Decodes received frames into an :class:`Inputs` (the shell calls :meth:`ingest` per frame)."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self.imu_id = codec.frame_ids["RB_IMU"]
+        self._inv_index = {f"INV_{w}_Status": i for i, w in enumerate(WHEELS)}
+
+    def ingest(self, msg: can.Message, inp: Inputs) -> bool:
+        """Decode one received frame into ``inp``; True if it was an RB_IMU frame."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            inp.rej_unknown_id += 1
+            return False
+        d = self.codec.decode(msg.arbitration_id, msg.data)
+        fault = d.fault
+        if fault is DecodeFault.UNKNOWN_ID:
+            inp.rej_unknown_id += 1
+            return False
+        if fault is DecodeFault.DLC:
+            inp.rej_dlc += 1
+            return False
+        name = d.name
+        sig = d.signals
+        e2e_ok = bool(d.e2e_ok)
+        if name == "RB_IMU":
+            inp.imu_new = True
+            inp.imu_e2e_ok = e2e_ok
+            inp.imu_counter = d.counter
+            st = sig.get("RB_IMU_Status", math.nan)
+            inp.imu_status = int(st) if st == st else _IMU_STATUS_SNA
+            zb = sig.get("RB_IMU_ZbDdot", math.nan)
+            # a value outside the DBC range is implausible: the core counts it as a range reject
+            inp.imu_zb_ddot_mps2 = math.inf if fault is DecodeFault.RANGE else zb
+            return True
+        if name == "ESC_VehSpeed":
+            inp.speed_new = True
+            inp.speed_e2e_ok = e2e_ok
+            inp.speed_counter = d.counter
+            v = sig.get("ESC_VehSpeed_Speed", math.nan)
+            inp.speed_mps = math.inf if fault is DecodeFault.RANGE else v
+            return False
+        i = self._inv_index.get(name)
+        if i is not None:
+            inp.inv_new[i] = True
+            inp.inv_e2e_ok[i] = e2e_ok
+            inp.inv_counter[i] = d.counter
+            stv = sig.get(f"{name}_State", math.nan)
+            # out-of-range content from an inverter is treated like an inverter fault
+            inp.inv_state[i] = int(stv) if stv == stv and fault is None else _INV_STATE_BAD
+            inp.inv_tq_avail_nm[i] = sig.get(f"{name}_TqAvail", math.nan)
+        # our own frames (or a second RBC) are known IDs that the controller does not consume
+        return False
+
+
+class FrameWriter:
+    """Signal dicts of the controller's frames (preallocated: the loop refills them every cycle)."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self.torque_front = {"RB_TorqueReq_F_Enable": 0, "RB_TorqueReq_F_Left": 0.0, "RB_TorqueReq_F_Right": 0.0}
+        self.torque_rear = {"RB_TorqueReq_R_Enable": 0, "RB_TorqueReq_R_Left": 0.0, "RB_TorqueReq_R_Right": 0.0}
+        self.status = {n: 0 for n in codec.signal_names("RB_Status")}
+        self.timing = {n: 0 for n in codec.signal_names("RB_DiagTiming")}
+        self.rejects = {n: 0 for n in codec.signal_names("RB_DiagRejects")}
+        self.rejects2 = {n: 0 for n in codec.signal_names("RB_DiagRejects2")}
+        # counters wrap at the signal's raw range (uint16: 65536), as the DBC comments say
+        self._wrap = codec.signal("RB_DiagRejects_Crc").raw_max
+        self._faults_mask = codec.signal("RB_Status_Faults").raw_max
+
+    def zero_torque(self) -> tuple[dict, dict]:
+        """Enable = 0 and 0 Nm on both axles (the frames of every exit)."""
+        for d in (self.torque_front, self.torque_rear):
+            for k in d:
+                d[k] = 0 if k.endswith("_Enable") else 0.0
+        return self.torque_front, self.torque_rear
+
+    def torque(self, out: Outputs) -> tuple[dict, dict]:
+        """RB_TorqueReq_F/R: both motors of an axle get the axle's torque."""
+        en = 1 if out.enable else 0
+        f = self.torque_front
+        f["RB_TorqueReq_F_Enable"] = en
+        f["RB_TorqueReq_F_Left"] = out.torque_front_nm
+        f["RB_TorqueReq_F_Right"] = out.torque_front_nm
+        r = self.torque_rear
+        r["RB_TorqueReq_R_Enable"] = en
+        r["RB_TorqueReq_R_Left"] = out.torque_rear_nm
+        r["RB_TorqueReq_R_Right"] = out.torque_rear_nm
+        return f, r
+
+    def status_signals(self, out: Outputs) -> dict:
+        """RB_Status: state, gain mode, road class, k_hat and Kp (clipped to their DBC ranges), faults."""
+        clip = self.codec.clip
+        s = self.status
+        s["RB_Status_State"] = out.state
+        s["RB_Status_GainMode"] = out.gain_mode
+        s["RB_Status_RoadClass"] = out.road_class
+        s["RB_Status_KHat"] = clip("RB_Status_KHat", out.k_hat if out.k_hat_valid else 0.0)
+        s["RB_Status_Kp"] = clip("RB_Status_Kp", out.kp)
+        s["RB_Status_Faults"] = out.faults & self._faults_mask
+        return s
+
+    def timing_signals(self, step_us: int, step_us_max: int, lateness_us_max: int, overruns: int) -> dict:
+        """RB_DiagTiming: times saturate at the signal's maximum, the overrun count wraps."""
+        clip = self.codec.clip
+        t = self.timing
+        t["RB_DiagTiming_StepTime"] = clip("RB_DiagTiming_StepTime", step_us)
+        t["RB_DiagTiming_StepTimeMax"] = clip("RB_DiagTiming_StepTimeMax", step_us_max)
+        t["RB_DiagTiming_LatenessMax"] = clip("RB_DiagTiming_LatenessMax", lateness_us_max)
+        t["RB_DiagTiming_Overruns"] = overruns & self._wrap
+        return t
+
+    def reject_signals(self, d: Diagnostics) -> tuple[dict, dict]:
+        """RB_DiagRejects and RB_DiagRejects2: the rejection counters, wrapping."""
+        w = self._wrap
+        a, b = self.rejects, self.rejects2
+        a["RB_DiagRejects_Crc"] = d.crc & w
+        a["RB_DiagRejects_Counter"] = d.counter & w
+        a["RB_DiagRejects_Timeout"] = d.timeout & w
+        a["RB_DiagRejects_Range"] = d.range & w
+        b["RB_DiagRejects2_Dlc"] = d.dlc & w
+        b["RB_DiagRejects2_Frozen"] = d.frozen & w
+        b["RB_DiagRejects2_UnknownId"] = d.unknown_id & w
+        b["RB_DiagRejects2_Sna"] = d.sna & w
+        return a, b
