@@ -30,6 +30,7 @@ from rideblend.vbus import (
     parse_channel,
     start_broker,
 )
+from vbus_support import start_broker_process
 
 CHILD_ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -348,7 +349,7 @@ def test_two_processes_5000_frames_no_loss_identical(broker):
 
 @pytest.mark.hil
 def test_broker_subprocess_and_cli_signals():
-    with start_broker(port=0, process=True) as b:
+    with start_broker_process(port=0) as b:
         with RideblendBus(b.channel) as x, RideblendBus(b.channel) as y:
             x.send(can.Message(arbitration_id=0x0C0, data=b"\x01\x02", is_extended_id=False))
             m = y.recv(2.0)

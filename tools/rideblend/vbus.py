@@ -26,7 +26,6 @@ import collections
 import ipaddress
 import logging
 import os
-import queue
 import socket
 import struct
 import subprocess
@@ -566,62 +565,10 @@ class Broker:
         self.close()
 
 
-class BrokerProcess:
-    """``rideblend bus`` in a subprocess (for HIL runs that want the broker apart)."""
-
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 start_timeout_s: float = 10.0) -> None:
-        cmd = [sys.executable, "-m", "rideblend.bus", "--host", host, "--port", str(port)]
-        if allow_remote:
-            cmd.append("--allow-remote")
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(ln) for ln in self._proc.stdout], daemon=True).start()  # type: ignore[union-attr]
-        try:
-            first = lines.get(timeout=start_timeout_s)
-        except queue.Empty:
-            self.close()
-            raise BrokerBindError(f"rideblend bus subprocess printed nothing in {start_timeout_s} s") from None
-        if "channel " not in first:
-            self.close()
-            err = self._proc.stderr.read().strip() if self._proc.stderr else ""  # type: ignore[union-attr]
-            raise BrokerBindError(f"rideblend bus subprocess failed: {err or first.strip()}")
-        self.channel = first.split("channel ", 1)[1].split()[0]
-        self.host, port_text = self.channel.rsplit(":", 1)
-        self.port = int(port_text)
-
-    @property
-    def alive(self) -> bool:
-        return self._proc.poll() is None
-
-    def close(self, timeout_s: float = 5.0) -> None:
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                self._proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
-        for stream in (self._proc.stdout, self._proc.stderr):
-            if stream is not None:
-                stream.close()
-
-    def __enter__(self) -> BrokerProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 process: bool = False) -> Broker | BrokerProcess:
-    """Start a broker (thread, or subprocess with ``process=True``); returns a handle with
-    ``.channel``, ``.port``, ``.close()``, usable as a context manager. ``port=0``: any free pair.
+def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False) -> Broker:
+    """Start a broker in a background thread; returns the started :class:`Broker` (``.channel``,
+    ``.port``, ``.close()``, usable as a context manager). ``port=0``: any free pair.
     """
-    if process:
-        _normalise_host(host, allow_remote)  # fail here with the same error as the thread form
-        return BrokerProcess(host, port, allow_remote=allow_remote)
     return Broker(host, port, allow_remote=allow_remote).start()
 
 

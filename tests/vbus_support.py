@@ -1,0 +1,72 @@
+"""Shared helpers of the virtual-bus tests (no tests here): the broker in a subprocess.
+
+:class:`BrokerProcess` runs ``python -m rideblend.bus`` (the ``rideblend bus`` command) as a child
+process, for tests that want the broker apart from the test process; :func:`start_broker_process`
+is the subprocess form of :func:`rideblend.vbus.start_broker`, with the same host check.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import subprocess
+import sys
+import threading
+
+from rideblend.vbus import DEFAULT_HOST, DEFAULT_PORT, BrokerBindError, _normalise_host
+
+
+class BrokerProcess:
+    """``rideblend bus`` in a subprocess (for HIL runs that want the broker apart)."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
+                 start_timeout_s: float = 10.0) -> None:
+        cmd = [sys.executable, "-m", "rideblend.bus", "--host", host, "--port", str(port)]
+        if allow_remote:
+            cmd.append("--allow-remote")
+        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(ln) for ln in self._proc.stdout], daemon=True).start()  # type: ignore[union-attr]
+        try:
+            first = lines.get(timeout=start_timeout_s)
+        except queue.Empty:
+            self.close()
+            raise BrokerBindError(f"rideblend bus subprocess printed nothing in {start_timeout_s} s") from None
+        if "channel " not in first:
+            self.close()
+            err = self._proc.stderr.read().strip() if self._proc.stderr else ""  # type: ignore[union-attr]
+            raise BrokerBindError(f"rideblend bus subprocess failed: {err or first.strip()}")
+        self.channel = first.split("channel ", 1)[1].split()[0]
+        self.host, port_text = self.channel.rsplit(":", 1)
+        self.port = int(port_text)
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        if self._proc.poll() is None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        for stream in (self._proc.stdout, self._proc.stderr):
+            if stream is not None:
+                stream.close()
+
+    def __enter__(self) -> BrokerProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def start_broker_process(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
+                         allow_remote: bool = False) -> BrokerProcess:
+    """Start a broker in a subprocess; returns a handle with ``.channel``, ``.port``, ``.close()``,
+    usable as a context manager. ``port=0``: any free pair.
+    """
+    _normalise_host(host, allow_remote)  # fail here with the same error as the thread form
+    return BrokerProcess(host, port, allow_remote=allow_remote)
