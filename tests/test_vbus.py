@@ -1,4 +1,4 @@
-"""The embedded virtual CAN bus (rideblend.vbus) and `rideblend bus`.
+"""The embedded virtual CAN bus (rideblend.vbus), its bench (rideblend.bench.bus) and `rideblend bus`.
 
 Every broker here binds port 0 (a free adjacent pair) so tests never collide with a bus
 someone runs on the default port. Multi-process tests are marked ``hil``.
@@ -20,6 +20,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rideblend import vbus
+from rideblend.bench import bus as bench_bus
+from rideblend_dbc.timing import percentiles
 from rideblend.vbus import (
     Broker,
     BrokerBindError,
@@ -254,16 +256,17 @@ def test_60_s_of_traffic_queued_without_loss(broker):
 @pytest.mark.hil
 def test_bench_machinery_short_run(broker):
     """The bench's three-process run works end to end (numbers are the bench's business)."""
-    result = vbus._bench_run("rideblend", broker.channel, 0.2)
+    result = bench_bus._bench_run("rideblend", broker.channel, 0.2)
     assert result["frames_lost"] == 0
     assert result["bursts"] >= 50  # 0.2 s / 2 ms = 100 slots, minus any overrun skips
     assert set(result["rtt_us"]) == {"p50", "p99", "max"}
     assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
 
 
-def test_percentiles_us():
+def test_bench_percentiles_are_nearest_rank_in_us():
     values = [i * 1e-6 for i in range(1, 101)]  # 1..100 us
-    assert vbus._percentiles_us(values) == {"p50": 51.0, "p99": 99.0, "max": 100.0}
+    assert bench_bus._in_us(percentiles(values)) == {"p50": 50.0, "p99": 99.0, "max": 100.0}
+    assert bench_bus._in_us(percentiles([])) == {"p50": None, "p99": None, "max": None}
 
 
 def test_periodic_send(broker):

@@ -17,7 +17,7 @@ log = logging.getLogger(__name__)
 #: Bench sections in run order: name -> "module:function" inside the rideblend package.
 SECTIONS: dict[str, str] = {
     "analyze": "rideblend.analyze:bench",
-    "bus": "rideblend.vbus:bus_bench",
+    "bus": "rideblend.bench.bus:bus_bench",
     "codec": "rideblend.dump:bench_codec",
     "controller": "rideblend.controller:step_bench",
     "plant": "plant_sim.plant:plant_step_bench",
