@@ -18,7 +18,8 @@ import can
 import pytest
 
 from rideblend_dbc.codec import Codec
-from rideblend import hil, vbus
+from rideblend import hil
+from rideblend_vbus import Broker
 
 pytestmark = pytest.mark.hil
 
@@ -121,7 +122,7 @@ def test_realtime_run_completes_within_2pp(tmp_path):
 
 
 def test_log_is_complete_after_sigterm(tmp_path):
-    with vbus.Broker(port=0) as broker:
+    with Broker(port=0) as broker:
         log = tmp_path / "r.log"
         ready = tmp_path / "ready"
         rec = subprocess.Popen(hil.rideblend_argv("record", str(log), "-i", "rideblend", "-c", broker.channel,

@@ -1,6 +1,6 @@
 """Fault injection on the live virtual bus: plant and controller as separate processes (``-m hil``).
 
-Every test starts its own broker (``vbus.Broker(port=0)``), a realtime plant and a timer-mode
+Every test starts its own broker (``Broker(port=0)``), a realtime plant and a timer-mode
 controller (``--gain-mode fixed --kp 300``), and watches the bus from the test process with a
 monitor connection (receive timestamps are the monitor's ``time.time()``). Faults are real:
 SIGKILL/SIGSTOP/SIGTERM of a process, and bad frames sent from a third bus connection. Every
@@ -26,7 +26,8 @@ from rideblend_dbc import e2e
 from firmware_py.calibration import load_calibration
 from rideblend_dbc.codec import Codec
 from plant_sim.plant import load_plant_config
-from rideblend import hil, vbus
+from rideblend import hil
+from rideblend_vbus import Broker
 
 pytestmark = pytest.mark.hil
 
@@ -173,7 +174,7 @@ class System:
 
     def __init__(self, workdir: Path) -> None:
         self.workdir = workdir
-        self.broker = vbus.Broker(port=0).start()
+        self.broker = Broker(port=0).start()
         self.channel = self.broker.channel
         self.bus_args = ["--interface", "rideblend", "--channel", self.channel]
         self.group = hil.ProcessGroup(workdir)

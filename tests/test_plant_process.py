@@ -12,7 +12,7 @@ import pytest
 
 from rideblend_dbc.codec import Codec
 from plant_sim import process
-from rideblend import vbus
+from rideblend_vbus import Broker
 
 
 class FakeBus:
@@ -115,7 +115,7 @@ def _lockstep_run(channel, steps, tmp_path, tag):
 
 @pytest.mark.hil
 def test_lockstep_with_fake_controller_is_deterministic(tmp_path):
-    with vbus.Broker(port=0) as broker:
+    with Broker(port=0) as broker:
         s1, f1 = _lockstep_run(broker.channel, 300, tmp_path, "a")
         s2, f2 = _lockstep_run(broker.channel, 300, tmp_path, "b")
     assert s1["steps"] == 300 and s1["lockstep_timeouts"] == 0
@@ -131,7 +131,7 @@ def test_lockstep_with_fake_controller_is_deterministic(tmp_path):
 
 @pytest.mark.hil
 def test_lockstep_without_controller_advances_and_inverters_time_out(tmp_path):
-    with vbus.Broker(port=0) as broker:
+    with Broker(port=0) as broker:
         opts = process.PlantOptions(mode="lockstep", seconds=0.02, seed=1, interface="rideblend", channel=broker.channel,
                                     lockstep_timeout_ms=5.0)
         summary = process.run_plant(opts, install_signals=False)
@@ -141,7 +141,7 @@ def test_lockstep_without_controller_advances_and_inverters_time_out(tmp_path):
 @pytest.mark.hil
 def test_sigterm_writes_record_and_summary_and_stops_imu(tmp_path):
     rec = tmp_path / "rt.npz"
-    with vbus.Broker(port=0) as broker:
+    with Broker(port=0) as broker:
         listener = can.Bus(interface="rideblend", channel=broker.channel)
         try:
             cmd = [sys.executable, "-m", "rideblend.cli", "plant", "--interface", "rideblend", "--channel", broker.channel, "--mode", "realtime",

@@ -1,4 +1,4 @@
-"""The embedded virtual CAN bus (rideblend.vbus), its bench (rideblend.bench.bus) and `rideblend bus`.
+"""The embedded virtual CAN bus (rideblend_vbus), its bench (rideblend.bench.bus) and `rideblend bus`.
 
 Every broker here binds port 0 (a free adjacent pair) so tests never collide with a bus
 someone runs on the default port. Multi-process tests are marked ``hil``.
@@ -19,10 +19,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rideblend import vbus
 from rideblend.bench import bus as bench_bus
 from rideblend_dbc.timing import percentiles
-from rideblend.vbus import (
+from rideblend_vbus import (
+    DEFAULT_CHANNEL,
+    DEFAULT_PORT,
     Broker,
     BrokerBindError,
     NonLoopbackHostError,
@@ -82,11 +83,11 @@ def free_port() -> int:
 
 
 def test_parse_channel_forms():
-    assert parse_channel(None) == ("127.0.0.1", vbus.DEFAULT_PORT)
+    assert parse_channel(None) == ("127.0.0.1", DEFAULT_PORT)
     assert parse_channel("127.0.0.1:30000") == ("127.0.0.1", 30000)
     assert parse_channel("localhost:30000") == ("127.0.0.1", 30000)
     assert parse_channel("tcp://127.0.0.1:30000") == ("127.0.0.1", 30000)
-    assert parse_channel("127.0.0.1") == ("127.0.0.1", vbus.DEFAULT_PORT)
+    assert parse_channel("127.0.0.1") == ("127.0.0.1", DEFAULT_PORT)
     assert parse_channel("[::1]:30000") == ("::1", 30000)
     with pytest.raises(ValueError, match="port"):
         parse_channel("127.0.0.1:65535")  # port+1 would not exist
@@ -182,6 +183,38 @@ def test_entry_point_and_content(broker):
         assert before <= got[0].timestamp <= time.time()
         assert b.last_sent_time_s is not None and before <= b.last_sent_time_s <= got[-1].timestamp
         assert b.recv(0.05) is None
+
+
+def test_interface_name_resolves_to_the_plugin_class(broker):
+    """The python-can interface name ``rideblend`` is the entry point to rideblend_vbus.interface."""
+    from importlib.metadata import entry_points
+
+    from rideblend_vbus import interface
+
+    (ep,) = [e for e in entry_points(group="can.interface") if e.name == "rideblend"]
+    assert ep.value == "rideblend_vbus.interface:RideblendBus"
+    assert can.interfaces.BACKENDS["rideblend"] == ("rideblend_vbus.interface", "RideblendBus")
+    with can.Bus(interface="rideblend", channel=broker.channel) as bus:
+        assert type(bus) is interface.RideblendBus is RideblendBus
+
+
+_OURS = ("rideblend", "rideblend_dbc", "firmware_py", "plant_sim")
+
+_PLUGIN_ONLY_CHILD = textwrap.dedent("""
+    import sys, can
+    import rideblend_vbus, rideblend_vbus.broker, rideblend_vbus.channel, rideblend_vbus.framing
+    with rideblend_vbus.start_broker(port=0) as b, can.Bus(interface="rideblend", channel=b.channel) as bus:
+        bus.send(can.Message(arbitration_id=0x10, is_extended_id=False))
+    print(type(bus).__module__, sorted(m for m in sys.modules if m.split(".")[0] in sys.argv[1:]))
+""")
+
+
+def test_plugin_imports_nothing_of_ours(tmp_path):
+    """rideblend_vbus is a python-can plugin: importing and using it loads no other package of ours."""
+    out = subprocess.run([sys.executable, "-c", _PLUGIN_ONLY_CHILD, *_OURS], capture_output=True, text=True,
+                         timeout=60, env=CHILD_ENV, cwd=tmp_path)  # cwd: not the source tree
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["rideblend_vbus.interface", "[]"]
 
 
 def test_own_messages_suppressed_unless_asked(broker):
@@ -280,7 +313,7 @@ def test_periodic_send(broker):
 def test_detect_available_configs_shape():
     configs = RideblendBus._detect_available_configs()
     assert isinstance(configs, list)
-    assert all(c == {"interface": "rideblend", "channel": vbus.DEFAULT_CHANNEL} for c in configs)
+    assert all(c == {"interface": "rideblend", "channel": DEFAULT_CHANNEL} for c in configs)
 
 
 def test_broker_context_manager_releases_ports():

@@ -2,7 +2,7 @@
 
 :class:`BrokerProcess` runs ``python -m rideblend.bus`` (the ``rideblend bus`` command) as a child
 process, for tests that want the broker apart from the test process; :func:`start_broker_process`
-is the subprocess form of :func:`rideblend.vbus.start_broker`, with the same host check.
+is the subprocess form of :func:`rideblend_vbus.start_broker`, with the same host check.
 """
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ import subprocess
 import sys
 import threading
 
-from rideblend.vbus import DEFAULT_HOST, DEFAULT_PORT, BrokerBindError, _normalise_host
+from rideblend_vbus import DEFAULT_HOST, DEFAULT_PORT, BrokerBindError
+from rideblend_vbus.channel import normalise_host
 
 
 class BrokerProcess:
@@ -68,5 +69,5 @@ def start_broker_process(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
     """Start a broker in a subprocess; returns a handle with ``.channel``, ``.port``, ``.close()``,
     usable as a context manager. ``port=0``: any free pair.
     """
-    _normalise_host(host, allow_remote)  # fail here with the same error as the thread form
+    normalise_host(host, allow_remote)  # fail here with the same error as the thread form
     return BrokerProcess(host, port, allow_remote=allow_remote)

@@ -1,7 +1,7 @@
 """`rideblend bus`: run the loopback virtual CAN bus broker in the foreground.
 
 Buses join with ``can.Bus(interface="rideblend", channel="HOST:PORT")``; see
-:mod:`rideblend.vbus` for the channel format. Stops cleanly on Ctrl-C or SIGTERM.
+:mod:`rideblend_vbus` for the channel format. Stops cleanly on Ctrl-C or SIGTERM.
 """
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import argparse
 import logging
 import signal
 
-from rideblend import vbus
+import rideblend_vbus as vbus
 
 log = logging.getLogger(__name__)
 

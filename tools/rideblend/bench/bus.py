@@ -22,7 +22,7 @@ import can
 from can import BusABC, Message
 
 from rideblend_dbc.timing import Pacer, percentiles
-from rideblend.vbus import DEFAULT_HOST, Broker
+from rideblend_vbus import DEFAULT_HOST, Broker
 
 #: Bench frame ids: the 2-frame burst (IMU-like, torque-like), the echo, and the stop frame.
 _B_BURST_A, _B_BURST_B, _B_ECHO, _B_STOP = 0x0A0, 0x0B0, 0x1A0, 0x7FF

@@ -1,0 +1,50 @@
+"""The embedded virtual CAN bus: separate processes share one CAN bus over loopback.
+
+There is no SocketCAN in this kernel, so the team's HIL runs on a ZeroMQ broker instead:
+
+* the **broker** (``rideblend bus`` or :func:`start_broker`, :mod:`rideblend_vbus.broker`) is a
+  ZeroMQ XSUB/XPUB proxy (``zmq.proxy_steerable``, the forwarding loop runs in C) bound to
+  127.0.0.1 by default and to loopback only unless ``allow_remote``;
+* every **bus** (:class:`RideblendBus`, :mod:`rideblend_vbus.interface`, an ordinary python-can
+  interface) publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame
+  any bus sends reaches every bus, in order per sender, like on a real CAN wire.
+
+Channel string (:mod:`rideblend_vbus.channel`): ``"HOST:PORT"`` (e.g. ``"127.0.0.1:29536"``), or
+``"HOST"`` for the default port. ``PORT`` is the broker's publish side (buses send there, XSUB);
+``PORT + 1`` is its subscribe side (buses receive there, XPUB). Defaults: :data:`DEFAULT_HOST`,
+:data:`DEFAULT_PORT`. Any of these work::
+
+    can.Bus(interface="rideblend", channel="127.0.0.1:29536")
+    CAN_INTERFACE=rideblend CAN_CHANNEL=127.0.0.1:29536 python -m can.logger -f x.log
+    python -m can.logger -i rideblend -c 127.0.0.1:29536 -f x.log
+
+python-can finds the interface through the ``can.interface`` entry point
+``rideblend = "rideblend_vbus.interface:RideblendBus"``. The transport framing
+(:mod:`rideblend_vbus.framing`, the only place that knows its layout) is *not* a CAN payload: CAN
+payloads are still built from the DBC by signal name elsewhere. This package is a python-can plugin
+and imports nothing of the rest of rideblend.
+"""
+from __future__ import annotations
+
+from .broker import Broker, BrokerBindError, start_broker
+from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, NonLoopbackHostError, parse_channel
+from .framing import DecodedFrame, decode_frame, encode_frame
+from .interface import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_FLUSH_TIMEOUT_S, RideblendBus
+
+__all__ = [
+    "DEFAULT_CHANNEL",
+    "DEFAULT_CONNECT_TIMEOUT_S",
+    "DEFAULT_FLUSH_TIMEOUT_S",
+    "DEFAULT_HOST",
+    "DEFAULT_PORT",
+    "HWM_MSGS",
+    "Broker",
+    "BrokerBindError",
+    "DecodedFrame",
+    "NonLoopbackHostError",
+    "RideblendBus",
+    "decode_frame",
+    "encode_frame",
+    "parse_channel",
+    "start_broker",
+]

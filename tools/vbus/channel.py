@@ -1,0 +1,91 @@
+"""Where a rideblend bus lives: channel strings, the loopback rule and the ZeroMQ endpoints.
+
+A channel string is ``"HOST:PORT"`` (``"127.0.0.1:29536"``, ``"[::1]:29536"``, an optional
+``tcp://`` prefix), or ``"HOST"`` for :data:`DEFAULT_PORT`. ``PORT`` is the broker's publish side
+(buses send there, XSUB); ``PORT + 1`` is its subscribe side (buses receive there, XPUB).
+
+Hosts must be loopback (127.0.0.0/8, ``::1``, ``localhost``) unless the caller passes
+``allow_remote``; anything else raises :class:`NonLoopbackHostError`. :data:`HWM_MSGS` is the
+queue depth both ends (bus and broker) set on every socket.
+"""
+from __future__ import annotations
+
+import ipaddress
+
+__all__ = [
+    "DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "HWM_MSGS", "NonLoopbackHostError",
+    "channel_string", "check_port", "endpoint", "normalise_host", "parse_channel",
+]
+
+#: Broker host when a channel string names none.
+DEFAULT_HOST = "127.0.0.1"
+#: Broker publish port (XSUB); the subscribe port (XPUB) is this + 1.
+DEFAULT_PORT = 29536
+#: Default channel string.
+DEFAULT_CHANNEL = f"{DEFAULT_HOST}:{DEFAULT_PORT}"
+#: Queue depth on every socket [messages]. 1500 frames/s x 60 s = 90 000 frames must fit
+#: without a drop (ZeroMQ PUB/XPUB silently drop beyond the high-water mark); 2**20
+#: leaves a factor of ten and costs memory only while a reader really is behind.
+HWM_MSGS = 1 << 20
+
+
+class NonLoopbackHostError(ValueError):
+    """A broker or bus was asked to use a host that is not loopback, without allow_remote."""
+
+
+def check_port(port: int, *, allow_zero: bool = False) -> int:
+    """Return *port* if it is a valid publish port (its subscribe port ``port + 1`` must exist too)."""
+    lo = 0 if allow_zero else 1
+    if not isinstance(port, int) or not lo <= port <= 65534:
+        raise ValueError(f"port: must be an integer in {lo}..65534 (port+1 is the subscribe side), got {port!r}")
+    return port
+
+
+def normalise_host(host: str, allow_remote: bool) -> str:
+    """Return an IP literal for *host*; refuse non-loopback unless *allow_remote*."""
+    if host in ("localhost", ""):
+        return DEFAULT_HOST
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        if not allow_remote:
+            raise NonLoopbackHostError(
+                f"host: {host!r} is not a loopback IP address (use 127.0.0.1, or allow_remote / --allow-remote)"
+            ) from None
+        return host
+    if not addr.is_loopback and not allow_remote:
+        raise NonLoopbackHostError(
+            f"host: refusing non-loopback {host!r} (bound 127.0.0.0/8 or ::1 only; "
+            "pass --allow-remote / allow_remote=True to expose the bus)"
+        )
+    return host
+
+
+def parse_channel(channel: str | None, *, allow_remote: bool = False) -> tuple[str, int]:
+    """Split a channel string ``"HOST:PORT"`` / ``"HOST"`` / None into (host, publish port)."""
+    if channel is None or channel == "":
+        return DEFAULT_HOST, DEFAULT_PORT
+    if not isinstance(channel, str):
+        raise ValueError(f"channel: expected 'HOST:PORT' such as {DEFAULT_CHANNEL!r}, got {channel!r}")
+    text = channel.strip()
+    if text.startswith("tcp://"):
+        text = text[len("tcp://"):]
+    host, sep, port_text = text.rpartition(":")
+    if not sep:
+        host, port_text = text, str(DEFAULT_PORT)
+    host = host.strip("[]")  # [::1]:29536
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"channel: bad port in {channel!r} (expected 'HOST:PORT' such as {DEFAULT_CHANNEL!r})") from None
+    return normalise_host(host, allow_remote), check_port(port)
+
+
+def endpoint(host: str, port: int) -> str:
+    """The ZeroMQ TCP endpoint for *host* and *port* (IPv6 hosts in brackets)."""
+    return f"tcp://[{host}]:{port}" if ":" in host else f"tcp://{host}:{port}"
+
+
+def channel_string(host: str, port: int) -> str:
+    """The channel string for *host* and publish *port* (IPv6 hosts in brackets)."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"

@@ -1,0 +1,106 @@
+"""The transport framing: how one CAN frame (or a probe) travels between a bus and the broker.
+
+A transport frame is a fixed little-endian header — magic, kind, sender id (8 bytes), flags,
+dlc, arbitration id, the sender's ``time.time()`` — followed by the CAN data bytes. Two kinds:
+:data:`KIND_FRAME` carries a CAN message; :data:`KIND_PROBE` (a hello or flush marker) carries an
+8-byte nonce and matters only to the bus that sent it. The header layout (``struct``) lives in
+this module only.
+
+This is *not* a CAN payload: CAN payloads are still built from the DBC by signal name elsewhere.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+from can import Message
+
+__all__ = ["KIND_FRAME", "KIND_PROBE", "DecodedFrame", "decode_frame", "encode_frame", "encode_probe", "is_frame_from"]
+
+# Transport header (little-endian): magic, kind, sender id (8 bytes), flags, dlc,
+# arbitration id, sender's time.time(); the CAN data bytes follow.
+_HEADER = struct.Struct("<BB8sBBId")
+_MAGIC = 0xB1  # version 1 of this framing
+#: where the sender id sits in a transport frame (after magic and kind)
+_SENDER = slice(2, 10)
+#: Kind of a transport frame that carries a CAN message.
+KIND_FRAME = 0
+#: Kind of a hello / flush marker: data = 8-byte nonce, seen only by its sender.
+KIND_PROBE = 1
+_F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
+_MAX_ID_EXT = 0x1FFFFFFF
+_MAX_ID_STD = 0x7FF
+
+
+def encode_frame(msg: Message, sender_id: bytes, sent_time_s: float) -> bytes:
+    """Serialise *msg* for the transport; raises ValueError for a frame no CAN bus could carry."""
+    data = bytes(msg.data or b"")
+    max_len = 64 if msg.is_fd else 8
+    if len(data) > max_len:
+        raise ValueError(f"data: {len(data)} bytes exceeds {max_len} for {'CAN FD' if msg.is_fd else 'classic CAN'}")
+    max_id = _MAX_ID_EXT if msg.is_extended_id else _MAX_ID_STD
+    if not 0 <= msg.arbitration_id <= max_id:
+        raise ValueError(f"arbitration_id: 0x{msg.arbitration_id:X} outside 0..0x{max_id:X}")
+    dlc = msg.dlc if msg.dlc is not None else len(data)
+    if not 0 <= dlc <= (64 if msg.is_fd else 15):
+        raise ValueError(f"dlc: {dlc} out of range")
+    flags = (
+        (_F_EXT if msg.is_extended_id else 0)
+        | (_F_RTR if msg.is_remote_frame else 0)
+        | (_F_ERR if msg.is_error_frame else 0)
+        | (_F_FD if msg.is_fd else 0)
+        | (_F_BRS if msg.bitrate_switch else 0)
+        | (_F_ESI if msg.error_state_indicator else 0)
+    )
+    return _HEADER.pack(_MAGIC, KIND_FRAME, sender_id, flags, dlc, msg.arbitration_id, sent_time_s) + data
+
+
+def encode_probe(sender_id: bytes, nonce: bytes, sent_time_s: float) -> bytes:
+    """A probe (hello / flush marker) from *sender_id* carrying *nonce*."""
+    return _HEADER.pack(_MAGIC, KIND_PROBE, sender_id, 0, 0, 0, sent_time_s) + nonce
+
+
+def is_frame_from(raw: bytes, sender_id: bytes) -> bool:
+    """True if *raw* is a CAN-message frame sent by *sender_id*, read off the header without decoding."""
+    return raw[_SENDER] == sender_id and raw[1] == KIND_FRAME
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """One transport frame: the CAN message, who sent it and when (sender's time.time() [s])."""
+
+    kind: int
+    sender_id: bytes
+    sent_time_s: float
+    message: Message | None
+    nonce: bytes = b""
+
+
+def decode_frame(raw: bytes, *, receive_time_s: float, channel: str, own_id: bytes) -> DecodedFrame:
+    """Parse one transport frame; raises ValueError on a malformed one."""
+    if len(raw) < _HEADER.size:
+        raise ValueError(f"transport frame too short ({len(raw)} bytes)")
+    magic, kind, sender, flags, dlc, arb_id, sent = _HEADER.unpack_from(raw)
+    if magic != _MAGIC:
+        raise ValueError(f"transport frame: bad magic 0x{magic:02X}")
+    payload = raw[_HEADER.size:]
+    if kind == KIND_PROBE:
+        return DecodedFrame(kind, sender, sent, None, payload)
+    if kind != KIND_FRAME:
+        raise ValueError(f"transport frame: unknown kind {kind}")
+    msg = Message(
+        timestamp=receive_time_s,
+        arbitration_id=arb_id,
+        is_extended_id=bool(flags & _F_EXT),
+        is_remote_frame=bool(flags & _F_RTR),
+        is_error_frame=bool(flags & _F_ERR),
+        is_fd=bool(flags & _F_FD),
+        bitrate_switch=bool(flags & _F_BRS),
+        error_state_indicator=bool(flags & _F_ESI),
+        dlc=dlc,
+        data=payload,
+        channel=channel,
+        is_rx=sender != own_id,
+        check=False,
+    )
+    return DecodedFrame(kind, sender, sent, msg)

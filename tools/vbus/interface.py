@@ -1,0 +1,266 @@
+"""The python-can interface ``rideblend``: :class:`RideblendBus`, one bus on the loopback broker.
+
+Every bus publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame any
+bus sends reaches every bus, in order per sender, like on a real CAN wire. python-can finds the
+class through the ``can.interface`` entry point ``rideblend``::
+
+    can.Bus(interface="rideblend", channel="127.0.0.1:29536")
+
+A new bus sends probes until one of them comes back through the broker (the hello), so a bus that
+opened without error is attached in both directions; :meth:`RideblendBus.flush_tx_buffer` and
+:meth:`RideblendBus.shutdown` make the same round trip, so the frames sent before it have cleared
+the broker. The frames themselves are encoded by :mod:`rideblend_vbus.framing`.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import can
+import zmq
+from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
+from can.bus import CanProtocol
+
+from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, endpoint, parse_channel
+from .framing import KIND_FRAME, KIND_PROBE, DecodedFrame, decode_frame, encode_frame, encode_probe, is_frame_from
+
+__all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "RideblendBus"]
+
+log = logging.getLogger(__name__)
+
+#: How long a new bus waits for its hello to come back through the broker [s].
+DEFAULT_CONNECT_TIMEOUT_S = 2.0
+#: How long shutdown() waits for the frames already sent to clear the broker [s].
+DEFAULT_FLUSH_TIMEOUT_S = 0.5
+#: Hello repeat period while connecting [s].
+_HELLO_PERIOD_S = 0.02
+
+
+class RideblendBus(BusABC):
+    """python-can interface on the loopback broker (``interface="rideblend"``).
+
+    :param channel: ``"HOST:PORT"`` of a running broker (default :data:`DEFAULT_CHANNEL`).
+    :param can_filters: python-can filters, applied in software by BusABC.
+    :param receive_own_messages: also receive the frames this bus sent (``is_rx=False``).
+    :param connect_timeout: seconds to wait for the broker to answer the hello.
+    :param allow_remote: allow a non-loopback broker host.
+    :param fd: declare the bus CAN FD (frames up to 64 bytes pass either way).
+    :raises CanInitializationError: no broker answered within *connect_timeout*.
+
+    :param timestamps: ``"bus"`` (default): a received frame's timestamp is the time it was put on
+        the bus (the sender's ``time.time()``), so every receiver — a logger above all — sees the
+        same time for it, as hardware receive timestamps on a real bus would; a busy or low-priority
+        logger then cannot distort the latencies measured from its log. ``"receive"``: the
+        receiver's ``time.time()`` when the frame was taken off the socket.
+
+    The sender's ``time.time()`` at send is also kept in :attr:`last_sent_time_s` for the latest
+    received frame (one-way latency).
+    ``send`` is thread-safe (periodic tasks may send concurrently); receive from one thread.
+    """
+
+    def __init__(
+        self,
+        channel: str | None = None,
+        can_filters: can.typechecking.CanFilters | None = None,
+        receive_own_messages: bool = False,
+        connect_timeout: float = DEFAULT_CONNECT_TIMEOUT_S,
+        allow_remote: bool = False,
+        fd: bool = False,
+        timestamps: str = "bus",
+        **kwargs: Any,
+    ) -> None:
+        if timestamps not in ("bus", "receive"):
+            raise CanInitializationError(f"timestamps: expected 'bus' or 'receive', got {timestamps!r}")
+        self._bus_timestamps = timestamps == "bus"
+        host, port = parse_channel(channel, allow_remote=allow_remote)
+        self.channel = channel_string(host, port)
+        self.channel_info = f"rideblend bus {self.channel} (pub {endpoint(host, port)}, sub {endpoint(host, port + 1)})"
+        self._receive_own = bool(receive_own_messages)
+        self._id = os.urandom(8)
+        self._pending: collections.deque[Message] = collections.deque()
+        self._send_lock = threading.Lock()
+        self._recv_lock = threading.RLock()
+        self._bad_frames = 0
+        self._last_bad_log_s = -1e9
+        self.last_sent_time_s: float | None = None
+        if fd:
+            self._can_protocol = CanProtocol.CAN_FD
+        self._ctx = zmq.Context(io_threads=1)
+        try:
+            self._pub = self._ctx.socket(zmq.PUB)
+            self._sub = self._ctx.socket(zmq.SUB)
+            for sock in (self._pub, self._sub):
+                sock.setsockopt(zmq.LINGER, 0)
+                sock.setsockopt(zmq.SNDHWM, HWM_MSGS)
+                sock.setsockopt(zmq.RCVHWM, HWM_MSGS)
+                # IMMEDIATE: queue only on a completed connection; libzmq sets TCP_NODELAY itself.
+                sock.setsockopt(zmq.IMMEDIATE, 1)
+            self._sub.setsockopt(zmq.SUBSCRIBE, b"")
+            self._sub.connect(endpoint(host, port + 1))
+            self._pub.connect(endpoint(host, port))
+            self._poller = zmq.Poller()
+            self._poller.register(self._sub, zmq.POLLIN)
+            if not self._round_trip(connect_timeout):
+                raise CanInitializationError(
+                    f"no rideblend bus at {self.channel} — start one with `rideblend bus"
+                    + (f" --port {port}" if port != DEFAULT_PORT else "")
+                    + "`"
+                )
+        except BaseException:
+            self._close_sockets()
+            raise
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    # -- probes: hello on connect, flush marker before shutdown
+
+    def _round_trip(self, timeout_s: float) -> bool:
+        """Send probes until one comes back through the broker; True if one did in time.
+
+        A probe back on our own SUB proves both directions are attached at the broker, so
+        nothing sent before it is still queued here and nothing sent after it is lost.
+        Frames from other senders seen meanwhile are kept for recv().
+        """
+        nonce = os.urandom(8)
+        probe = encode_probe(self._id, nonce, time.time())
+        deadline = time.monotonic() + timeout_s
+        next_probe = time.monotonic()
+        with self._recv_lock:
+            while True:
+                now = time.monotonic()
+                if now >= deadline:
+                    return False
+                if now >= next_probe:
+                    with self._send_lock:
+                        self._pub.send(probe, zmq.NOBLOCK)
+                    next_probe = now + _HELLO_PERIOD_S
+                wait_ms = max(0, int(1000 * (min(deadline, next_probe) - now)) + 1)
+                if not self._sub.poll(wait_ms, zmq.POLLIN):
+                    continue
+                while True:
+                    try:
+                        raw = self._sub.recv(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    frame = self._decode(raw)
+                    if frame is None:
+                        continue
+                    if frame.kind == KIND_PROBE:
+                        if frame.sender_id == self._id and frame.nonce == nonce:
+                            return True
+                    elif frame.message is not None and self._wanted(frame):
+                        if self._bus_timestamps:
+                            frame.message.timestamp = frame.sent_time_s
+                        self._pending.append(frame.message)
+
+    def _decode(self, raw: bytes) -> DecodedFrame | None:
+        try:
+            return decode_frame(raw, receive_time_s=time.time(), channel=self.channel, own_id=self._id)
+        except ValueError as exc:
+            self._bad_frames += 1
+            now = time.monotonic()
+            if now - self._last_bad_log_s > 1.0:  # rate-limited: a flood must not flood the log
+                self._last_bad_log_s = now
+                log.warning("%s: dropped malformed transport frame (%s); %d so far", self.channel, exc, self._bad_frames)
+            return None
+
+    def _wanted(self, frame: DecodedFrame) -> bool:
+        return self._receive_own or frame.sender_id != self._id
+
+    # -- python-can API
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Publish *msg* to every bus on the broker (never blocks: queues up to HWM_MSGS)."""
+        if self._is_shutdown:
+            raise CanOperationError(f"{self.channel}: bus is shut down")
+        raw = encode_frame(msg, self._id, time.time())
+        with self._send_lock:
+            try:
+                self._pub.send(raw, zmq.NOBLOCK)
+            except zmq.Again:
+                raise CanOperationError(f"{self.channel}: transmit queue full ({HWM_MSGS} frames)") from None
+            except zmq.ZMQError as exc:
+                raise CanOperationError(f"{self.channel}: send failed: {exc}") from exc
+
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        with self._recv_lock:
+            if self._pending:
+                return self._pending.popleft(), False
+            deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+            while True:
+                try:
+                    raw = self._sub.recv(zmq.NOBLOCK)
+                except zmq.Again:
+                    if deadline is None:
+                        wait_ms = -1
+                    else:
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            return None, False
+                        wait_ms = int(left * 1000) + 1  # round up: never return before the timeout
+                    try:
+                        events = dict(self._poller.poll(wait_ms))
+                    except zmq.ZMQError as exc:
+                        raise CanOperationError(f"{self.channel}: receive failed: {exc}") from exc
+                    if self._sub not in events and deadline is not None and time.monotonic() >= deadline:
+                        return None, False
+                    continue
+                if not self._receive_own and is_frame_from(raw, self._id):
+                    continue  # our own frame back from the broker: drop it before building a Message
+                frame = self._decode(raw)
+                if frame is None or frame.kind != KIND_FRAME or not self._wanted(frame):
+                    continue
+                self.last_sent_time_s = frame.sent_time_s
+                if self._bus_timestamps:
+                    frame.message.timestamp = frame.sent_time_s
+                return frame.message, False
+
+    def flush_tx_buffer(self, timeout: float = DEFAULT_FLUSH_TIMEOUT_S) -> None:
+        """Wait until every frame sent so far has passed the broker (bounded by *timeout* [s])."""
+        if not self._round_trip(timeout):
+            log.warning("%s: flush: broker did not answer within %.3f s", self.channel, timeout)
+
+    def shutdown(self) -> None:
+        """Stop periodic tasks, let sent frames clear the broker, close the sockets."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        try:
+            # LINGER is 0 (a dead broker must not hang the exit), so drain explicitly first.
+            self._round_trip(DEFAULT_FLUSH_TIMEOUT_S)
+        except zmq.ZMQError:
+            pass
+        finally:
+            self._close_sockets()
+
+    def _close_sockets(self) -> None:
+        for name in ("_pub", "_sub"):
+            sock = getattr(self, name, None)
+            if sock is not None:
+                sock.close(linger=0)
+        self._ctx.term()
+
+    @property
+    def state(self) -> BusState:
+        """ACTIVE while open (the broker answered the hello), ERROR after shutdown."""
+        return BusState.ERROR if self._is_shutdown else BusState.ACTIVE
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        if new_state != BusState.ACTIVE:
+            raise NotImplementedError(f"{self.channel}: a virtual bus is always ACTIVE (asked {new_state.name})")
+
+    @staticmethod
+    def _detect_available_configs() -> Sequence[can.typechecking.AutoDetectedConfig]:
+        """The default channel, if a broker listens there (a 50 ms TCP probe, nothing sent)."""
+        try:
+            with socket.create_connection((DEFAULT_HOST, DEFAULT_PORT + 1), timeout=0.05):
+                pass
+        except OSError:
+            return []
+        return [{"interface": "rideblend", "channel": DEFAULT_CHANNEL}]
