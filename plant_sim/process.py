@@ -2,8 +2,9 @@
 
 All modelling is in :mod:`plant_sim.plant`; this module only moves frames and time:
 
-* **realtime**: absolute monotonic deadlines t0 + n*period (sleep until the deadline, never spin;
-  missed slots are counted and skipped, so there is no drift). Per period: drain the received
+* **realtime**: absolute monotonic deadlines t0 + n*period (:class:`rideblend_dbc.timing.Pacer`:
+  sleep until the deadline, never spin; missed slots are counted and skipped, so there is no
+  drift). Per period: drain the received
   frames (``recv(0)``), feed the inverters, step the plant, send RB_IMU (ESC_VehSpeed and the
   four INV_xx_Status at their DBC cycles).
 * **lockstep**: send RB_IMU (and the periodic frames due) for boundary n, wait (``recv`` with the
@@ -33,10 +34,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from plant_sim import iso8608
+from plant_sim.body import make_road
+from plant_sim.config import load_plant_config
+from plant_sim.plant import Plant
 from rideblend_dbc.busconfig import open_bus
 from rideblend_dbc.codec import Codec
-from plant_sim import iso8608
-from plant_sim import plant as pm
+from rideblend_dbc.enums import WHEELS, ImuStatus
+from rideblend_dbc.timing import Pacer, percentiles
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +69,7 @@ class PlantOptions:
     progress: bool = False
 
 
-def make_plant(opts: PlantOptions) -> pm.Plant:
+def make_plant(opts: PlantOptions) -> Plant:
     """Build the plant and its road from the options. :raises ValueError: bad option (one line)."""
     if opts.mode not in MODES:
         raise ValueError(f"--mode: expected one of {', '.join(MODES)}, got {opts.mode!r}")
@@ -79,19 +84,19 @@ def make_plant(opts: PlantOptions) -> pm.Plant:
         over["sim__period_ms"] = opts.period_ms
     if opts.speed_mps is not None:
         over["sim__speed_mps"] = opts.speed_mps
-    cfg = pm.load_plant_config(opts.config, **over)
+    cfg = load_plant_config(opts.config, **over)
     if opts.mode == "realtime" and opts.seconds is not None:
         # precompute the whole run's road response at start: a chunk mid-run costs milliseconds,
         # i.e. missed deadlines in real time
         steps = int(round(opts.seconds * 1e9 / cfg.sim.period_ns)) + 1
         if steps > cfg.sim.chunk_periods:
-            cfg = pm.load_plant_config(opts.config, **over, sim__chunk_periods=min(1_000_000, steps))
+            cfg = load_plant_config(opts.config, **over, sim__chunk_periods=min(1_000_000, steps))
     speed = cfg.sim.speed_mps
     if opts.road_csv:
         road = iso8608.load_road_csv(opts.road_csv)
     else:
-        road = pm.make_road(cfg, opts.road_k, speed, opts.seed, opts.seconds)
-    return pm.Plant(cfg, road, speed_mps=speed, seed=opts.seed, record=opts.record is not None)
+        road = make_road(cfg, opts.road_k, speed, opts.seed, opts.seconds)
+    return Plant(cfg, road, speed_mps=speed, seed=opts.seed, record=opts.record is not None)
 
 
 def write_record(path: str | Path, data: dict[str, np.ndarray]) -> None:
@@ -103,17 +108,10 @@ def write_record(path: str | Path, data: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def _percentiles_us(values: array) -> dict:
-    if not len(values):
-        return {"p50": None, "p99": None, "max": None}
-    a = np.frombuffer(values, dtype=float) * 1e-3
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-
-
 class PlantProcess:
     """Runs a :class:`plant_sim.plant.Plant` on a python-can bus. Clock and sleep are injectable."""
 
-    def __init__(self, plant: pm.Plant, bus: Any, opts: PlantOptions, *,
+    def __init__(self, plant: Plant, bus: Any, opts: PlantOptions, *,
                  clock_ns: Callable[[], int] = time.monotonic_ns, sleep_s: Callable[[float], None] = time.sleep,
                  codec: Codec | None = None) -> None:
         import can  # the shell is the only place that needs python-can
@@ -134,7 +132,7 @@ class PlantProcess:
         ids = {name: self.codec.spec(name).frame_id for name in ("RB_IMU", "ESC_VehSpeed", "RB_TorqueReq_F", "RB_TorqueReq_R")}
         self.id_imu, self.id_speed = ids["RB_IMU"], ids["ESC_VehSpeed"]
         self.id_req_f, self.id_req_r = ids["RB_TorqueReq_F"], ids["RB_TorqueReq_R"]
-        self.id_status = [self.codec.spec(f"INV_{w}_Status").frame_id for w in pm.WHEELS]
+        self.id_status = [self.codec.spec(f"INV_{w}_Status").frame_id for w in WHEELS]
         inv = plant.inverters
         self._front, self._rear = (inv[0], inv[1]), (inv[2], inv[3])
         self.deadline_misses = 0
@@ -211,15 +209,15 @@ class PlantProcess:
         """
         p = self.plant
         n = p.n
+        clip = self.codec.clip
         if n % self.speed_every == 0:
-            v = min(100.0, max(0.0, p.speed_mps))
-            self._encode_send("ESC_VehSpeed", self.id_speed, {"ESC_VehSpeed_Speed": v})
+            self._encode_send("ESC_VehSpeed", self.id_speed, {"ESC_VehSpeed_Speed": clip("ESC_VehSpeed_Speed", p.speed_mps)})
         if n % self.status_every == 0:
             for inv, fid in zip(p.inverters, self.id_status):
                 self._encode_send(f"INV_{inv.name}_Status", fid, inv.status_signals())
-        z = min(65.534, max(-65.534, p.imu_zb_ddot_mps2))
-        q = min(3.2767, max(-3.2767, p.imu_pitch_rate_radps))
-        self._encode_send("RB_IMU", self.id_imu, {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": z, "RB_IMU_PitchRate": q})
+        self._encode_send("RB_IMU", self.id_imu, {"RB_IMU_Status": ImuStatus.OK,
+                                                  "RB_IMU_ZbDdot": clip("RB_IMU_ZbDdot", p.imu_zb_ddot_mps2),
+                                                  "RB_IMU_PitchRate": clip("RB_IMU_PitchRate", p.imu_pitch_rate_radps)})
 
     def _after_step(self) -> None:
         for inv in self.plant.inverters:
@@ -237,8 +235,7 @@ class PlantProcess:
 
     # ------------------------------------------------------------------ loops
     def run_realtime(self) -> None:
-        period = self.period_ns
-        deadline = self.clock_ns() + period
+        pacer = Pacer(self.period_ns, clock_ns=self.clock_ns, sleep_s=self.sleep_s)
         recv = self.bus.recv
         while not self._done():
             while True:
@@ -249,16 +246,11 @@ class PlantProcess:
             self.plant.step()
             self.send_outputs()
             self._after_step()
-            now = self.clock_ns()
-            if now > deadline:
-                # missed: skip the lost slots on the absolute grid (no drift, no catch-up burst)
-                missed = (now - deadline) // period + 1
-                self.deadline_misses += int(missed)
-                deadline += missed * period
-            self.sleep_s((deadline - now) * 1e-9)
-            woke = self.clock_ns()
-            self.lateness_ns.append(float(max(0, woke - deadline)))
-            deadline += period
+            # missed: skip the lost slots on the absolute grid (no drift, no catch-up burst)
+            self.deadline_misses += pacer.skip_missed(self.clock_ns())
+            woke = pacer.wait()
+            self.lateness_ns.append(float(pacer.lateness_ns(woke)))
+            pacer.advance()
 
     def run_lockstep(self) -> None:
         timeout_ns = int(round(self.opts.lockstep_timeout_ms * 1e6))
@@ -303,7 +295,7 @@ class PlantProcess:
             "rejected": p.rejected(),
             "rejected_per_inverter": {i.name: dict(i.rejected) for i in p.inverters},
             "accepted": sum(i.accepted for i in p.inverters),
-            "deadline_misses": self.deadline_misses, "lateness_us": _percentiles_us(self.lateness_ns),
+            "deadline_misses": self.deadline_misses, "lateness_us": percentiles(x * 1e-3 for x in self.lateness_ns),
             "lockstep_timeouts": self.lockstep_timeouts,
             "max_abs_torque_nm": self.max_abs_torque_nm,
             "frames_sent": self.frames_sent, "frames_received": self.frames_received, "send_errors": self.send_errors,

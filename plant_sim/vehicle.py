@@ -27,61 +27,54 @@ The printed open-loop transfer functions, Eqs. (23)-(26), check the open-loop ma
 from __future__ import annotations
 
 import math
-import tomllib
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from scipy import linalg, signal
 
+from plant_sim.discretize import road_hold
+from rideblend_dbc.config import ConfigError, fail, from_table, load_toml, number, recheck
+
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("vehicle.toml")
 GRAVITY_MPS2 = 9.80665
+#: The vehicle file's tables, read in this order (later keys win).
+PARAM_SECTIONS = ("paper", "unsprung")
 
 
-class ParameterError(ValueError):
+class ParameterError(ConfigError):
     """A vehicle parameter is missing, not a number, or out of its physical range."""
+
+
+def _positive(default: float | None = None):
+    meta = number(0.0, None, lo_open=True)
+    return field(metadata=meta) if default is None else field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Half-car parameters (paper Table 1 plus the unsprung-mass variant). Per-axle values."""
+    """Half-car parameters (paper Table 1 plus the unsprung-mass variant). Per-axle values, all > 0."""
 
-    sprung_mass_kg: float
-    pitch_inertia_kgm2: float
-    pivot_front_dx_m: float
-    pivot_rear_dx_m: float
-    wheelbase_m: float
-    cg_to_front_m: float
-    cg_to_rear_m: float
-    pivot_front_height_m: float
-    pivot_rear_height_m: float
-    cg_height_m: float
-    spring_front_n_per_m: float
-    spring_rear_n_per_m: float
-    damper_front_ns_per_m: float
-    damper_rear_ns_per_m: float
-    wheel_radius_m: float
-    unsprung_front_kg: float = 110.0
-    unsprung_rear_kg: float = 110.0
-    tyre_front_n_per_m: float = 500000.0
-    tyre_rear_n_per_m: float = 500000.0
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ParameterError(f"vehicle parameter {f.name}: expected a number, got {value!r}")
-            if not math.isfinite(value) or value <= 0.0:
-                raise ParameterError(f"vehicle parameter {f.name}: must be finite and > 0, got {value!r}")
-        span = self.cg_to_front_m + self.cg_to_rear_m
-        if abs(span - self.wheelbase_m) > 1e-3:
-            raise ParameterError(
-                f"vehicle parameter wheelbase_m: must equal cg_to_front_m + cg_to_rear_m = {span:.4f} m "
-                f"within 1 mm, got {self.wheelbase_m!r}"
-            )
-        if self.cg_height_m <= max(self.pivot_front_height_m, self.pivot_rear_height_m) * 0.5:
-            raise ParameterError(f"vehicle parameter cg_height_m: implausibly low, got {self.cg_height_m!r}")
+    sprung_mass_kg: float = _positive()
+    pitch_inertia_kgm2: float = _positive()
+    pivot_front_dx_m: float = _positive()
+    pivot_rear_dx_m: float = _positive()
+    wheelbase_m: float = _positive()
+    cg_to_front_m: float = _positive()
+    cg_to_rear_m: float = _positive()
+    pivot_front_height_m: float = _positive()
+    pivot_rear_height_m: float = _positive()
+    cg_height_m: float = _positive()
+    spring_front_n_per_m: float = _positive()
+    spring_rear_n_per_m: float = _positive()
+    damper_front_ns_per_m: float = _positive()
+    damper_rear_ns_per_m: float = _positive()
+    wheel_radius_m: float = _positive()
+    unsprung_front_kg: float = _positive(110.0)
+    unsprung_rear_kg: float = _positive(110.0)
+    tyre_front_n_per_m: float = _positive(500000.0)
+    tyre_rear_n_per_m: float = _positive(500000.0)
 
     @property
     def heave_gain(self) -> float:
@@ -96,33 +89,29 @@ class VehicleParams:
             - self.cg_to_rear_m * self.pivot_rear_height_m / self.pivot_rear_dx_m
         )
 
-    @property
-    def delay_s_per_mps(self) -> float:
-        """Front-to-rear road delay times speed: tau = (b + c)/v."""
-        return self.cg_to_front_m + self.cg_to_rear_m
+
+
+def _check_geometry(p: VehicleParams, file: str | Path | None) -> VehicleParams:
+    """The checks across parameters (each parameter's own bound is checked while reading it)."""
+    span = p.cg_to_front_m + p.cg_to_rear_m
+    if abs(span - p.wheelbase_m) > 1e-3:
+        fail(ParameterError, "vehicle.wheelbase_m", p.wheelbase_m,
+             f"cg_to_front_m + cg_to_rear_m = {span:.4f} m within 1 mm", file)
+    if p.cg_height_m <= max(p.pivot_front_height_m, p.pivot_rear_height_m) * 0.5:
+        fail(ParameterError, "vehicle.cg_height_m", p.cg_height_m, "above half the pivot heights (plausible)", file)
+    return p
 
 
 def load_vehicle_params(path: str | Path | None = None, **overrides: float) -> VehicleParams:
     """Load the [paper] and [unsprung] tables of a vehicle TOML file; keyword overrides win."""
     path = Path(path) if path is not None else DEFAULT_PARAMS_PATH
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"vehicle parameter file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"vehicle parameter file {path}: {exc}") from None
+    data = load_toml(path, ParameterError)
     merged: dict = {}
-    for section in ("paper", "unsprung"):
+    for section in PARAM_SECTIONS:
         merged.update(data.get(section, {}))
     merged.update(overrides)
-    known = {f.name for f in fields(VehicleParams)}
-    unknown = sorted(set(merged) - known)
-    if unknown:
-        raise ParameterError(f"vehicle parameter {unknown[0]}: unknown (file {path})")
-    try:
-        return VehicleParams(**merged)
-    except TypeError as exc:
-        raise ParameterError(f"vehicle parameter file {path}: {exc}") from None
+    p = from_table(VehicleParams, merged, section="vehicle", file=path, error=ParameterError)
+    return _check_geometry(p, path)
 
 
 @dataclass(frozen=True)
@@ -152,16 +141,22 @@ def _suspension_forces(p: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.nda
     return ff_x + fr_x, ff_u + fr_u, -b * ff_x + c * fr_x, -b * ff_u + c * fr_u
 
 
+#: Signs of the pivot forces' pitch moment (see the module doc): the paper's, or the free-body diagram's.
 PITCH_MOMENTS = ("paper", "physical")
+
+
+def pitch_sign(pitch_moment: str) -> float:
+    """+1 for the paper's pitch-moment sign, -1 for the derived ("physical") one; anything else is an error."""
+    if pitch_moment == "paper":
+        return 1.0
+    if pitch_moment == "physical":
+        return -1.0
+    raise ParameterError("pitch_moment", pitch_moment, f"one of {', '.join(PITCH_MOMENTS)}")
 
 
 def pitch_moment_per_n(p: VehicleParams, pitch_moment: str = "paper") -> float:
     """Nose-down moment on the body per newton of front-axle force (F_xr = -F_xf), m (see module doc)."""
-    if pitch_moment == "paper":
-        return p.pitch_arm_m
-    if pitch_moment == "physical":
-        return -p.pitch_arm_m
-    raise ParameterError(f"pitch_moment: expected one of {', '.join(PITCH_MOMENTS)}, got {pitch_moment!r}")
+    return pitch_sign(pitch_moment) * p.pitch_arm_m
 
 
 def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "accel"] = "velocity",
@@ -172,7 +167,7 @@ def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "
     kp in N/(m/s^2) = kg.
     """
     if not math.isfinite(kp) or kp < 0:
-        raise ParameterError(f"kp: must be finite and >= 0, got {kp!r}")
+        raise ParameterError("kp", kp, "finite and >= 0")
     fh_x, fh_u, ms_x, ms_u = _suspension_forces(p)
     mass_eff = p.sprung_mass_kg + kp * p.heave_gain  # M of Eq. (29)
     # N of Eq. (31): control moment per newton of suspension heave force (z_b_ddot = F_heave/M)
@@ -192,7 +187,7 @@ def state_space(p: VehicleParams, kp: float = 0.0, output: Literal["velocity", "
         C = A[1:2].copy()
         D = B[1:2].copy()
     else:
-        raise ParameterError(f"output: expected 'velocity' or 'accel', got {output!r}")
+        raise ParameterError("output", output, "'velocity' or 'accel'")
     return StateSpace(A, B, C, D)
 
 
@@ -220,7 +215,7 @@ def velocity_transfer_functions(p: VehicleParams, kp: float = 0.0) -> list[tuple
 def pade_delay(tau_s: float, order: int, s: np.ndarray) -> np.ndarray:
     """Padé approximant of exp(-tau s) of the given order, evaluated at complex s."""
     if order < 1:
-        raise ParameterError(f"pade_order: must be >= 1, got {order!r}")
+        raise ParameterError("pade_order", order, ">= 1")
     k = np.arange(order + 1)
     lg = math.lgamma
     coeff = np.array([math.exp(lg(2 * order - i + 1) + lg(order + 1) - lg(2 * order + 1) - lg(i + 1) - lg(order - i + 1)) for i in k])
@@ -230,7 +225,7 @@ def pade_delay(tau_s: float, order: int, s: np.ndarray) -> np.ndarray:
     return num / den
 
 
-def _input_responses(ss: StateSpace, s: np.ndarray) -> np.ndarray:
+def input_responses(ss: StateSpace, s: np.ndarray) -> np.ndarray:
     """C (sI - A)^-1 B + D for every s; shape (len(s), n_outputs, n_inputs)."""
     # Diagonalise once: cost is O(n_freq * n^2) instead of a 4x4 solve per line.
     w, v = linalg.eig(ss.A)
@@ -254,17 +249,17 @@ def road_response(
     The rear wheel sees the front road delayed by tau = (b + c)/v; the derivative inputs add a factor s.
     """
     if not math.isfinite(speed_mps) or speed_mps <= 0:
-        raise ParameterError(f"speed_mps: must be finite and > 0, got {speed_mps!r}")
+        raise ParameterError("speed_mps", speed_mps, "finite and > 0")
     f_hz = np.asarray(f_hz, dtype=float)
     s = 2j * np.pi * f_hz
-    g = _input_responses(state_space(p, kp, "velocity"), s)[:, 0, :]
-    tau = p.delay_s_per_mps / speed_mps
+    g = input_responses(state_space(p, kp, "velocity"), s)[:, 0, :]
+    tau = p.wheelbase_m / speed_mps
     if delay == "exact":
         e = np.exp(-tau * s)
     elif delay == "pade":
         e = pade_delay(tau, pade_order, s)
     else:
-        raise ParameterError(f"delay: expected 'exact' or 'pade', got {delay!r}")
+        raise ParameterError("delay", delay, "'exact' or 'pade'")
     hv = g[:, 0] + e * g[:, 1] + s * g[:, 2] + e * s * g[:, 3]
     return hv * s if output == "accel" else hv
 
@@ -275,80 +270,59 @@ def accel_response(p: VehicleParams, f_hz: np.ndarray, speed_mps: float, kp: flo
 
 
 # --------------------------------------------------------------------------------------------
-# Time domain: exact discretization for piecewise-linear road inputs.
+# Time domain: the exact discretisation for a piecewise-linear road (plant_sim.discretize).
 
 
 @dataclass(frozen=True)
 class DiscreteRoadModel:
-    """x[k+1] = Ad x[k] + B0 z[k] + B1 z[k+1] for a road z piecewise linear between samples.
+    """x[k+1] = Phi x[k] + G_road z[k] + G_slope (z[k+1] - z[k]) / dt for a road z piecewise linear
+    between samples (:func:`plant_sim.discretize.road_hold`); y = C x + D_road z + D_rate z_dot.
 
-    The derivative inputs are removed by the state change xi = x - Bd z (Bd: the columns of B that
-    multiply z_dot), which turns x' = A x + Bz z + Bd z' into xi' = A xi + (A Bd + Bz) z, then a
-    first-order-hold discretization is exact for a piecewise-linear z. Output z_b_ddot at the samples
-    needs z_dot there (the dampers' feed-through): it comes from the road itself.
+    The output z_b_ddot needs z_dot at the samples (the dampers' feed-through): it comes from the
+    road itself, not from the piecewise-linear interpolation.
     """
 
-    Ad: np.ndarray
-    B0: np.ndarray
-    B1: np.ndarray
-    Bd: np.ndarray
-    Cx: np.ndarray
-    Dz: np.ndarray
-    Dzdot: np.ndarray
+    Phi: np.ndarray
+    G_road: np.ndarray
+    G_slope: np.ndarray
+    C: np.ndarray
+    D_road: np.ndarray
+    D_rate: np.ndarray
     dt_s: float
 
 
 def discretize_road_model(ss: StateSpace, dt_s: float) -> DiscreteRoadModel:
-    """First-order-hold discretization of a 4-input road model (u = [z_f, z_r, z_f', z_r'])."""
-    A = ss.A
-    n = A.shape[0]
-    bz, bd = ss.B[:, :2], ss.B[:, 2:4]
-    bxi = A @ bd + bz
-    m = bxi.shape[1]
-    # Block exponential [[A, B, 0], [0, 0, I/dt], [0, 0, 0]] gives Phi, Gamma1, Gamma2 (FOH).
-    big = np.zeros((n + 2 * m, n + 2 * m))
-    big[:n, :n] = A * dt_s
-    big[:n, n : n + m] = bxi * dt_s
-    big[n : n + m, n + m :] = np.eye(m)
-    e = linalg.expm(big)
-    phi = e[:n, :n]
-    g1 = e[:n, n : n + m]
-    g2 = e[:n, n + m :]
-    b0 = g1 - g2
-    b1 = g2
-    return DiscreteRoadModel(phi, b0, b1, bd, ss.C, ss.D[:, :2], ss.D[:, 2:4], dt_s)
+    """Exact discretisation of a 4-input road model (u = [z_f, z_r, z_f', z_r'])."""
+    rh = road_hold(ss.A, ss.B[:, :2], ss.B[:, 2:4], None, dt_s)
+    return DiscreteRoadModel(rh.Phi, rh.G_road, rh.G_slope, ss.C, ss.D[:, :2], ss.D[:, 2:4], dt_s)
 
 
 def simulate_road(model: DiscreteRoadModel, z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
     """Simulate from rest on the road. z, zdot: (n_samples, 2) front/rear road and rate. Returns y (n, n_out).
 
-    The FOH recursion is turned into one discrete state space with direct feed-through
-    (x~ = xi - B1 z) and run through ``scipy.signal.lfilter`` per input, so a 30 s run at
-    several kHz costs milliseconds.
+    The recursion runs in modal coordinates (``Phi = V diag(lambda) V^-1``): one first-order
+    ``scipy.signal.lfilter`` per mode, so a 30 s run at several kHz costs milliseconds and keeps
+    the precision a polynomial transfer function of poles this close to 1 would lose.
     """
-    ad, b0, b1 = model.Ad, model.B0, model.B1
-    bt = ad @ b1 + b0
-    # y = Cx (x~ + B1 z + Bd z) + Dz z + Dzdot zdot
-    dz_total = model.Cx @ (b1 + model.Bd) + model.Dz
-    n_out = model.Cx.shape[0]
-    y = z @ dz_total.T + zdot @ model.Dzdot.T
-    # Initial state: x = 0 -> xi = -Bd z0 -> x~ = -(Bd + B1) z0. Superpose its free response.
-    x0 = -(model.Bd + b1) @ z[0]
-    n = z.shape[0]
-    for j in range(2):
-        for o in range(n_out):
-            num, den = signal.ss2tf(ad, bt[:, j : j + 1], model.Cx[o : o + 1], np.zeros((1, 1)))
-            y[:, o] += signal.lfilter(num[0], den, z[:, j])
-    # Free response C Ad^k x0 of the initial state, as the impulse response of (Ad, Ad x0, C, C x0).
-    impulse = np.zeros(n)
-    impulse[0] = 1.0
-    for o in range(n_out):
-        c = model.Cx[o : o + 1]
-        num, den = signal.ss2tf(ad, (ad @ x0)[:, None], c, (c @ x0)[:, None])
-        y[:, o] += signal.lfilter(num[0], den, impulse)
+    slope = np.zeros_like(z)
+    slope[:-1] = np.diff(z, axis=0) / model.dt_s  # the last slope only moves the state after the last sample
+    drive = np.hstack([z, slope])  # (n, 4): inputs of step k
+    lam, v = linalg.eig(model.Phi)
+    w = linalg.solve(v, np.hstack([model.G_road, model.G_slope]))
+    # a conjugate pair's second mode is the first's conjugate: keep one, count its real part twice
+    keep = [i for i, mu in enumerate(lam) if mu.imag >= 0.0]
+    weight = np.array([1.0 if lam[i].imag == 0.0 else 2.0 for i in keep])
+    cv = (model.C @ v[:, keep]) * weight  # (n_out, kept modes)
+    y = z @ model.D_road.T + zdot @ model.D_rate.T
+    for j, i in enumerate(keep):
+        # q[k] = mu q[k-1] + r[k-1], q[0] = 0: the state starts at rest
+        q = signal.lfilter([0.0, 1.0], [1.0, -lam[i]], drive @ w[i])
+        y += np.outer(q.real, cv[:, j].real) - np.outer(q.imag, cv[:, j].imag)
     return y
 
 
 def with_overrides(p: VehicleParams, **changes: float) -> VehicleParams:
     """A copy of p with some parameters changed (validated)."""
-    return replace(p, **changes)
+    q = replace(p, **changes)
+    recheck(q, section="vehicle", error=ParameterError)
+    return _check_geometry(q, None)

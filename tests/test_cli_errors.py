@@ -8,7 +8,7 @@ import signal
 import can
 import pytest
 
-from rideblend import study
+from rideblend_analysis import study
 from rideblend.cli import main
 from rideblend_dbc.busconfig import open_bus
 

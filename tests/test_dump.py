@@ -13,6 +13,7 @@ import pytest
 import rideblend_dbc
 from rideblend_dbc.codec import Codec
 from rideblend import dump
+from rideblend.bench.loops import codec_bench
 
 IMU = {"RB_IMU_Status": "OK", "RB_IMU_ZbDdot": -1.5, "RB_IMU_PitchRate": math.nan}
 TORQUE = {"RB_TorqueReq_F_Enable": "On", "RB_TorqueReq_F_Left": 812.3, "RB_TorqueReq_F_Right": -812.3}
@@ -184,6 +185,6 @@ def test_live_dump_over_virtual_bus(monkeypatch, capsys):
 
 
 def test_bench_codec_quick_reports_microseconds():
-    result = dump.bench_codec(quick=True)["codec"]
+    result = codec_bench(quick=True)["codec"]
     assert result["encode_imu_us"] > 0 and result["decode_imu_us"] > 0
     assert set(result) >= {"encode_torque_req_us", "decode_inv_status_us", "cycle_4_frames_us"}

@@ -95,11 +95,11 @@ def test_committed_table_matches_the_plant_model():
     """`rideblend calibrate` output for 2 ms reproduces the committed table (regenerate it
     when the plant model or the band changes)."""
     pytest.importorskip("plant_sim.vehicle")
-    from rideblend import calibrate
+    from rideblend_analysis import estimator_table
 
-    sos = calibrate.design_bandpass(CAL.estimator.band_lo_hz, CAL.estimator.band_hi_hz, 2.0)
+    sos = estimator_table.design_bandpass(CAL.estimator.band_lo_hz, CAL.estimator.band_hi_hz, 2.0)
     np.testing.assert_allclose(sos[:, [0, 1, 2, 4, 5]], np.array(DESIGN.sos), rtol=1e-12, atol=1e-15)
-    table = calibrate.rms_ref_table(sos, 2.0, CAL.estimator.speed_bp_mps, CAL.estimator.kp_bp)
+    table = estimator_table.rms_ref_table(sos, 2.0, CAL.estimator.speed_bp_mps, CAL.estimator.kp_bp)
     # same code path and inputs: only float reordering can differ
     np.testing.assert_allclose(table, np.array(DESIGN.rms_ref), rtol=1e-9)
 
@@ -116,7 +116,7 @@ def test_k_hat_accuracy_on_plant_roads(k, speed, kp):
     15-40 m/s, k 2-7), open loop and under the ideal Eq. (28) closed loop at Kp = 150."""
     pytest.importorskip("plant_sim.vehicle")
     from plant_sim import vehicle
-    from rideblend import study
+    from rideblend_analysis import study
 
     p = vehicle.load_vehicle_params()
     # bandwidth 62.5 Hz -> the study's dt = 1/(8 bw) = 2 ms, the control period

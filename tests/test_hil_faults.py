@@ -25,7 +25,7 @@ import pytest
 from rideblend_dbc import e2e
 from firmware_py.calibration import load_calibration
 from rideblend_dbc.codec import Codec
-from plant_sim.plant import load_plant_config
+from plant_sim.config import load_plant_config
 from rideblend import hil
 from rideblend_vbus import Broker
 

@@ -8,11 +8,15 @@ from hypothesis import strategies as st
 
 from rideblend_dbc.codec import Codec
 from plant_sim import iso2631, iso8608
-from plant_sim import plant as pm
+from plant_sim.body import Body, make_road
+from plant_sim.config import PlantConfigError, load_plant_config
+from plant_sim.inverter import DERATED, FAULT, FAULT_DERATING, FAULT_E2E, FAULT_TIMEOUT, Inverter, READY, RUNNING
+from plant_sim.model import continuous_model, force_coefficients, lag_weights, sensor_chain
+from plant_sim.plant import Plant, static_tyre_load_n
 from plant_sim.vehicle import GRAVITY_MPS2, plant_state_space
-from rideblend import study
+from rideblend_analysis import study
 
-CFG = pm.load_plant_config()
+CFG = load_plant_config()
 P = CFG.vehicle
 CODEC = Codec()
 
@@ -32,19 +36,19 @@ def flat_road(length_m=2000.0, dx_m=0.01, bump=None):
 
 
 def test_force_mapping_reduces_to_plant_state_space_when_forces_are_opposite():
-    cm = pm.continuous_model(CFG)
+    cm = continuous_model(CFG)
     pl = plant_state_space(P, CFG.sim.pitch_moment)  # the same named pitch convention on both sides
     np.testing.assert_allclose(cm.A[:4, :4], pl.A, rtol=1e-12, atol=1e-12)
     # F_xr = -F_xf: the two force columns combine into the lead's single F_xf input exactly
     np.testing.assert_allclose(cm.BF[:4] @ np.array([1.0, -1.0]), pl.B[:, 4], rtol=1e-12, atol=1e-15)
-    (hf, hr), (mf, mr) = pm.force_coefficients(P, "paper")
+    (hf, hr), (mf, mr) = force_coefficients(P, "paper")
     assert hf - hr == pytest.approx(P.heave_gain, rel=1e-12)
     assert mf - mr == pytest.approx(P.pitch_arm_m, rel=1e-12)
 
 
 def test_net_force_pitches_by_cg_height_and_physical_sign_flips_the_moment():
-    (hf, hr), (mf, mr) = pm.force_coefficients(P, "paper")
-    (_, _), (pf, pr) = pm.force_coefficients(P, "physical")
+    (hf, hr), (mf, mr) = force_coefficients(P, "paper")
+    (_, _), (pf, pr) = force_coefficients(P, "physical")
     assert (pf, pr) == (-mf, -mr)
     # equal forward forces on both axles: heave e_f/d_f - e_r/d_r, moment 2h + b e_f/d_f + c e_r/d_r
     tf = P.pivot_front_height_m / P.pivot_front_dx_m
@@ -56,12 +60,12 @@ def test_net_force_pitches_by_cg_height_and_physical_sign_flips_the_moment():
 def test_modal_period_step_equals_direct_substep_recursion():
     # Force-driven part: the 4-input modal period map vs X+ = Phi X + GF F_j over the substeps,
     # with the motor-lag profile F_j = target + (start - target) a_j.
-    body = pm.Body(CFG, flat_road(), 20.0, seed=None)
+    body = Body(CFG, flat_road(), 20.0, seed=None)
     dm, S = body.dm, CFG.sim.substeps
-    a = pm.lag_weights(CFG.inverter.torque_tau_ms * 1e-3, CFG.sim.substep_s, S)
+    a = lag_weights(CFG.inverter.torque_tau_ms * 1e-3, CFG.sim.substep_s, S)
     rng = np.random.default_rng(3)
     x = np.zeros(dm.Phi.shape[0])
-    base = pm.Body(CFG, flat_road(), 20.0, seed=None)
+    base = Body(CFG, flat_road(), 20.0, seed=None)
     for _ in range(200):
         u = rng.uniform(-5000, 5000, 4)
         for j in range(S):
@@ -79,10 +83,10 @@ def test_closed_loop_aw_matches_frequency_domain(kp):
     # F = -Kp * zb_ddot of the previous step, 1 ms period, no motor lag, no noise: the time-domain
     # a_w of 30 s (5 s discarded) against vehicle.state_space's closed loop via the study.
     # 3 %: the lead's time-vs-frequency tolerance (one road realisation, one step of delay).
-    cfg = pm.load_plant_config(sim__period_ms=1.0, sim__substeps=2, inverter__torque_tau_ms=0.0,
+    cfg = load_plant_config(sim__period_ms=1.0, sim__substeps=2, inverter__torque_tau_ms=0.0,
                                sensor__imu_noise_mps2=0.0)
-    road = pm.make_road(cfg, 3.0, 30.0, 11, seconds=30.0)
-    body = pm.Body(cfg, road, 30.0, seed=11, keep_road=True)
+    road = make_road(cfg, 3.0, 30.0, 11, seconds=30.0)
+    body = Body(cfg, road, 30.0, seed=11, keep_road=True)
     zs = np.empty(30000)
     f = 0.0
     for n in range(zs.size):
@@ -95,7 +99,7 @@ def test_closed_loop_aw_matches_frequency_domain(kp):
 
 
 def test_road_band_is_below_half_the_substep_nyquist():
-    road = pm.make_road(CFG, 3.0, 30.0, 1, seconds=2.0)
+    road = make_road(CFG, 3.0, 30.0, 1, seconds=2.0)
     f_max = 30.0 * road.n_max_cpm
     assert f_max <= 0.25 / CFG.sim.substep_s * (1 + 1e-9)
     assert road.length_m >= 30.0 * 2.0 + P.wheelbase_m
@@ -104,8 +108,8 @@ def test_road_band_is_below_half_the_substep_nyquist():
 def test_start_at_equilibrium_on_a_raised_road():
     road = flat_road()
     raised = iso8608.RoadProfile(road.x_m, road.z_m + 0.07, None, None, road.dx_m, None, periodic=False)
-    cfg = pm.load_plant_config(sensor__imu_noise_mps2=0.0, sensor__pitch_rate_noise_radps=0.0)
-    plant = pm.Plant(cfg, raised, speed_mps=20.0, record=True)
+    cfg = load_plant_config(sensor__imu_noise_mps2=0.0, sensor__pitch_rate_noise_radps=0.0)
+    plant = Plant(cfg, raised, speed_mps=20.0, record=True)
     for _ in range(50):
         plant.step()
     gt = plant.ground_truth()
@@ -116,8 +120,8 @@ def test_start_at_equilibrium_on_a_raised_road():
 
 
 def _inv(**over):
-    cfg = pm.load_plant_config(**{f"inverter__{k}": v for k, v in over.items()}) if over else CFG
-    return pm.Inverter(cfg.inverter, cfg.sim.period_s, "FL"), cfg
+    cfg = load_plant_config(**{f"inverter__{k}": v for k, v in over.items()}) if over else CFG
+    return Inverter(cfg.inverter, cfg.sim.period_s, "FL"), cfg
 
 
 def test_first_order_lag_and_state_running():
@@ -127,7 +131,7 @@ def test_first_order_lag_and_state_running():
     dt, tau = cfg.sim.period_s, cfg.inverter.torque_tau_ms * 1e-3
     # exact first-order step response after one period
     assert inv.torque_nm == pytest.approx(100.0 * (1 - math.exp(-dt / tau)), rel=1e-12)
-    assert inv.state == pm.RUNNING and inv.faults == 0
+    assert inv.state == RUNNING and inv.faults == 0
     for n in range(1, 20):
         inv.accept(True, 100.0, n * cfg.sim.period_ns)
         inv.step(n * cfg.sim.period_ns)
@@ -157,11 +161,11 @@ def test_timeout_ramps_to_zero_within_timeout_plus_ramp():
         if n * pns <= last_ns + ic.request_timeout_ms * 1e6:
             assert inv.target_nm == 1200.0  # still within the timeout: holds the last request
     assert abs(inv.torque_nm) < 0.1  # e^-10 of 1200 N m
-    assert inv.state == pm.FAULT and inv.faults & pm.FAULT_TIMEOUT
+    assert inv.state == FAULT and inv.faults & FAULT_TIMEOUT
     # fresh requests recover
     inv.accept(True, 10.0, n * pns)
     inv.step(n * pns)
-    assert inv.state == pm.RUNNING
+    assert inv.state == RUNNING
 
 
 @settings(max_examples=60, deadline=None)
@@ -179,9 +183,9 @@ def test_torque_never_exceeds_peak_or_rate_limit(reqs):
             n += 1
             assert abs(inv.torque_nm) <= ic.peak_torque_nm
             assert abs(inv.target_nm) <= inv.tq_avail_nm
-            if inv.state in (pm.RUNNING, pm.DERATED):
+            if inv.state in (RUNNING, DERATED):
                 assert abs(inv.target_nm - prev_tgt) <= ic.rate_limit_nm_per_s * cfg.sim.period_s * (1 + 1e-12)
-            if inv.state == pm.READY:
+            if inv.state == READY:
                 assert inv.target_nm == 0.0
             prev_tgt = inv.target_nm
 
@@ -199,7 +203,7 @@ def test_thermal_peak_duration_and_derating_to_continuous():
             t_derate = n * cfg.sim.period_s
     # 30 s at peak from ambient (0.2 s: the torque lag and step quantisation at the start)
     assert t_derate == pytest.approx(ic.peak_duration_s, abs=0.2)
-    assert inv.state == pm.DERATED and inv.faults & pm.FAULT_DERATING
+    assert inv.state == DERATED and inv.faults & FAULT_DERATING
     # after ~2 thermal time constants the sustained torque has come down near the continuous limit
     assert ic.continuous_torque_nm <= inv.torque_nm < ic.continuous_torque_nm * 1.05
     assert inv.temp_degc < ic.overtemp_fault_degc
@@ -225,12 +229,12 @@ def test_bad_crc_repeated_counter_and_sna_are_rejected_and_counted():
     assert inv.rejected == {"crc": 1, "counter": 1, "range": 0, "sna": 1, "dlc": 0}
     assert inv.req_torque_nm == pytest.approx(100.0)  # rejected requests are ignored
     inv.step(6_000_000)
-    assert inv.faults & pm.FAULT_E2E
+    assert inv.faults & FAULT_E2E
     _, ok = _frame("F", 120.0, 50.0, counter=2)
     assert inv.receive(CODEC.decode(fid, ok), 8_000_000)
     assert inv.req_torque_nm == pytest.approx(120.0)
     # the right-hand inverter reads its own signal
-    fr = pm.Inverter(cfg.inverter, cfg.sim.period_s, "FR")
+    fr = Inverter(cfg.inverter, cfg.sim.period_s, "FR")
     assert fr.receive(CODEC.decode(fid, ok), 0) and fr.req_torque_nm == pytest.approx(50.0)
 
 
@@ -242,7 +246,7 @@ def test_enable_off_gives_zero_and_ready():
         inv.step(n * cfg.sim.period_ns)
     inv.accept(False, 500.0, 10 * cfg.sim.period_ns)
     inv.step(10 * cfg.sim.period_ns)
-    assert inv.state == pm.READY and inv.target_nm == 0.0
+    assert inv.state == READY and inv.target_nm == 0.0
     sig = inv.status_signals()
     CODEC.encode("INV_FL_Status", sig)  # the status signals are DBC-valid
 
@@ -251,13 +255,13 @@ def test_enable_off_gives_zero_and_ready():
 
 
 def test_unsprung_static_tyre_load_and_no_dynamic_load_on_flat_road():
-    front, rear = pm.static_tyre_load_n(P)
+    front, rear = static_tyre_load_n(P)
     total = (P.sprung_mass_kg + P.unsprung_front_kg + P.unsprung_rear_kg) * GRAVITY_MPS2
     assert front + rear == pytest.approx(total, rel=1e-12)
     assert front / rear == pytest.approx((P.sprung_mass_kg * P.cg_to_rear_m / P.wheelbase_m + P.unsprung_front_kg)
                                          / (P.sprung_mass_kg * P.cg_to_front_m / P.wheelbase_m + P.unsprung_rear_kg))
-    cfg = pm.load_plant_config(sim__model="unsprung")
-    plant = pm.Plant(cfg, flat_road(), speed_mps=20.0, record=True)
+    cfg = load_plant_config(sim__model="unsprung")
+    plant = Plant(cfg, flat_road(), speed_mps=20.0, record=True)
     for _ in range(200):
         plant.step()
     gt = plant.ground_truth()
@@ -266,9 +270,9 @@ def test_unsprung_static_tyre_load_and_no_dynamic_load_on_flat_road():
 
 
 def test_unsprung_loss_of_contact_on_a_big_bump():
-    cfg = pm.load_plant_config(sim__model="unsprung")
+    cfg = load_plant_config(sim__model="unsprung")
     # 12 cm, 0.5 m long half-sine at 25 m/s (20 ms): the wheel is thrown off the road behind it
-    plant = pm.Plant(cfg, flat_road(bump=(20.0, 0.5, 0.12)), speed_mps=25.0, record=True)
+    plant = Plant(cfg, flat_road(bump=(20.0, 0.5, 0.12)), speed_mps=25.0, record=True)
     for _ in range(1000):
         plant.step()
     gt = plant.ground_truth()
@@ -284,9 +288,9 @@ def test_unsprung_loss_of_contact_on_a_big_bump():
 
 
 def test_unsprung_pivot_reaction_acts_on_the_wheel():
-    cfg = pm.load_plant_config(sim__model="unsprung")
-    cm = pm.continuous_model(cfg)
-    (hf, hr), _ = pm.force_coefficients(P)
+    cfg = load_plant_config(sim__model="unsprung")
+    cm = continuous_model(cfg)
+    (hf, hr), _ = force_coefficients(P)
     # body and wheel carrier get equal and opposite link forces
     assert cm.BF[1, 0] * P.sprung_mass_kg == pytest.approx(-cm.BF[5, 0] * P.unsprung_front_kg)
     assert cm.BF[1, 1] * P.sprung_mass_kg == pytest.approx(-cm.BF[7, 1] * P.unsprung_rear_kg)
@@ -300,7 +304,7 @@ def test_imu_noise_is_seeded_and_filtered():
     road = flat_road()
     runs = []
     for seed in (5, 5, 6):
-        plant = pm.Plant(cfg, road, speed_mps=20.0, seed=seed)
+        plant = Plant(cfg, road, speed_mps=20.0, seed=seed)
         vals = []
         for _ in range(3000):
             plant.step()
@@ -315,7 +319,7 @@ def test_imu_noise_is_seeded_and_filtered():
 
 
 def test_sensor_chain_describes_the_filter():
-    ch = pm.sensor_chain(CFG)
+    ch = sensor_chain(CFG)
     wc = 2 * math.pi * 100.0
     assert ch["aa_b"] == [wc * wc] and ch["aa_a"] == pytest.approx([1.0, math.sqrt(2) * wc, wc * wc])
     assert ch["motor_tau_s"] == pytest.approx(0.002) and ch["substeps"] == 4 and ch["period_s"] == pytest.approx(0.002)
@@ -330,6 +334,6 @@ def test_sensor_chain_describes_the_filter():
     ("sim__bogus", 1, "sim.bogus"),
 ])
 def test_config_errors_name_the_parameter(key, value, param):
-    with pytest.raises(pm.PlantConfigError, match=param.replace(".", r"\.")) as exc:
-        pm.load_plant_config(**{key: value})
+    with pytest.raises(PlantConfigError, match=param.replace(".", r"\.")) as exc:
+        load_plant_config(**{key: value})
     assert isinstance(exc.value, ValueError) and exc.value.parameter == param

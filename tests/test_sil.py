@@ -4,22 +4,24 @@ import math
 import numpy as np
 import pytest
 
-from plant_sim.plant import Plant, load_plant_config, sensor_chain
+from plant_sim.config import load_plant_config
+from plant_sim.model import sensor_chain
+from plant_sim.plant import Plant
 from plant_sim.vehicle import load_vehicle_params
-from rideblend import sil, study
+from rideblend_analysis import prediction, sil
 
 
-def _chain(period_s: float) -> study.LoopChain:
+def _chain(period_s: float) -> prediction.LoopChain:
     c = sensor_chain(load_plant_config())
     # one zero-order hold (T/2): the torque computed from the sample at t_n acts over [t_n, t_n+1]
-    return study.LoopChain(tuple(c["aa_b"]), tuple(c["aa_a"]), period_s / 2, c["motor_tau_s"])
+    return prediction.LoopChain(tuple(c["aa_b"]), tuple(c["aa_a"]), period_s / 2, c["motor_tau_s"])
 
 
 def test_sil_closed_loop_matches_frequency_domain_prediction():
     r0 = sil.run_sil(road_k=3, seconds=20, seed=3, gain_mode="fixed", kp=0.0)
     r1 = sil.run_sil(road_k=3, seconds=20, seed=3, gain_mode="fixed", kp=300.0)
     dec = 100 * (1 - sil.sil_aw(r1) / sil.sil_aw(r0))
-    pred = study.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, 300.0, _chain(0.002),
+    pred = prediction.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, 300.0, _chain(0.002),
                                            pitch_moment=load_plant_config().sim.pitch_moment)["aw_decrease_pct"]
     # 1 pp, as for the HIL lockstep run (same loop without the bus)
     assert dec == pytest.approx(pred, abs=1.0)
@@ -124,19 +126,19 @@ def test_rigid_wheels_on_a_class_e_road_at_40_mps_exceed_the_imu_bound_and_go_sa
 
 def test_plant_model_prediction_equals_the_half_car_chain_for_rigid_wheels():
     # Two independent routes to the same prediction: the half-car transfer functions closed through
-    # the chain (study.LoopChain) and the plant simulator's own state-space model with its IMU filter.
+    # the chain (prediction.LoopChain) and the plant simulator's own state-space model with its IMU filter.
     pcfg = load_plant_config()
     for kp, delay in ((300.0, 0.001), (150.0, 0.003)):
-        a = study.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, kp, _chain(2 * delay),
+        a = prediction.predicted_aw_decrease_pct(load_vehicle_params(), 3, 30.0, kp, _chain(2 * delay),
                                             pitch_moment=pcfg.sim.pitch_moment, rms_band_hz=200.0)
-        b = study.predicted_plant_decrease(pcfg, 3, 30.0, kp, delay, 200.0)
+        b = prediction.predicted_plant_decrease(pcfg, 3, 30.0, kp, delay, 200.0)
         assert b["aw_decrease_pct"] == pytest.approx(a["aw_decrease_pct"], abs=1e-9)
         assert b["rms_change_pct"] == pytest.approx(a["rms_change_pct"], abs=1e-9)
 
 
 def test_unsprung_model_sil_matches_its_own_prediction():
     pu = load_plant_config(sim__model="unsprung")
-    pred = study.predicted_plant_decrease(pu, 3, 30.0, 300.0, 0.001, 200.0)["aw_decrease_pct"]
+    pred = prediction.predicted_plant_decrease(pu, 3, 30.0, 300.0, 0.001, 200.0)["aw_decrease_pct"]
     assert 1.0 < pred < 5.0  # the wheels' own dynamics take part of the force: less than rigid (6.1 %)
     r0 = sil.run_sil(road_k=3, seconds=20, seed=4, gain_mode="fixed", kp=0.0, model="unsprung")
     r1 = sil.run_sil(road_k=3, seconds=20, seed=4, gain_mode="fixed", kp=300.0, model="unsprung")

@@ -5,7 +5,7 @@ import pytest
 
 from plant_sim import iso2631
 from plant_sim.vehicle import load_vehicle_params
-from rideblend import study
+from rideblend_analysis import study
 
 P = load_vehicle_params()
 GRIDS = study.Grids.default()

@@ -122,7 +122,7 @@ def test_speed_and_gain_validation():
 def test_pitch_moment_conventions_both_reproduce_table_3():
     # The paper's pitch sign reproduces Table 3 within 0.001 pp; the sign of our free-body
     # derivation within 0.03 pp (see plant_sim/vehicle.py). Both must stay inside the issue's 0.1 pp.
-    from rideblend import study
+    from rideblend_analysis import study
 
     grids = study.Grids.default()
     paper = {300: 7.5756, 500: 12.000}
@@ -140,10 +140,53 @@ def test_pitch_moment_conventions_both_reproduce_table_3():
 
 
 def _physical_response(f, kp):
-    from plant_sim.vehicle import _input_responses
+    from plant_sim.vehicle import input_responses
 
     ss = state_space(P, kp, "velocity", pitch_moment="physical")
     s = 2j * np.pi * f
-    g = _input_responses(ss, s)[:, 0, :]
-    e = np.exp(-P.delay_s_per_mps / 30.0 * s)
+    g = input_responses(ss, s)[:, 0, :]
+    e = np.exp(-P.wheelbase_m / 30.0 * s)
     return s * (g[:, 0] + e * g[:, 1] + s * g[:, 2] + e * s * g[:, 3])
+
+
+def test_time_response_equals_the_plain_state_recursion():
+    """simulate_road (modal lfilter) against x[k+1] = Phi x + G_road z + G_slope s stepped one sample at
+    a time from rest: the same exact discretisation, computed a second way. rtol 1e-9: both are exact,
+    only rounding differs (measured 2e-13)."""
+    from plant_sim.vehicle import discretize_road_model, simulate_road
+
+    dt = 1.0 / 22400.0
+    rng = np.random.default_rng(3)
+    z = np.cumsum(rng.standard_normal((4000, 2)) * 1e-4, axis=0)
+    zdot = np.vstack([np.diff(z, axis=0) / dt, np.zeros((1, 2))])
+    for kp in (0.0, 300.0):
+        m = discretize_road_model(state_space(P, kp, "accel"), dt)
+        y = simulate_road(m, z, zdot)[:, 0]
+        x = np.zeros(4)
+        g = np.hstack([m.G_road, m.G_slope])
+        ref = np.empty(len(z))
+        for k in range(len(z)):
+            ref[k] = m.C[0] @ x + m.D_road[0] @ z[k] + m.D_rate[0] @ zdot[k]
+            s = (z[k + 1] - z[k]) / dt if k + 1 < len(z) else np.zeros(2)
+            x = m.Phi @ x + g @ np.concatenate([z[k], s])
+        np.testing.assert_allclose(y, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_one_discretisation_is_scipys_zero_order_hold_of_the_road_augmented_system():
+    """road_hold equals scipy.signal.cont2discrete('zoh') of x' = A x + B u with the road as held states
+    turned into the slope as input -- written out here, independently, for a random system."""
+    from scipy.linalg import expm
+
+    from plant_sim.discretize import road_hold
+
+    rng = np.random.default_rng(7)
+    a, bz, bs, bu = (rng.standard_normal(s) for s in ((3, 3), (3, 2), (3, 2), (3, 1)))
+    h = 0.01
+    rh = road_hold(a, bz, bs, bu, h)
+    # z(t) = z0 + s t: integrate x' = A x + Bz z0 + (Bz t + Bs) s + Bu u exactly with one block exponential
+    big = np.zeros((3 + 2 + 2 + 1, 3 + 2 + 2 + 1))
+    big[:3, :3], big[:3, 3:5], big[:3, 5:7], big[:3, 7:] = a, bz, bs, bu
+    big[3:5, 5:7] = np.eye(2)
+    e = expm(big * h)
+    np.testing.assert_allclose(rh.Phi, e[:3, :3], rtol=1e-12)
+    np.testing.assert_allclose(np.hstack([rh.G_road, rh.G_slope, rh.G_held]), e[:3, 3:], rtol=1e-12, atol=1e-15)

@@ -9,15 +9,13 @@ import argparse
 import json
 import logging
 import math
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 
 from plant_sim import iso8608
 from plant_sim.vehicle import accel_response, load_vehicle_params, road_response
-from rideblend import study
+from rideblend_analysis import study
 from rideblend.options import OptionError
 from rideblend.plotting import force_limit_lines, pyplot, save
 
@@ -313,17 +311,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR", help="write report.md and PNG figures here")
     p.add_argument("--json", metavar="FILE", help="write the numbers as JSON")
     p.set_defaults(func=_run)
-
-
-def bench(quick: bool) -> dict:
-    """Compute time of Tables 3-8 (three roads x six gains, a_w and RMS, frequency domain only)."""
-    p = load_vehicle_params()
-    grids = study.Grids.default()
-    runs = []
-    for _ in range(5 if quick else 15):
-        t0 = time.perf_counter()
-        for k in (3, 4, 5):
-            study.road_study(p, k, study.paper_kps(k), grids=grids, with_time=False)
-        runs.append(time.perf_counter() - t0)
-    n_lines = len(grids.aw_f_hz) + len(grids.rms_f_hz)
-    return {"analyze_tables_s": statistics.median(runs), "analyze_frequency_lines": n_lines}

@@ -3,11 +3,7 @@
 The bus is ``can.Bus(interface=--interface, channel=--channel)``; when they are not given
 python-can's own configuration applies (CAN_INTERFACE / CAN_CHANNEL environment, config
 file), so nothing here knows which bus it is. On exit (end of --duration, Ctrl-C, SIGTERM or
-an error) the runner sends zero torque with Enable = 0.
-
-Also the "controller" bench section (:func:`step_bench`): step time of the pure core over a
-synthetic body-acceleration sequence, and the peak RSS of a real controller process.
-"""
+an error) the runner sends zero torque with Enable = 0."""
 from __future__ import annotations
 
 import argparse
@@ -15,11 +11,7 @@ import json
 import logging
 import math
 import os
-import random
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -96,80 +88,3 @@ def run(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(json.dumps(snap, sort_keys=True))
     return 0
-
-
-# ----------------------------------------------------------------------------------- bench
-
-def _synthetic_zb(n: int, period_s: float, seed: int = 1) -> list[float]:
-    """Body acceleration (m/s^2) like a C-class road at 30 m/s: body mode, wheel band, noise."""
-    rng = random.Random(seed)
-    comps = [(0.35, 1.3), (0.2, 2.1), (0.15, 6.0), (0.1, 11.0), (0.05, 17.0)]
-    phases = [rng.uniform(0, 2 * math.pi) for _ in comps]
-    out = []
-    for i in range(n):
-        t = i * period_s
-        x = sum(a * math.sin(2 * math.pi * f * t + p) for (a, f), p in zip(comps, phases))
-        out.append(round((x + rng.gauss(0.0, 0.02)) / 0.002) * 0.002)  # DBC quantisation
-    return out
-
-
-def _step_times_us(quick: bool) -> list[float]:
-    from firmware_py import core
-    from firmware_py.calibration import load_calibration
-
-    cal = load_calibration()
-    state = core.make_state(cal)
-    inp = core.Inputs()
-    period_ns = int(cal.control.period_ms * 1e6)
-    n = 5_000 if quick else 30_000
-    zb = _synthetic_zb(n, cal.control.period_s)
-    times = []
-    clock = time.perf_counter_ns
-    for i in range(n):
-        inp.clear()
-        inp.imu_new = True
-        inp.imu_counter = i & 15
-        inp.imu_zb_ddot_mps2 = zb[i]
-        if i % 5 == 0:
-            inp.speed_new = True
-            inp.speed_counter = (i // 5) & 15
-            inp.speed_mps = 30.0
-        if i % 10 == 0:
-            for j in range(4):
-                inp.inv_new[j] = True
-                inp.inv_counter[j] = (i // 10) & 15
-                inp.inv_state[j] = 2
-                inp.inv_tq_avail_nm[j] = 1500.0
-        t0 = clock()
-        core.step(state, inp, i * period_ns)
-        times.append((clock() - t0) / 1e3)
-    warm = n // 10  # the first cycles arm the controller and fill caches
-    return times[warm:]
-
-
-def _controller_peak_rss_mb(duration_s: float) -> float:
-    """Peak RSS (MB) of `rideblend controller --duration S` on an in-process virtual bus."""
-    cmd = [sys.executable, "-m", "rideblend.cli", "controller", "--interface", "virtual",
-           "--channel", "rideblend_bench_rss", "--duration", str(duration_s)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    # wait4 gives this child's own rusage (RUSAGE_CHILDREN would mix in every earlier child)
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-    if proc.returncode != 0:
-        raise RuntimeError(f"controller exited with {proc.returncode}: {err.strip()[-300:]}")
-    return usage.ru_maxrss / 1024.0  # Linux: ru_maxrss in KiB
-
-
-def step_bench(quick: bool) -> dict:
-    """Bench section "controller": step time percentiles (us) and controller peak RSS (MB)."""
-    t = sorted(_step_times_us(quick))
-
-    def pct(p: float) -> float:
-        return round(t[min(len(t) - 1, int(p / 100.0 * len(t)))], 2)
-
-    return {
-        "step_us": {"p50": pct(50), "p99": pct(99), "max": round(t[-1], 2), "n": len(t),
-                    "targets": {"p50": 20.0, "p99": 50.0}},
-        "controller_peak_rss_mb": round(_controller_peak_rss_mb(1.5 if quick else 3.0), 1),
-    }

@@ -15,7 +15,6 @@ import itertools
 import json
 import logging
 import math
-import statistics
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -215,32 +214,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per line instead of text")
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default: the rideblend DBC)")
     p.set_defaults(func=run)
-
-
-def bench_codec(quick: bool) -> dict:
-    """`rideblend bench` section: codec encode/decode cost per frame, median over repeats, us."""
-    import timeit
-
-    codec = Codec()
-    torque = {"RB_TorqueReq_F_Enable": 1, "RB_TorqueReq_F_Left": 812.3, "RB_TorqueReq_F_Right": -812.3}
-    imu = {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": -1.234, "RB_IMU_PitchRate": 0.0567}
-    imu_frame = codec.encode("RB_IMU", imu)
-    inv_frame = codec.encode("INV_FL_Status", {"INV_FL_Status_State": 2, "INV_FL_Status_TqActual": 800.0,
-                                               "INV_FL_Status_TqAvail": 1500.0, "INV_FL_Status_Temp": 60,
-                                               "INV_FL_Status_Faults": 0})
-    number, repeat = (500, 5) if quick else (5000, 15)
-    cases = {
-        "encode_torque_req_us": lambda: codec.encode("RB_TorqueReq_F", torque),
-        "encode_imu_us": lambda: codec.encode("RB_IMU", imu),
-        "decode_imu_us": lambda: codec.decode(0x0A0, imu_frame),
-        "decode_inv_status_us": lambda: codec.decode(0x1A0, inv_frame),
-        "decode_unknown_id_us": lambda: codec.decode(0x7FF, imu_frame),
-    }
-    result: dict[str, float] = {}
-    for key, fn in cases.items():
-        runs = [t / number * 1e6 for t in timeit.repeat(fn, number=number, repeat=repeat)]
-        result[key] = round(statistics.median(runs), 3)
-        result[key.replace("_us", "_p90_us")] = round(sorted(runs)[int(0.9 * (len(runs) - 1))], 3)
-    # a 2 ms control cycle handles about 4 frames: 2 received (IMU, speed/status), 2 sent (torque F/R)
-    result["cycle_4_frames_us"] = round(2 * result["decode_imu_us"] + 2 * result["encode_torque_req_us"], 3)
-    return {"codec": result}

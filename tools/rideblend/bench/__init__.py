@@ -1,8 +1,10 @@
 """`rideblend bench`: speed and timing targets, measured and printed as JSON.
 
-Each section is a function ``(quick: bool) -> dict`` named in :data:`SECTIONS` as
-``"module:function"``; their dicts are merged into one JSON object. Timing here is
-noisy: sections report medians and percentiles of repeated runs, never one run.
+Every benchmark lives in this package: :mod:`rideblend.bench.loops` (analysis, codec, controller
+step, plant step, SIL, HIL) and :mod:`rideblend.bench.bus` (the bus's round trip). Each section is
+a function ``(quick: bool) -> dict`` named in :data:`SECTIONS` as ``"module:function"``; their dicts
+are merged into one JSON object. Timing here is noisy: sections report medians and percentiles of
+repeated runs, never one run.
 """
 from __future__ import annotations
 
@@ -16,13 +18,13 @@ log = logging.getLogger(__name__)
 
 #: Bench sections in run order: name -> "module:function" inside the rideblend package.
 SECTIONS: dict[str, str] = {
-    "analyze": "rideblend.analyze:bench",
+    "analyze": "rideblend.bench.loops:analyze_bench",
     "bus": "rideblend.bench.bus:bus_bench",
-    "codec": "rideblend.dump:bench_codec",
-    "controller": "rideblend.controller:step_bench",
-    "plant": "plant_sim.plant:plant_step_bench",
-    "sil": "rideblend.sil:bench_sil",
-    "hil": "rideblend.hil:bench_hil",
+    "codec": "rideblend.bench.loops:codec_bench",
+    "controller": "rideblend.bench.loops:controller_bench",
+    "plant": "rideblend.bench.loops:plant_bench",
+    "sil": "rideblend.bench.loops:sil_bench",
+    "hil": "rideblend.bench.loops:hil_bench",
 }
 
 

@@ -1,24 +1,25 @@
 """Software in the loop: the firmware core and the plant model in one process, no bus.
 
-The same loop as the HIL lockstep run — plant step, IMU sample, controller step, torque requests
-to the four inverters — with the frames replaced by direct calls (the codec's quantization of
-the IMU sample is kept). Used for the ``sil_speedup`` benchmark and for fast closed-loop checks.
+The same loop as the HIL lockstep run -- plant step, IMU sample, controller step, torque requests
+to the four inverters -- with the frames replaced by direct calls (the IMU sample is quantised to
+the DBC's resolution of RB_IMU_ZbDdot, as the bus would). Used for the ``sil_speedup`` benchmark
+and for fast closed-loop checks.
 """
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from plant_sim.iso8608 import RoadProfile
-    from plant_sim.plant import PlantConfig
-
-#: RB_IMU_ZbDdot resolution (m/s^2) in the DBC; the SIL loop quantizes like the bus would.
-IMU_LSB_MPS2 = 0.002
+from firmware_py import core
+from firmware_py.calibration import load_calibration
+from plant_sim import iso2631, iso8608
+from plant_sim.body import make_road, road_band_hz, road_dx_m
+from plant_sim.config import PlantConfig, load_plant_config
+from plant_sim.plant import Plant
+from rideblend_dbc.codec import default_codec
 
 
 @dataclass
@@ -35,7 +36,7 @@ class SilResult:
 
 def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0, seed: int = 1,
             gain_mode: str = "fixed", kp: float | None = 300.0, record: bool = True,
-            road: RoadProfile | None = None, model: str | None = None) -> SilResult:
+            road: iso8608.RoadProfile | None = None, model: str | None = None) -> SilResult:
     """Closed loop in one process; returns the true body acceleration at the plant boundaries.
 
     ``road``: the profile to drive (e.g. :func:`step_road`); ``None`` builds the Eq. (44) road of
@@ -43,15 +44,11 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     the wheels as it does for any profile (periodic: both start at x_m[0]; non-periodic: the rear
     wheel at x_m[0], the front a wheelbase ahead).
     """
-    from firmware_py import core
-    from firmware_py.calibration import load_calibration
-    from plant_sim import plant as pm
-
     cal = load_calibration().with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp)
-    pcfg = pm.load_plant_config() if model is None else pm.load_plant_config(sim__model=model)
+    pcfg = load_plant_config() if model is None else load_plant_config(sim__model=model)
     if road is None:
-        road = pm.make_road(pcfg, road_k, speed_mps, seed, seconds)
-    plant = pm.Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record=record)
+        road = make_road(pcfg, road_k, speed_mps, seed, seconds)
+    plant = Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record=record)
     state = core.make_state(cal)
     inp = core.Inputs()
     period_ns = pcfg.sim.period_ns
@@ -64,7 +61,7 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     kp_log = np.empty(n_steps)
     states = set()
     step = core.step
-    lsb = IMU_LSB_MPS2
+    lsb = default_codec().signal("RB_IMU_ZbDdot").scale  # the bus's resolution of the sample
     t0 = time.perf_counter()
     for n in range(n_steps):
         now = plant.now_ns
@@ -104,7 +101,7 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
 
 
 def step_road(pcfg: PlantConfig, k1: float, k2: float, switch_s: float, seconds: float,
-              speed_mps: float, seed: int) -> RoadProfile:
+              speed_mps: float, seed: int) -> iso8608.RoadProfile:
     """A non-periodic road that steps from class exponent ``k1`` to ``k2`` under the front wheel at ``switch_s``.
 
     The plant starts a non-periodic profile with the rear wheel on x_m[0] and the front wheel a
@@ -118,13 +115,10 @@ def step_road(pcfg: PlantConfig, k1: float, k2: float, switch_s: float, seconds:
 
     :raises ValueError: if ``switch_s`` is not in (0, seconds) (a part would be empty).
     """
-    from plant_sim import iso8608
-    from plant_sim import plant as pm
-
     if not 0.0 < switch_s < seconds:
         raise ValueError(f"switch_s must be in (0, seconds = {seconds}) s, got {switch_s}")
-    dx = pm.road_dx_m(pcfg, speed_mps)
-    n_max = pm.road_band_hz(pcfg) / speed_mps
+    dx = road_dx_m(pcfg, speed_mps)
+    n_max = road_band_hz(pcfg) / speed_mps
     wheelbase = pcfg.vehicle.wheelbase_m
     n1 = int(round((wheelbase + speed_mps * switch_s) / dx))
     # +8 samples: the plant reads the road up to one substep past the last boundary
@@ -142,21 +136,6 @@ def step_road(pcfg: PlantConfig, k1: float, k2: float, switch_s: float, seconds:
 
 
 def sil_aw(res: SilResult, settle_s: float = 2.0) -> float:
-    from plant_sim import iso2631
-
+    """a_w (ISO 2631-1, physical) of a SIL run's true body acceleration after ``settle_s``."""
     fs = 1.0 / float(np.median(np.diff(res.t_s)))
     return iso2631.aw_from_time(res.zb_ddot_mps2, fs, discard_s=settle_s)
-
-
-def bench_sil(quick: bool) -> dict:
-    """``sil_speedup``: simulated seconds per wall second of the loop (median of repeats)."""
-    seconds = 5.0 if quick else 20.0
-    runs = [run_sil(seconds=seconds, record=False) for _ in range(3)]
-    speedups = sorted(r.seconds / r.wall_s for r in runs)
-    return {"sil_speedup": speedups[len(speedups) // 2], "sil_step_us": 1e6 * min(r.wall_s for r in runs) / (seconds / 0.002)}
-
-
-if __name__ == "__main__":  # pragma: no cover - manual check
-    r0 = run_sil(kp=0.0, gain_mode="fixed")
-    r1 = run_sil(kp=300.0)
-    print(sil_aw(r0), sil_aw(r1), 100 * (1 - sil_aw(r1) / sil_aw(r0)), r1.seconds / r1.wall_s)

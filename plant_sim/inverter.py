@@ -1,0 +1,177 @@
+"""One Elaphe L1500 inverter as the bus sees it: request checks, state machine, thermal limit, lag.
+
+Pure: time is passed in as ``now_ns``, nothing is sent here (:mod:`plant_sim.process` sends the
+status the plant reports). States and fault bits are the contract's
+(:class:`rideblend_dbc.enums.InverterState`, :class:`~rideblend_dbc.enums.InverterFault`); the
+ratings default to the motor the DBC drives (:mod:`rideblend_dbc.hardware`).
+"""
+from __future__ import annotations
+
+import math
+
+from plant_sim.config import InverterConfig, PlantConfigError
+from rideblend_dbc import e2e
+from rideblend_dbc.codec import DecodeFault, Decoded, default_codec
+from rideblend_dbc.enums import WHEELS, InverterFault, InverterState
+
+OFF, READY, RUNNING, DERATED, FAULT = InverterState
+# plain ints: the per-period bit arithmetic stays in C (IntFlag operators are Python code)
+FAULT_TIMEOUT = InverterFault.REQUEST_TIMEOUT.value
+FAULT_E2E = InverterFault.E2E.value
+FAULT_OVERTEMP = InverterFault.OVER_TEMPERATURE.value
+FAULT_DERATING = InverterFault.DERATING.value
+FAULT_RANGE = InverterFault.RANGE.value
+
+#: Reasons a torque request is rejected, in summary order.
+REJECT_REASONS = ("crc", "counter", "range", "sna", "dlc")
+
+
+class Inverter:
+    """One Elaphe L1500 inverter (pure; time is passed in as ``now_ns``).
+
+    Requests: :meth:`receive` (a decoded CAN frame: CRC/DLC/range via the codec, alive counter via
+    :func:`rideblend_dbc.e2e.check_counter`, SNA) or :meth:`accept` (an already checked request, SIL).
+    :meth:`step` then runs one period: thermal model -> TqAvail, state machine, target (rate
+    limit, then the thermal limit; ramp to zero on timeout/over-temperature, zero when disabled),
+    first-order lag. ``start_nm``/``target_nm`` describe the period for the body model,
+    ``torque_nm`` is the actual torque at its end.
+    """
+
+    __slots__ = ("cfg", "name", "sig_enable", "sig_torque", "_dt_s", "_timeout_ns", "_ramp", "_rate", "_e_dt",
+                 "_k_th", "_rise_per_nm2", "_window_ns", "prev_counter", "req_enable", "req_torque_nm",
+                 "last_accept_ns", "last_e2e_err_ns", "last_range_ns", "rejected", "accepted", "state",
+                 "faults", "temp_degc", "tq_avail_nm", "target_nm", "start_nm", "torque_nm", "_overtemp", "_codec",
+                 "_status_names")
+
+    def __init__(self, cfg: InverterConfig, period_s: float, name: str = "FL") -> None:
+        if name not in WHEELS:
+            raise PlantConfigError("inverter name", name, f"one of {', '.join(WHEELS)}")
+        self.cfg = cfg
+        self.name = name
+        axle = "F" if name[0] == "F" else "R"
+        side = "Left" if name[1] == "L" else "Right"
+        self.sig_enable = f"RB_TorqueReq_{axle}_Enable"
+        self.sig_torque = f"RB_TorqueReq_{axle}_{side}"
+        self._dt_s = period_s
+        self._timeout_ns = int(round(cfg.request_timeout_ms * 1e6))
+        self._window_ns = int(round(cfg.status_period_ms * 1e6))
+        self._ramp = cfg.ramp_down_nm_per_s * period_s
+        self._rate = cfg.rate_limit_nm_per_s * period_s
+        tau = cfg.torque_tau_ms * 1e-3
+        self._e_dt = math.exp(-period_s / tau) if tau > 0 else 0.0
+        self._k_th = -math.expm1(-period_s / cfg.thermal_tau_s)
+        self._rise_per_nm2 = cfg.rise_at_continuous_k / cfg.continuous_torque_nm ** 2
+        self.prev_counter: int | None = None
+        self.req_enable = False
+        self.req_torque_nm = 0.0
+        self.last_accept_ns: int | None = None
+        self.last_e2e_err_ns: int | None = None
+        self.last_range_ns: int | None = None
+        self.rejected = dict.fromkeys(REJECT_REASONS, 0)
+        self.accepted = 0
+        self.state = OFF
+        self._codec = default_codec()
+        self._status_names = tuple(f"INV_{name}_Status_{s}" for s in ("State", "TqActual", "TqAvail", "Temp", "Faults"))
+        self.faults = 0
+        self.temp_degc = cfg.ambient_degc
+        self.tq_avail_nm = cfg.peak_torque_nm
+        self.target_nm = 0.0
+        self.start_nm = 0.0
+        self.torque_nm = 0.0
+        self._overtemp = False
+
+    def _reject(self, reason: str, now_ns: int) -> bool:
+        self.rejected[reason] += 1
+        if reason in ("crc", "counter"):
+            self.last_e2e_err_ns = now_ns
+        elif reason == "range":
+            self.last_range_ns = now_ns
+        return False
+
+    def receive(self, d: Decoded, now_ns: int) -> bool:
+        """Check one decoded RB_TorqueReq_x frame; True if accepted. Rejections are counted."""
+        if d.fault is not None:
+            reason = {DecodeFault.CRC: "crc", DecodeFault.RANGE: "range"}.get(d.fault, "dlc")
+            return self._reject(reason, now_ns)
+        status = e2e.check_counter(self.prev_counter, d.counter, self.cfg.max_counter_delta)
+        if status is not e2e.E2EStatus.REPEATED:
+            self.prev_counter = d.counter  # resynchronise after a wrong sequence
+        if not status.usable:
+            return self._reject("counter", now_ns)
+        tq = d.signals.get(self.sig_torque, math.nan)
+        en = d.signals.get(self.sig_enable, math.nan)
+        if tq != tq or en != en:
+            return self._reject("sna", now_ns)
+        self.accept(bool(en), float(tq), now_ns)
+        return True
+
+    def accept(self, enable: bool, torque_nm: float, now_ns: int) -> None:
+        """Take a checked request (the SIL path)."""
+        self.req_enable = enable
+        self.req_torque_nm = torque_nm
+        self.last_accept_ns = now_ns
+        self.accepted += 1
+        if not -self.cfg.peak_torque_nm <= torque_nm <= self.cfg.peak_torque_nm:
+            self.last_range_ns = now_ns
+
+    def step(self, now_ns: int) -> None:
+        """One period starting at ``now_ns``: updates state, faults, TqAvail, target and torque."""
+        cfg = self.cfg
+        t0 = self.torque_nm
+        self.start_nm = t0
+        # winding temperature: first order towards the torque's steady-state rise (~ torque^2)
+        temp = self.temp_degc
+        temp += (cfg.ambient_degc + self._rise_per_nm2 * t0 * t0 - temp) * self._k_th
+        self.temp_degc = temp
+        avail = cfg.torque_avail_nm(temp)
+        self.tq_avail_nm = avail
+        if temp > cfg.overtemp_fault_degc:
+            self._overtemp = True
+        elif self._overtemp and temp < cfg.derate_full_degc:
+            self._overtemp = False
+        faults = 0
+        prev = self.target_nm
+        last = self.last_accept_ns
+        timed_out = last is not None and now_ns - last > self._timeout_ns
+        if self._overtemp or timed_out:
+            state = FAULT
+            faults |= (FAULT_OVERTEMP if self._overtemp else 0) | (FAULT_TIMEOUT if timed_out else 0)
+            r = self._ramp
+            tgt = prev - r if prev > r else (prev + r if prev < -r else 0.0)
+        elif last is None:
+            state, tgt = OFF, 0.0
+        elif not self.req_enable:
+            state, tgt = READY, 0.0
+        else:
+            req = self.req_torque_nm
+            r = self._rate
+            tgt = prev + r if req > prev + r else (prev - r if req < prev - r else req)
+            if tgt > avail:
+                tgt = avail
+            elif tgt < -avail:
+                tgt = -avail
+            state = DERATED if avail < cfg.peak_torque_nm else RUNNING
+        if avail < cfg.peak_torque_nm:
+            faults |= FAULT_DERATING
+        w = self._window_ns
+        if self.last_e2e_err_ns is not None and now_ns - self.last_e2e_err_ns < w:
+            faults |= FAULT_E2E
+        if self.last_range_ns is not None and now_ns - self.last_range_ns < w:
+            faults |= FAULT_RANGE
+        self.state = state
+        self.faults = faults
+        self.target_nm = tgt
+        self.torque_nm = tgt + (t0 - tgt) * self._e_dt
+
+    def status_signals(self) -> dict[str, float | int]:
+        """INV_xx_Status application signals (clipped to the DBC ranges)."""
+        clip = self._codec.clip
+        n_state, n_act, n_avail, n_temp, n_faults = self._status_names
+        return {
+            n_state: self.state,
+            n_act: clip(n_act, self.torque_nm),
+            n_avail: clip(n_avail, self.tq_avail_nm),
+            n_temp: clip(n_temp, self.temp_degc),
+            n_faults: self.faults,
+        }
+

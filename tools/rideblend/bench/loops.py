@@ -1,0 +1,198 @@
+"""The benchmark sections of the loops: analysis, codec, controller step, plant step, SIL, HIL.
+
+Each section is ``(quick: bool) -> dict`` (see :data:`rideblend.bench.SECTIONS`); the bus's own
+round-trip benchmark is :mod:`rideblend.bench.bus`. Percentiles follow the one rule of
+:func:`rideblend_dbc.timing.percentiles` (nearest rank).
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import statistics
+import subprocess
+import sys
+import time
+import timeit
+
+import numpy as np
+
+from firmware_py import core
+from firmware_py.calibration import load_calibration
+from plant_sim.body import make_road
+from plant_sim.config import load_plant_config
+from plant_sim.plant import Plant
+from plant_sim.vehicle import load_vehicle_params
+from rideblend.hil import HilConfig, run_hil
+from rideblend_analysis import study
+from rideblend_analysis.sil import run_sil
+from rideblend_dbc.codec import Codec, default_codec
+from rideblend_dbc.timing import percentiles
+
+
+def analyze_bench(quick: bool) -> dict:
+    """Section "analyze": compute time of Tables 3-8 (three roads x six gains, a_w and RMS, frequency domain only)."""
+    p = load_vehicle_params()
+    grids = study.Grids.default()
+    runs = []
+    for _ in range(5 if quick else 15):
+        t0 = time.perf_counter()
+        for k in (3, 4, 5):
+            study.road_study(p, k, study.paper_kps(k), grids=grids, with_time=False)
+        runs.append(time.perf_counter() - t0)
+    n_lines = len(grids.aw_f_hz) + len(grids.rms_f_hz)
+    return {"analyze_tables_s": statistics.median(runs), "analyze_frequency_lines": n_lines}
+
+
+def codec_bench(quick: bool) -> dict:
+    """Section "codec": codec encode/decode cost per frame, median over repeats, us."""
+    codec = Codec()
+    torque = {"RB_TorqueReq_F_Enable": 1, "RB_TorqueReq_F_Left": 812.3, "RB_TorqueReq_F_Right": -812.3}
+    imu = {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": -1.234, "RB_IMU_PitchRate": 0.0567}
+    imu_frame = codec.encode("RB_IMU", imu)
+    inv_frame = codec.encode("INV_FL_Status", {"INV_FL_Status_State": 2, "INV_FL_Status_TqActual": 800.0,
+                                               "INV_FL_Status_TqAvail": 1500.0, "INV_FL_Status_Temp": 60,
+                                               "INV_FL_Status_Faults": 0})
+    number, repeat = (500, 5) if quick else (5000, 15)
+    cases = {
+        "encode_torque_req_us": lambda: codec.encode("RB_TorqueReq_F", torque),
+        "encode_imu_us": lambda: codec.encode("RB_IMU", imu),
+        "decode_imu_us": lambda: codec.decode(0x0A0, imu_frame),
+        "decode_inv_status_us": lambda: codec.decode(0x1A0, inv_frame),
+        "decode_unknown_id_us": lambda: codec.decode(0x7FF, imu_frame),
+    }
+    result: dict[str, float] = {}
+    for key, fn in cases.items():
+        runs = [t / number * 1e6 for t in timeit.repeat(fn, number=number, repeat=repeat)]
+        result[key] = round(statistics.median(runs), 3)
+        result[key.replace("_us", "_p90_us")] = round(sorted(runs)[int(0.9 * (len(runs) - 1))], 3)
+    # a 2 ms control cycle handles about 4 frames: 2 received (IMU, speed/status), 2 sent (torque F/R)
+    result["cycle_4_frames_us"] = round(2 * result["decode_imu_us"] + 2 * result["encode_torque_req_us"], 3)
+    return {"codec": result}
+
+
+def _synthetic_zb(n: int, period_s: float, seed: int = 1) -> list[float]:
+    """Body acceleration (m/s^2) like a C-class road at 30 m/s: body mode, wheel band, noise."""
+    lsb = default_codec().signal("RB_IMU_ZbDdot").scale  # quantised as on the bus
+    rng = random.Random(seed)
+    comps = [(0.35, 1.3), (0.2, 2.1), (0.15, 6.0), (0.1, 11.0), (0.05, 17.0)]
+    phases = [rng.uniform(0, 2 * math.pi) for _ in comps]
+    out = []
+    for i in range(n):
+        t = i * period_s
+        x = sum(a * math.sin(2 * math.pi * f * t + p) for (a, f), p in zip(comps, phases))
+        out.append(round((x + rng.gauss(0.0, 0.02)) / lsb) * lsb)
+    return out
+
+
+def _step_times_us(quick: bool) -> list[float]:
+    cal = load_calibration()
+    state = core.make_state(cal)
+    inp = core.Inputs()
+    period_ns = int(cal.control.period_ms * 1e6)
+    n = 5_000 if quick else 30_000
+    zb = _synthetic_zb(n, cal.control.period_s)
+    times = []
+    clock = time.perf_counter_ns
+    for i in range(n):
+        inp.clear()
+        inp.imu_new = True
+        inp.imu_counter = i & 15
+        inp.imu_zb_ddot_mps2 = zb[i]
+        if i % 5 == 0:
+            inp.speed_new = True
+            inp.speed_counter = (i // 5) & 15
+            inp.speed_mps = 30.0
+        if i % 10 == 0:
+            for j in range(4):
+                inp.inv_new[j] = True
+                inp.inv_counter[j] = (i // 10) & 15
+                inp.inv_state[j] = 2
+                inp.inv_tq_avail_nm[j] = 1500.0
+        t0 = clock()
+        core.step(state, inp, i * period_ns)
+        times.append((clock() - t0) / 1e3)
+    warm = n // 10  # the first cycles arm the controller and fill caches
+    return times[warm:]
+
+
+def _controller_peak_rss_mb(duration_s: float) -> float:
+    """Peak RSS (MB) of `rideblend controller --duration S` on an in-process virtual bus."""
+    cmd = [sys.executable, "-m", "rideblend.cli", "controller", "--interface", "virtual",
+           "--channel", "rideblend_bench_rss", "--duration", str(duration_s)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # wait4 gives this child's own rusage (RUSAGE_CHILDREN would mix in every earlier child)
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+    if proc.returncode != 0:
+        raise RuntimeError(f"controller exited with {proc.returncode}: {err.strip()[-300:]}")
+    return usage.ru_maxrss / 1024.0  # Linux: ru_maxrss in KiB
+
+
+def controller_bench(quick: bool) -> dict:
+    """Section "controller": step time percentiles (us) and controller peak RSS (MB)."""
+    t = _step_times_us(quick)
+    step = {k: round(v, 2) for k, v in percentiles(t).items()}
+    return {
+        "step_us": {**step, "n": len(t), "targets": {"p50": 20.0, "p99": 50.0}},
+        "controller_peak_rss_mb": round(_controller_peak_rss_mb(1.5 if quick else 3.0), 1),
+    }
+
+
+def plant_bench(quick: bool) -> dict:
+    """Section "plant": per-step cost of the plant (4 inverter requests + step) in a SIL-like loop, us."""
+    cfg = load_plant_config()
+    steps = 5000 if quick else 30000
+    road = make_road(cfg, 3.0, cfg.sim.speed_mps, 1, seconds=steps * cfg.sim.period_s)
+    plant = Plant(cfg, road, seed=1)
+    invs = plant.inverters
+    kp_half_rw = 300.0 * cfg.vehicle.wheel_radius_m / 2.0
+    times = np.empty(steps)
+    clock = time.perf_counter_ns
+    for n in range(steps):
+        t0 = clock()
+        now = plant.now_ns
+        tq = -kp_half_rw * plant.imu_zb_ddot_mps2
+        invs[0].accept(True, tq, now)
+        invs[1].accept(True, tq, now)
+        invs[2].accept(True, -tq, now)
+        invs[3].accept(True, -tq, now)
+        plant.step()
+        times[n] = clock() - t0
+    us = times / 1000.0
+    return {"plant_step_us": {**{k: float(v) for k, v in percentiles(us).items()}, "mean": float(us.mean()),
+                              "steps": steps}}
+
+
+def sil_bench(quick: bool) -> dict:
+    """Section "sil": ``sil_speedup``, simulated seconds per wall second of the loop (median of repeats)."""
+    seconds = 5.0 if quick else 20.0
+    runs = [run_sil(seconds=seconds, record=False) for _ in range(3)]
+    speedups = sorted(r.seconds / r.wall_s for r in runs)
+    return {"sil_speedup": speedups[len(speedups) // 2], "sil_step_us": 1e6 * min(r.wall_s for r in runs) / (seconds / 0.002)}
+
+
+def hil_bench(quick: bool) -> dict:
+    """Section "hil": real time at 500 Hz on the embedded bus, and lockstep speed over the bus."""
+    seconds_rt = 10.0 if quick else 60.0
+    cfg = HilConfig(road_k=3, seconds=seconds_rt, mode="realtime", gain_mode="fixed", kp=300.0, phases=("closed",), progress=False)
+    rt = run_hil(cfg)
+    timing = rt["timing"]
+    cycles = max(1, int(timing["cycles"]))
+    seconds_ls = 10.0 if quick else 30.0
+    cfg_ls = HilConfig(road_k=3, seconds=seconds_ls, mode="lockstep", gain_mode="fixed", kp=300.0, phases=("closed",), progress=False)
+    ls = run_hil(cfg_ls)
+    return {
+        "hil_realtime": {
+            "latency_us": timing["latency_us"],
+            # the controller's missed deadlines (cycles late by more than a period)...
+            "deadline_miss_pct": 100.0 * timing["deadline_misses"] / cycles,
+            # ...and the plant's (its real-time pacing on the same machine)
+            "plant_deadline_miss_pct": 100.0 * (timing.get("plant_deadline_misses") or 0) / cycles,
+            "step_us": timing["step_us"],
+            "seconds": seconds_rt,
+        },
+        # the plant's own loop time: process start-up (imports, road synthesis) is not the loop's speed
+        "lockstep_speedup": seconds_ls / (ls["closed_loop"].get("loop_wall_s") or ls["closed_loop"]["wall_s"]),
+    }

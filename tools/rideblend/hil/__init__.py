@@ -1,0 +1,82 @@
+"""`rideblend hil`: the whole system as separate processes on one CAN bus -- the main job.
+
+Starts the bus (unless one is configured), a recorder, the controller and the plant as separate
+processes; runs the road twice on the same seed -- controller passive (Kp = 0: open loop) and
+active -- records all traffic of each run to a candump ``-L`` log, stops everything cleanly (no
+orphan process, even on Ctrl-C or when a child dies) and reports JSON, Markdown and PNG figures.
+
+Default mode: **lockstep** -- the plant advances one step per controller reply, so a run is
+deterministic (same seed, same log) and faster than real time; ``--mode realtime`` paces the plant
+on the wall clock, as a real vehicle would, to measure timing.
+
+The package, one concept per module: :mod:`~rideblend.hil.config` (the options),
+:mod:`~rideblend.hil.processes` (children that are always stopped), :mod:`~rideblend.hil.phases`
+(the run), :mod:`~rideblend.hil.logstats` (what the log says), :mod:`~rideblend.hil.report` (JSON
+and Markdown), :mod:`~rideblend.hil.figures`.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rideblend.hil.config import MODES, HilConfig
+from rideblend.hil.phases import run_hil
+from rideblend.hil.processes import Child, HilError, ProcessGroup, rideblend_argv, wait_for
+from rideblend.hil.report import pct_text
+from plant_sim.config import MODELS
+from rideblend_dbc.enums import GAIN_MODES
+
+__all__ = ["Child", "HilConfig", "HilError", "ProcessGroup", "register", "rideblend_argv", "run_hil", "wait_for"]
+
+
+def config_from_args(args: argparse.Namespace) -> HilConfig:
+    return HilConfig(
+        road_k=args.road_k, speed_mps=args.speed, seconds=args.seconds, seed=args.seed, mode=args.mode,
+        gain_mode=args.gain_mode, kp=args.kp, period_ms=args.period_ms, model=args.model,
+        interface=args.interface, channel=args.channel, calibration=args.calibration, plant_config=args.plant_config,
+        out=Path(args.out) if args.out else None, json_path=Path(args.json) if args.json else None,
+        log_dir=Path(args.log_dir) if args.log_dir else None, progress=not args.quiet, cpus=args.cpus,
+    )
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.out is None and args.json is None:
+        cfg.out = Path("hil_out")
+    report = run_hil(cfg)
+    cl = report.get("closed_loop", {})
+    print(f"a_w open {report['open_loop']['aw_mps2']:.4f} -> closed {cl.get('aw_mps2', float('nan')):.4f} m/s^2: "
+          f"decrease {report.get('aw_decrease_pct', float('nan')):.2f} % (predicted {report.get('predicted_aw_decrease_pct', float('nan')):.2f} %)")
+    t = report.get("timing", {})
+    print(f"latency {pct_text(t.get('latency_us'))} us; deadline misses {t.get('deadline_misses')}; "
+          f"torque cmd max {cl.get('torque_cmd_max_nm', 0):.1f} Nm; bus load {report.get('bus_load_pct', 0):.1f} %")
+    print(f"log {report.get('log')}" + (f"; report {cfg.out / 'report.md'}" if cfg.out else ""))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = HilConfig()  # the defaults are HilConfig's, for the CLI and for callers alike
+    p = sub.add_parser("hil", help="run bus, plant and controller as processes: open vs closed loop (the main job)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--road-k", type=float, default=d.road_k, help=f"ISO 8608 class index k of the road (default {d.road_k:g})")
+    p.add_argument("--speed", type=float, default=d.speed_mps, help=f"vehicle speed, m/s (default {d.speed_mps:g})")
+    p.add_argument("--seconds", type=float, default=d.seconds, help=f"simulated seconds per run (default {d.seconds:g})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"road seed, the same for both runs (default {d.seed})")
+    p.add_argument("--mode", default=d.mode, help=f"{' or '.join(MODES)} (default {d.mode}: deterministic, faster "
+                                                  "than real time)")
+    p.add_argument("--gain-mode", default=d.gain_mode, help=f"{', '.join(GAIN_MODES)} (default {d.gain_mode})")
+    p.add_argument("--kp", type=float, help="gain for --gain-mode fixed, kg (N per m/s^2)")
+    p.add_argument("--period-ms", type=float, default=d.period_ms, help=f"control and plant period, ms (default {d.period_ms:g})")
+    p.add_argument("--model", default=d.model, choices=MODELS, help=f"plant body model (default {d.model}, as the paper)")
+    p.add_argument("-i", "--interface", help="python-can interface (default: python-can's configuration, else the embedded bus)")
+    p.add_argument("-c", "--channel", help="python-can channel")
+    p.add_argument("--calibration", metavar="FILE", help="controller calibration TOML")
+    p.add_argument("--plant-config", metavar="FILE", help="plant TOML")
+    p.add_argument("--out", metavar="DIR", help="report.md, figures and logs (default ./hil_out when no --json)")
+    p.add_argument("--json", metavar="FILE", help="write the report JSON here")
+    p.add_argument("--log-dir", metavar="DIR", help="where the candump logs go (default --out)")
+    p.add_argument("--cpus", default=d.cpus, help=f"CPUs for the child processes: one (all on one core, fastest for a "
+                                                  f"loop that hands over from process to process), all, or a list like "
+                                                  f"0,1 (default {d.cpus})")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=_run)

@@ -1,0 +1,69 @@
+"""What a HIL run is asked to do: :class:`HilConfig`, checked before any child starts."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from firmware_py.calibration import PERIOD_MS_MAX, PERIOD_MS_MIN
+from plant_sim.process import MODES as PLANT_MODES
+from rideblend.hil.processes import pick_cpus
+from rideblend.options import OptionError, check_range
+from rideblend_dbc.codec import default_codec
+from rideblend_dbc.enums import GAIN_MODES
+
+#: Plant pacing modes, the default first: lockstep (deterministic) or realtime.
+MODES = ("lockstep", *(m for m in PLANT_MODES if m != "lockstep"))
+#: a_w is evaluated after this initial transient (s)
+SETTLE_S = 2.0
+#: The fastest vehicle the bus can report (ESC_VehSpeed_Speed's DBC maximum), m/s.
+SPEED_MAX_MPS = default_codec().signal("ESC_VehSpeed_Speed").maximum
+
+
+@dataclass
+class HilConfig:
+    """A HIL run: the road, the controller's gain, the plant model, the bus, and where results go.
+
+    The defaults are ``rideblend hil``'s; :meth:`validate` checks every value (one ``--flag: ...``
+    line on error) before a child process starts.
+    """
+
+    road_k: float = 3.0
+    speed_mps: float = 30.0
+    seconds: float = 30.0
+    seed: int = 1
+    mode: str = MODES[0]
+    gain_mode: str = "table"
+    kp: float | None = None
+    period_ms: float = 2.0
+    model: str = "rigid"
+    interface: str | None = None
+    channel: str | None = None
+    calibration: str | None = None
+    plant_config: str | None = None
+    out: Path | None = None
+    json_path: Path | None = None
+    log_dir: Path | None = None
+    phases: tuple[str, ...] = ("open", "closed")
+    progress: bool = True
+    cpus: str = "one"
+    cpu_set: set[int] | None = None
+    extra_plant_args: list[str] = field(default_factory=list)
+    extra_controller_args: list[str] = field(default_factory=list)
+
+    def validate(self) -> None:
+        """Check every option; raises OptionError naming the flag, the bound and the value."""
+        check_range("--road-k", self.road_k, 0.0, 9.0)
+        check_range("--speed", self.speed_mps, 0.0, SPEED_MAX_MPS, lo_open=True, unit="m/s")
+        check_range("--seconds", self.seconds, SETTLE_S + 1.0, 3600.0, unit="s")
+        if self.seed < 0:
+            raise OptionError(f"--seed: must be >= 0, got {self.seed!r}")
+        if self.mode not in MODES:
+            raise OptionError(f"--mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.gain_mode not in GAIN_MODES:
+            raise OptionError(f"--gain-mode: must be one of {', '.join(GAIN_MODES)}, got {self.gain_mode!r}")
+        if self.kp is not None:
+            check_range("--kp", self.kp, 0.0)
+        if self.gain_mode == "fixed" and self.kp is None:
+            raise OptionError("--kp: required with --gain-mode fixed")
+        check_range("--period-ms", self.period_ms, PERIOD_MS_MIN, PERIOD_MS_MAX, unit="ms")
+        self.cpu_set = pick_cpus(self.cpus)

@@ -1,0 +1,153 @@
+"""Child processes of a HIL run that are always stopped: start, watch, stop (SIGTERM, then SIGKILL).
+
+Every child also gets PR_SET_PDEATHSIG, so even a SIGKILL of the orchestrator leaves no orphan;
+the children run on the CPUs :func:`pick_cpus` chooses (one core by default, see there why).
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rideblend.options import OptionError
+
+log = logging.getLogger(__name__)
+
+#: how long a child may take to come up (s) -- Python start-up plus bus connection
+STARTUP_TIMEOUT_S = 30.0
+
+
+class HilError(RuntimeError):
+    """A HIL run could not complete (a child died or timed out)."""
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def pick_cpus(spec: str) -> set[int] | None:
+    """CPU set for the HIL children: "one" (default) -> the last CPU we may use; "all" -> no pinning;
+    or a comma list like "1" or "0,1".
+
+    Why one core: bus, plant, controller and recorder pass the loop along one after another (the
+    plant waits for the controller, which waits for the plant), so a second core buys nothing, while
+    every hand-over between cores costs a cross-core wake-up. Measured on this 2-core machine,
+    lockstep ran at 5.6-5.9x real time on one core against 2.8-4.4x spread over two.
+    """
+    if spec == "all":
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if spec == "one":
+        return {allowed[-1]}
+    try:
+        cpus = {int(x) for x in spec.split(",") if x.strip()}
+    except ValueError:
+        raise OptionError(f"--cpus: expected one, all or a list like 0,1, got {spec!r}") from None
+    if not cpus or not cpus <= set(allowed):
+        raise OptionError(f"--cpus: CPUs {sorted(cpus)} not all available (allowed {allowed})")
+    return cpus
+
+
+def _child_setup(nice: int, cpus: set[int] | None) -> None:  # in the child, before exec
+    _die_with_parent()
+    if nice:
+        os.nice(nice)
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus & os.sched_getaffinity(0) or os.sched_getaffinity(0))
+        except OSError:
+            pass
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    stdout_path: Path
+    stderr_path: Path
+    expected_exit: bool = False
+
+    def text(self, which: str = "stderr") -> str:
+        path = self.stderr_path if which == "stderr" else self.stdout_path
+        try:
+            return path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+class ProcessGroup(contextlib.AbstractContextManager):
+    """Children that are always stopped: SIGTERM, then SIGKILL after a grace period.
+
+    Children also get PR_SET_PDEATHSIG, so even a SIGKILL of the orchestrator leaves no orphan.
+    """
+
+    def __init__(self, workdir: Path) -> None:
+        self.workdir = workdir
+        self.children: list[Child] = []
+
+    def start(self, name: str, argv: list[str], env: dict | None = None, nice: int = 0,
+              cpus: set[int] | None = None) -> Child:
+        out = self.workdir / f"{name}.stdout"
+        err = self.workdir / f"{name}.stderr"
+        log.info("starting %s: %s", name, " ".join(argv))
+        proc = subprocess.Popen(
+            argv, stdout=open(out, "wb"), stderr=open(err, "wb"), stdin=subprocess.DEVNULL,
+            preexec_fn=lambda: _child_setup(nice, cpus), env=env,
+        )
+        child = Child(name, proc, out, err)
+        self.children.append(child)
+        return child
+
+    def check(self) -> None:
+        """Raise HilError if a child that should still run has exited."""
+        for c in self.children:
+            rc = c.proc.poll()
+            if rc is not None and not c.expected_exit:
+                tail = c.text().strip().splitlines()[-3:]
+                raise HilError(f"{c.name} exited unexpectedly (code {rc}): {' | '.join(tail) or 'no output'}")
+
+    def stop(self, child: Child, timeout_s: float = 5.0) -> int:
+        child.expected_exit = True
+        if child.proc.poll() is None:
+            child.proc.send_signal(signal.SIGTERM)
+            try:
+                child.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s ignored SIGTERM for %.1f s: killing", child.name, timeout_s)
+                child.proc.kill()
+                child.proc.wait()
+        return child.proc.returncode
+
+    def stop_all(self) -> None:
+        for c in reversed(self.children):
+            self.stop(c)
+
+    def __exit__(self, *exc) -> None:
+        self.stop_all()
+
+
+def rideblend_argv(*args: str) -> list[str]:
+    """argv running a rideblend subcommand with this interpreter (works without the console script)."""
+    return [sys.executable, "-m", "rideblend.cli", *args]
+
+
+def wait_for(predicate, timeout_s: float, group: ProcessGroup, what: str, poll_s: float = 0.02) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        group.check()
+        if time.monotonic() > t_end:
+            raise HilError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(poll_s)

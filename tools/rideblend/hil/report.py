@@ -1,0 +1,170 @@
+"""The HIL report: the JSON (the issue's contract) and its Markdown, from the phases' results.
+
+Compute apart from plot: :func:`build_report` returns the numbers and the arrays the figures need
+(:mod:`rideblend.hil.figures` draws them); :func:`report_markdown` formats the numbers.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from plant_sim import iso2631
+from plant_sim.config import load_plant_config
+from plant_sim.vehicle import load_vehicle_params
+from rideblend.hil.config import SETTLE_S, HilConfig
+from rideblend.hil.logstats import LogStats, analyze_log
+from rideblend.hil.phases import PhaseResult
+from rideblend_analysis.limits import axle_force_limits_n
+from rideblend_analysis.prediction import predicted_hil_decrease
+from rideblend_dbc.codec import default_codec
+from rideblend_dbc.hardware import motor
+from rideblend_dbc.timing import percentiles
+
+
+def aw_of_record(record: dict, settle_s: float = SETTLE_S) -> tuple[float, float]:
+    """(a_w, RMS) of the plant's true z_b_ddot after the settling time (physical, time domain)."""
+    t = record["t_s"]
+    acc = record["zb_ddot_mps2"]
+    fs = 1.0 / float(np.median(np.diff(t)))
+    aw = iso2631.aw_from_time(acc, fs, discard_s=settle_s)
+    rms = iso2631.rms(acc[t >= settle_s])
+    return aw, rms
+
+
+def _step_us(ctrl_summary: dict, st: "LogStats") -> dict:
+    s = ctrl_summary.get("step_us")
+    if isinstance(s, dict) and s.get("p50") is not None:
+        return {"p50": s["p50"], "p99": s["p99"], "max": s["max"], "source": "controller, every cycle"}
+    p = percentiles(st.step_us)
+    if st.step_us:
+        p["max"] = max(st.step_us_max, p["max"])
+    p["source"] = "RB_DiagTiming samples (10 Hz)"
+    return p
+
+
+def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float]) -> dict:
+    """The frequency-domain model with the same chain: the plant's own continuous model (rigid or
+    unsprung, its pitch convention, its IMU filter), closed through the loop delay and the motor lag."""
+    pcfg = load_plant_config(cfg.plant_config, sim__model=cfg.model)
+    return predicted_hil_decrease(pcfg, cfg.road_k, cfg.speed_mps, kp, cfg.period_ms * 1e-3, latency_us,
+                                  realtime=cfg.mode == "realtime")
+
+
+def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult]) -> tuple[dict, dict]:
+    """The HIL JSON (issue contract) and the arrays the figures need."""
+    cont_n, peak_n = axle_force_limits_n(load_vehicle_params())
+    data: dict = {}
+    report: dict = {
+        "road_k": cfg.road_k, "speed_mps": cfg.speed_mps, "seconds": cfg.seconds, "mode": cfg.mode, "bus": bus_desc,
+        "gain_mode": cfg.gain_mode, "seed": cfg.seed, "model": cfg.model,
+    }
+    for name, res in results.items():
+        rec = dict(np.load(res.record_path))
+        stats = analyze_log(res.log_path)
+        aw, rms = aw_of_record(rec)
+        entry = {"aw_mps2": aw, "rms_mps2": rms, "wall_s": res.wall_s, "loop_wall_s": res.plant_summary.get("loop_wall_s"),
+                 "log": str(res.log_path)}
+        data[name] = {"record": rec, "stats": stats}
+        key = "open_loop" if name == "open" else "closed_loop"
+        if name == "closed":
+            fxf = rec["force_front_n"][rec["t_s"] >= SETTLE_S]
+            tq_act = np.abs(rec["torque_actual_nm"]).max() if "torque_actual_nm" in rec else 0.0
+            entry.update({
+                "force_front_rms_n": float(np.sqrt(np.mean(fxf**2))),
+                "force_front_max_n": float(np.abs(fxf).max()),
+                "torque_cmd_max_nm": stats.torque_cmd_max_nm,
+                "torque_actual_max_nm": float(max(tq_act, stats.torque_actual_max_nm)),
+                "frac_force_above_cont": float(np.mean(np.abs(fxf) > cont_n)),
+                "frac_force_above_peak": float(np.mean(np.abs(fxf) > peak_n)),
+                "kp_mean": float(np.mean(stats.kp_values)) if stats.kp_values else None,
+                "states_seen": sorted(set(stats.states)),
+            })
+        report[key] = entry
+    closed = data.get("closed")
+    if "open_loop" in report and "closed_loop" in report:
+        report["aw_decrease_pct"] = 100.0 * (1.0 - report["closed_loop"]["aw_mps2"] / report["open_loop"]["aw_mps2"])
+    if closed is not None:
+        st: LogStats = closed["stats"]
+        n_settle = int(len(st.kp_values) * SETTLE_S / max(cfg.seconds, 1e-9))
+        kp_used = cfg.kp if cfg.gain_mode == "fixed" else (float(np.mean(st.kp_values[n_settle:])) if st.kp_values[n_settle:] else 0.0)
+        lat = percentiles(st.latency_us)
+        pred = predicted_decrease(cfg, kp_used, st.latency_us)
+        report["predicted_aw_decrease_pct"] = pred["aw_decrease_pct"]
+        if "open_loop" in report:
+            report["rms_change_pct"] = 100.0 * (report["closed_loop"]["rms_mps2"] / report["open_loop"]["rms_mps2"] - 1.0)
+        report["predicted_rms_change_pct"] = pred.get("rms_change_pct")
+        report["prediction"] = pred
+        plant_sum = results["closed"].plant_summary
+        rejected_ctrl = sum(st.rejects.values())
+        rejected_plant = int(sum(plant_sum.get("rejected", {}).values())) if isinstance(plant_sum.get("rejected"), dict) else 0
+        report["timing"] = {
+            "period_ms": cfg.period_ms,
+            "cycles": int(closed["record"]["t_s"].size),
+            "deadline_misses": int(st.overruns),
+            "latency_us": lat,
+            # every cycle's step time, from the controller's own histogram (its exit summary);
+            # the 10-Hz RB_DiagTiming frames only sample it
+            "step_us": _step_us(results["closed"].controller_summary, st),
+            "lateness_us_max": st.lateness_us_max,
+            "plant_deadline_misses": plant_sum.get("deadline_misses"),
+        }
+        report["frames"] = {"tx": st.tx_controller, "rx": st.rx_controller, "rejected": rejected_ctrl + rejected_plant,
+                            "rejected_by_controller": st.rejects, "rejected_by_inverters": plant_sum.get("rejected", {}),
+                            "e2e_bad_in_log": st.e2e_bad}
+        bitrate = default_codec().bitrate_bps  # the DBC's Baudrate
+        # Worst-case bits of the logged frames per second: of simulated time in lockstep (the wall
+        # clock runs faster there), of the span between the first and last IMU frame in real time.
+        if cfg.mode == "lockstep":
+            report["bus_load_pct"] = 100.0 * st.bits_worst / (cfg.seconds * bitrate)
+        else:  # while plant and controller both run: start-up and shutdown would dilute it
+            report["bus_load_pct"] = 100.0 * st.bits_worst_imu_span / (max(st.imu_span_s, 1e-9) * bitrate)
+        report["log"] = str(results["closed"].log_path)
+        report["logs"] = {k: str(v.log_path) for k, v in results.items()}
+    return report, data
+
+
+def pct_text(p: dict | None) -> str:
+    if not p or p.get("p50") is None:
+        return "n/a"
+    return f"p50 {p['p50']:.0f} / p99 {p['p99']:.0f} / max {p['max']:.0f}"
+
+
+def report_markdown(report: dict, figures: list[str]) -> str:
+    cl, ol = report.get("closed_loop", {}), report.get("open_loop", {})
+    m = motor()
+    t = report.get("timing", {})
+    fr = report.get("frames", {})
+    lines = [
+        "# rideblend HIL report", "",
+        f"Road k = {report['road_k']:g}, {report['speed_mps']:g} m/s, {report['seconds']:g} s, seed {report['seed']}, "
+        f"mode **{report['mode']}**, bus `{report['bus']}`, gain mode {report['gain_mode']}, model {report['model']}.", "",
+        "| | open loop (passive) | closed loop |", "|---|---|---|",
+        f"| a_w (m/s², ISO 2631-1 W_k, physical) | {ol.get('aw_mps2', float('nan')):.4f} | {cl.get('aw_mps2', float('nan')):.4f} |",
+        f"| RMS z̈b (m/s², plant rate) | {ol.get('rms_mps2', float('nan')):.4f} | {cl.get('rms_mps2', float('nan')):.4f} |", "",
+        f"a_w decrease **{report.get('aw_decrease_pct', float('nan')):.2f} %**; predicted by the frequency-domain model with the "
+        f"same chain: {report.get('predicted_aw_decrease_pct', float('nan')):.2f} % (Kp {report.get('prediction', {}).get('kp', float('nan')):.1f}, "
+        f"loop delay {1e3 * report.get('prediction', {}).get('delay_s', float('nan')):.2f} ms).", "",
+        f"Front axle force: RMS {cl.get('force_front_rms_n', 0):.0f} N, max {cl.get('force_front_max_n', 0):.0f} N; "
+        f"torque requests max {cl.get('torque_cmd_max_nm', 0):.1f} Nm, actual max {cl.get('torque_actual_max_nm', 0):.1f} Nm "
+        f"({m.name}: {m.continuous_torque_nm:g} Nm continuous, {m.peak_torque_nm:g} Nm peak).", "",
+        f"Timing: period {t.get('period_ms')} ms, {t.get('cycles')} cycles, {t.get('deadline_misses')} controller deadline "
+        f"misses; IMU frame -> torque request on the bus {pct_text(t.get('latency_us'))} µs; controller step "
+        f"{pct_text(t.get('step_us'))} µs.", "",
+        f"Frames: {fr.get('tx')} sent by the controller, {fr.get('rx')} received, {fr.get('rejected')} rejected "
+        f"(controller {fr.get('rejected_by_controller')}, inverters {fr.get('rejected_by_inverters')}); bus load "
+        f"{report.get('bus_load_pct', float('nan')):.1f} % at {default_codec().bitrate_bps / 1000:g} kbit/s (worst-case bit stuffing, per simulated second).", "",
+        f"Log: `{report.get('log')}` (decode with `rideblend dump`, `cantools decode`).", "",
+    ]
+    lines += [f"![{n}]({n})" for n in figures]
+    return "\n".join(lines) + "\n"
+
+
+def json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
