@@ -1,7 +1,9 @@
 """AUTOSAR E2E Profile 2 style protection: CRC-8H2F and the 4-bit alive counter.
 
-Pure functions, no cantools at call time, so the firmware step and the plant can use
-them on raw bytes. Frame layout (the team's frame contract): byte 0 is the CRC, the
+Pure functions, no cantools at call time: the codec (:mod:`rideblend_dbc.codec`) computes
+and checks the CRC with them, and the receivers of both sides -- the controller's receive checks
+(:mod:`firmware_py.safety.rx`) and the plant's inverters -- classify alive counters with
+:func:`check_counter`, the one counter rule of the bus. Frame layout (the team's frame contract): byte 0 is the CRC, the
 low nibble of byte 1 is the alive counter. The CRC covers payload bytes 1..DLC-1
 followed by one Data ID byte, ``DataIDList[counter] = (base + counter) & 0xFF`` where
 ``base`` is the message's ``E2EDataIDBase`` DBC attribute.

@@ -344,3 +344,14 @@ def test_imu_trigger_watchdog_keeps_the_cadence_when_the_imu_is_silent():
 def test_unknown_trigger_is_rejected():
     with pytest.raises(ValueError, match="trigger"):
         Runner(None, default_cal(), trigger="sometimes")
+
+
+def test_the_trigger_default_is_one_constant_for_the_class_and_the_cli():
+    import inspect
+
+    from firmware_py.runner import DEFAULT_TRIGGER, TRIGGERS
+    from rideblend import cli
+
+    assert DEFAULT_TRIGGER in TRIGGERS
+    assert inspect.signature(Runner).parameters["trigger"].default == DEFAULT_TRIGGER
+    assert cli.build_parser().parse_args(["controller"]).trigger == DEFAULT_TRIGGER

@@ -1,7 +1,7 @@
 """Fault injection on the live virtual bus: plant and controller as separate processes (``-m hil``).
 
-Every test starts its own broker (``Broker(port=0)``), a realtime plant and a timer-mode
-controller (``--gain-mode fixed --kp 300``), and watches the bus from the test process with a
+Every test starts its own broker (``Broker(port=0)``), a realtime plant and a controller with its
+default trigger (IMU-triggered with a timer watchdog; ``--gain-mode fixed --kp 300``), and watches the bus from the test process with a
 monitor connection (receive timestamps are the monitor's ``time.time()``). Faults are real:
 SIGKILL/SIGSTOP/SIGTERM of a process, and bad frames sent from a third bus connection. Every
 bound is computed from the calibration (``firmware_py/calibration.toml``) and the plant
@@ -389,7 +389,7 @@ def test_plant_sigterm_controller_stays_degraded_then_plant_restart_rearms(syste
     before = _wait_for_actuation(s)
     s.stop_plant_summary()  # SIGTERM: the plant finishes its step and exits; IMU frames stop
     # Dead for longer than the latch window of a data fault: a silent peer must never latch FAULT
-    # (firmware_py/safety.py LATCHING excludes timeouts), so a restarted plant re-arms alone.
+    # (timeouts never latch: firmware_py/safety/monitor.py), so a restarted plant re-arms alone.
     dead_s = 1.5 * (CAL.monitor.imu_timeout_cycles + CAL.monitor.fault_latch_cycles) * PERIOD_S
     t_stop = time.time()
     m.wait_until(lambda: time.time() - t_stop >= dead_s, dead_s + 1.0, s.group, "the plant to stay dead")
@@ -535,13 +535,12 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
             # counted by the shell for every received frame: exact
             assert observed[kind] == want, (kind, observed[kind], want)
         else:
-            # judged by the core, which sees only the last RB_IMU frame of each cycle: a frame
-            # that shares its cycle with the plant's next one is dropped uncounted (product
-            # limitation, see test_every_rb_imu_frame_is_judged_even_two_per_cycle). Pacing behind
-            # the plant's frame makes that rare, so most must be counted, and none more.
-            # Counter may also rise on its own: a controller stalled by the OS for >= 4 periods
-            # drains several plant frames at once and judges only the last, a jump beyond
-            # counter_max_jump (same limitation), so it gets no upper bound.
+            # judged by the core, one cycle per RB_IMU frame (the IMU trigger holds a second frame
+            # for a cycle of its own, test_every_rb_imu_frame_is_judged_even_two_per_cycle). The
+            # bound stays loose: an injected frame carries the plant's next counter, so the plant's
+            # own frame that follows is a repeat (counted as Counter, not as the injected kind),
+            # and under load the order of the two on the bus varies. Counter also rises on its own
+            # that way, so it gets no upper bound.
             upper = 10 ** 9 if counter_name == "Counter" else want
             assert want // 2 <= observed[kind] <= upper, (kind, observed[kind], want)
 
