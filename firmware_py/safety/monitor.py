@@ -201,7 +201,7 @@ class Monitor:
         diag.unknown_id += inp.rej_unknown_id
         diag.crc += inp.rej_crc
         for rx in self.rx:
-            rx.tick()
+            rx.age += 1  # one more cycle since each source's last valid frame
 
         # what may latch FAULT: data faults of a peer that talks, never silence (timeouts)
         latch_now = 0
@@ -221,10 +221,10 @@ class Monitor:
         for rx in self.rx:
             if not rx.seen:
                 all_seen = False
-            if rx.timed_out():
-                now |= rx.check.timeout_bit
+            if rx.age > rx.timeout_cycles and rx.timed_out():
+                now |= rx.timeout_bit
             if rx.bad:
-                latch_now |= rx.check.e2e_bit
+                latch_now |= rx.e2e_bit
         now |= latch_now
         if self.speed_low:
             now |= F_SPEED_LOW

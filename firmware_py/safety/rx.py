@@ -70,22 +70,25 @@ class Diagnostics:
 class RxState:
     """What the controller knows of one source's frames: seen, age, last counter, E2E health."""
 
-    __slots__ = ("check", "diag", "seen", "age", "prev_counter", "good_run", "bad")
+    __slots__ = ("check", "diag", "seen", "age", "prev_counter", "good_run", "bad",
+                 "timeout_cycles", "max_counter_jump", "recovery_frames", "timeout_bit", "e2e_bit")
 
     def __init__(self, check: RxCheck, diag: Diagnostics) -> None:
         self.check = check
         self.diag = diag
+        # the row's fields, copied: one attribute look-up each in the per-cycle path
+        self.timeout_cycles = check.timeout_cycles
+        self.max_counter_jump = check.max_counter_jump
+        self.recovery_frames = check.recovery_frames
+        self.timeout_bit = check.timeout_bit
+        self.e2e_bit = check.e2e_bit
         self.seen = False
-        #: cycles since the last valid frame (advanced by :meth:`tick`)
+        #: cycles since the last valid frame (the monitor adds one at the start of every cycle)
         self.age = 0
         self.prev_counter: int | None = None
         self.good_run = 0
         #: the E2E bit is set (until ``recovery_frames`` good frames)
         self.bad = False
-
-    def tick(self) -> None:
-        """One more cycle without a valid frame (called at the start of every cycle)."""
-        self.age += 1
 
     def receive(self, e2e_ok: bool, counter: object) -> int:
         """E2E checks of one frame: ACCEPT (use it), STALE (a repeat: ignore) or BAD (E2E error).
@@ -101,18 +104,18 @@ class RxState:
             diag.counter += 1
             self._bad()
             return BAD
-        status = e2e.check_counter(self.prev_counter, counter, self.check.max_counter_jump)
+        status = e2e.check_counter(self.prev_counter, counter, self.max_counter_jump)
         if status is _REPEATED:  # stale data even after a timeout: never a fresh sample
             diag.counter += 1
             return STALE
         self.prev_counter = counter  # a wrong sequence resynchronises to the sender's counter
-        if status is _WRONG_SEQUENCE and self.age <= self.check.timeout_cycles:
+        if status is _WRONG_SEQUENCE and self.age <= self.timeout_cycles:
             diag.counter += 1
             self._bad()
             return BAD
         # (a jump after a timeout is a resynchronisation, accepted)
         self.good_run += 1
-        if self.good_run >= self.check.recovery_frames:
+        if self.good_run >= self.recovery_frames:
             self.bad = False
         return ACCEPT
 
@@ -128,7 +131,7 @@ class RxState:
     def timed_out(self) -> bool:
         """True while no valid frame came for more than ``timeout_cycles``; counts each timeout once."""
         age = self.age
-        limit = self.check.timeout_cycles
+        limit = self.timeout_cycles
         if age > limit:
             if age == limit + 1:
                 self.diag.timeout += 1

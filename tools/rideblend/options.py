@@ -1,13 +1,14 @@
 """What every subcommand's options share: the option error, the bus flags, range checks.
 
 An option that is out of range raises :class:`OptionError` (a ValueError) whose message starts
-with the flag (``--speed: must be within (0, 100] m/s, got -1``); ``rideblend.cli`` prints it as one
+with the flag (``--speed: must be a finite number in (0, 100] m/s, got -1.0``); ``rideblend.cli`` prints it as one
 ``error: ...`` line.
 """
 from __future__ import annotations
 
 import argparse
-import math
+
+from rideblend_dbc.config import ConfigError, check, number
 
 
 class OptionError(ValueError):
@@ -23,21 +24,9 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
 
 def check_range(flag: str, value: float, lo: float | None = None, hi: float | None = None, *,
                 lo_open: bool = False, unit: str = "") -> float:
-    """``value`` if it is a finite number within [lo, hi] ((lo, hi] with ``lo_open``), else OptionError."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if ok and lo is not None:
-        ok = value > lo if lo_open else value >= lo
-    if ok and hi is not None:
-        ok = value <= hi
-    if not ok:
-        u = f" {unit}" if unit else ""
-        if lo is not None and hi is not None:
-            bound = f"within {'(' if lo_open else '['}{lo:g}, {hi:g}]{u}"
-        elif lo is not None:
-            bound = f"{'>' if lo_open else '>='} {lo:g}{u}"
-        elif hi is not None:
-            bound = f"<= {hi:g}{u}"
-        else:
-            bound = "a finite number"
-        raise OptionError(f"{flag}: must be {bound}, got {value!r}")
-    return value
+    """``value`` (as float) if it is a finite number within [lo, hi] ((lo, hi] with ``lo_open``), else
+    OptionError -- the same bound rule and wording as the data files' (:mod:`rideblend_dbc.config`)."""
+    try:
+        return check(number(lo, hi, lo_open=lo_open), flag, value)
+    except ConfigError as exc:
+        raise OptionError(f"{flag}: must be {exc.bound}{' ' + unit if unit else ''}, got {value!r}") from None
