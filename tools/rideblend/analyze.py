@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ import numpy as np
 from plant_sim import iso8608
 from plant_sim.vehicle import accel_response, load_vehicle_params, road_response
 from rideblend_analysis import study
-from rideblend.options import OptionError
+from rideblend.options import OptionError, check_range
 from rideblend.plotting import force_limit_lines, pyplot, save
 
 log = logging.getLogger(__name__)
@@ -236,14 +235,12 @@ def studies_json(studies: list[study.RoadStudy], speed_mps: float, convention: s
 
 
 def validate_options(args: argparse.Namespace) -> None:
-    if not math.isfinite(args.speed) or args.speed <= 0:
-        raise OptionError(f"--speed: must be > 0 m/s, got {args.speed!r}")
+    """Check the study's options (OptionError names the flag, the bound and the value)."""
+    check_range("--speed", args.speed, 0.0, lo_open=True, unit="m/s")
     for k in args.k:
-        if not math.isfinite(k) or not K_RANGE[0] <= k <= K_RANGE[1]:
-            raise OptionError(f"--k: must be within {K_RANGE[0]:g}..{K_RANGE[1]:g}, got {k!r}")
+        check_range("--k", k, *K_RANGE)
     for kp in args.kp or []:
-        if not math.isfinite(kp) or kp < 0:
-            raise OptionError(f"--kp: must be >= 0, got {kp!r}")
+        check_range("--kp", kp, 0.0)
     if args.seed < 0:
         raise OptionError(f"--seed: must be >= 0, got {args.seed!r}")
     if args.convention not in (iso8608.PHYSICAL, iso8608.PAPER):

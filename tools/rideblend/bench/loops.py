@@ -65,7 +65,7 @@ def codec_bench(quick: bool) -> dict:
     for key, fn in cases.items():
         runs = [t / number * 1e6 for t in timeit.repeat(fn, number=number, repeat=repeat)]
         result[key] = round(statistics.median(runs), 3)
-        result[key.replace("_us", "_p90_us")] = round(sorted(runs)[int(0.9 * (len(runs) - 1))], 3)
+        result[key.replace("_us", "_p90_us")] = round(percentiles(runs, (90.0,))["p90"], 3)
     # a 2 ms control cycle handles about 4 frames: 2 received (IMU, speed/status), 2 sent (torque F/R)
     result["cycle_4_frames_us"] = round(2 * result["decode_imu_us"] + 2 * result["encode_torque_req_us"], 3)
     return {"codec": result}
