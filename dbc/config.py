@@ -2,17 +2,19 @@
 
 Every file that configures a node -- the controller calibration and its estimator table, the plant
 configuration, the vehicle parameters, the hardware ratings -- is read with :func:`load_toml` and
-:func:`from_table`. A field declares its bound beside it, as dataclass metadata::
+:func:`from_table` (rows of a table, which are not dataclass fields, with :func:`check`). A field
+declares its bound beside it, as dataclass metadata::
 
     @dataclass(frozen=True)
     class LimitsCal:
         torque_peak_nm: float = field(metadata=number(0.0, lambda v: motor().peak_torque_nm, lo_open=True,
-                                                      why="the L1500's peak torque"))
+                                                      why="the motor's peak torque, dbc/hardware.toml"))
 
 and anything wrong raises :class:`ConfigError` (a ValueError) naming the file, the key, the value
 and the bound, always in this form::
 
-    calibration.toml: limits.torque_peak_nm = 3000.0: must be in (0, 1500] (the L1500's peak torque)
+    .../calibration.toml: limits.torque_peak_nm = 3000.0: must be a finite number in (0, 1500] (the motor's
+    peak torque, dbc/hardware.toml)
 
 A bound may be a number or a callable of the values read so far (fields are read in declaration
 order), which is how one field is bounded by another or by the hardware. Cross-field checks that are
@@ -252,7 +254,8 @@ def from_table(cls: type, table: Any, *, section: str, file: str | Path | None =
             raw = f.default_factory()
         else:
             raise error(key, MISSING, chk.bound_text(values), file)
-        values[f.name] = chk.apply(key, raw, values, error, file)
+        # a field whose default is None is optional: None (absent from the file) means "derive it"
+        values[f.name] = None if raw is None and f.default is None else chk.apply(key, raw, values, error, file)
     return cls(**values)
 
 
@@ -262,4 +265,5 @@ def recheck(obj: Any, *, section: str, file: str | Path | None = None,
     values: dict[str, Any] = {}
     for f in _checked_fields(type(obj)):
         v = getattr(obj, f.name)
-        values[f.name] = f.metadata["check"].apply(f"{section}.{f.name}", v, values, error, file)
+        values[f.name] = None if v is None and f.default is None else \
+            f.metadata["check"].apply(f"{section}.{f.name}", v, values, error, file)

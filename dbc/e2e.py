@@ -14,6 +14,7 @@ import enum
 
 __all__ = [
     "COUNTER_MODULO",
+    "MAX_COUNTER_JUMP",
     "CRC8H2F_CHECK",
     "E2EStatus",
     "check_counter",
@@ -26,6 +27,8 @@ __all__ = [
 
 #: Alive counter range: 0..15, wraps 15 -> 0.
 COUNTER_MODULO = 16
+#: Largest counter step a receiver can tell from an old frame: a step of 15 is one frame back.
+MAX_COUNTER_JUMP = COUNTER_MODULO - 2
 #: Published check value of CRC-8H2F for b"123456789" (AUTOSAR SWS CRC Library).
 CRC8H2F_CHECK = 0xDF
 

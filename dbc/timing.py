@@ -18,7 +18,13 @@ import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 
-__all__ = ["Histogram", "Pacer", "nearest_rank", "percentiles"]
+__all__ = ["CONTROL_PERIOD_MS_MAX", "CONTROL_PERIOD_MS_MIN", "Histogram", "Pacer", "nearest_rank", "percentiles"]
+
+#: Periods (ms) the control-rate frames (RB_IMU, RB_TorqueReq_F/R: 2 ms in the DBC) may run at, for the
+#: controller and the plant alike: 1..10 ms (at 1 ms the cyclic frames load the 500 kbit/s bus to 78.5 %,
+#: ``rideblend busload --period-ms 1``). The one definition of the range.
+CONTROL_PERIOD_MS_MIN = 1.0
+CONTROL_PERIOD_MS_MAX = 10.0
 
 #: Percentiles every report gives, besides the maximum.
 DEFAULT_QUANTILES = (50.0, 99.0)

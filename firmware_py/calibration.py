@@ -19,16 +19,14 @@ from pathlib import Path
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.config import (ConfigError, check, choice, fail, from_table, integer, load_toml, number, recheck,
                                   text, vector)
+from rideblend_dbc.e2e import MAX_COUNTER_JUMP
 from rideblend_dbc.enums import GAIN_MODES, RoadClass
 from rideblend_dbc.hardware import motor
+from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
 
 #: Default calibration file shipped with the package.
 DEFAULT_CALIBRATION_PATH = Path(__file__).with_name("calibration.toml")
 
-#: Control periods (ms) the firmware runs at: 1..10 ms (at 1 ms the cyclic frames load the
-#: 500 kbit/s bus to 78.5 %, `rideblend busload --period-ms 1`). The one definition of the range.
-PERIOD_MS_MIN = 1.0
-PERIOD_MS_MAX = 10.0
 
 #: ISO 8608 classes A..H have 7 boundaries.
 N_ROAD_CLASS_BOUNDARIES = len([c for c in RoadClass if c is not RoadClass.UNKNOWN]) - 1
@@ -45,7 +43,9 @@ def _dbc_max(signal: str):
 
 @dataclass(frozen=True)
 class ControlCal:
-    period_ms: float = field(metadata=number(PERIOD_MS_MIN, PERIOD_MS_MAX))
+    """The loop: control period (ms) and the wheel radius that turns axle force into motor torque."""
+
+    period_ms: float = field(metadata=number(CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX))
     wheel_radius_m: float = field(metadata=number(0.1, 1.0))
 
     @property
@@ -80,7 +80,7 @@ class MonitorCal:
     inverter_timeout_cycles: int = field(metadata=integer(1, 10_000))
     recovery_good_frames: int = field(metadata=integer(1, 100_000))
     recovery_good_frames_slow: int = field(metadata=integer(1, 100_000))
-    counter_max_jump: int = field(metadata=integer(1, 14))
+    counter_max_jump: int = field(metadata=integer(1, MAX_COUNTER_JUMP))
     frozen_frames: int = field(metadata=integer(2, 100_000))
     zb_ddot_max_mps2: float = field(metadata=number(0.0, _dbc_max("RB_IMU_ZbDdot"), lo_open=True,
                                                     why="the range of RB_IMU_ZbDdot"))
@@ -92,6 +92,8 @@ class MonitorCal:
 
 @dataclass(frozen=True)
 class GainCal:
+    """The gain schedule (:mod:`firmware_py.gain`): mode, Table-9 breakpoints, budget, bounds, slew."""
+
     mode: str = field(metadata=choice(GAIN_MODES))
     table_k: tuple[float, ...] = field(metadata=vector(1, increasing=True))
     table_kp: tuple[float, ...] = field(metadata=vector(1, lo=0.0))
@@ -105,6 +107,8 @@ class GainCal:
 
 @dataclass(frozen=True)
 class RoadClassCal:
+    """ISO 8608 class boundaries in k (A|B ... G|H) and the hysteresis of the reported class."""
+
     boundaries_k: tuple[float, ...] = field(metadata=vector(N_ROAD_CLASS_BOUNDARIES, increasing=True))
     hysteresis_k: float = field(metadata=number(0.0, 0.49))
 
@@ -124,10 +128,13 @@ class EstimatorDesign:
 
 @dataclass(frozen=True)
 class EstimatorCal:
+    """The road estimator: window, band, k_hat bounds, and its generated table (``table_file``)."""
+
     window_s: float = field(metadata=number(0.05, 60.0))
     min_fill_s: float = field(metadata=number(0.0, lambda v: v["window_s"], why="<= estimator.window_s"))
-    band_lo_hz: float = field(metadata=number(0.0, 500.0, lo_open=True))
-    band_hi_hz: float = field(metadata=number(0.0, 500.0, lo_open=True))
+    # below the Nyquist frequency of the fastest control period (checked for the actual one in validate)
+    band_lo_hz: float = field(metadata=number(0.0, 0.5e3 / CONTROL_PERIOD_MS_MIN, lo_open=True))
+    band_hi_hz: float = field(metadata=number(0.0, 0.5e3 / CONTROL_PERIOD_MS_MIN, lo_open=True))
     k_hat_min: float = field(metadata=number(0.0, _dbc_max("RB_Status_KHat")))
     k_hat_max: float = field(metadata=number(0.0, _dbc_max("RB_Status_KHat"), why="the range of RB_Status_KHat"))
     table_file: str = field(metadata=text())
@@ -154,6 +161,8 @@ SECTIONS = {"control": ControlCal, "limits": LimitsCal, "monitor": MonitorCal, "
 
 @dataclass(frozen=True)
 class Calibration:
+    """Every tunable of the firmware, one frozen section per TOML table; ``source`` is the file."""
+
     control: ControlCal
     limits: LimitsCal
     monitor: MonitorCal
@@ -201,7 +210,7 @@ def _parse_table(path: Path, est: EstimatorCal) -> EstimatorCal:
     designs = []
     for n, d in enumerate(designs_raw):
         dsec = f"{sec}.design[{n}]"
-        period = get("period_ms", number(PERIOD_MS_MIN, PERIOD_MS_MAX), d, dsec)
+        period = get("period_ms", number(CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX), d, dsec)
         sos_raw = d.get("sos")
         if not isinstance(sos_raw, list) or not sos_raw:
             fail(CalibrationError, f"{dsec}.sos", sos_raw, "a non-empty list of [b0, b1, b2, a1, a2]", path)

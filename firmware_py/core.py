@@ -24,7 +24,7 @@ from firmware_py.calibration import Calibration
 from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator
 from firmware_py.gain import GainSchedule
 from firmware_py.safety import Monitor, TorqueLimiter, mirror
-from rideblend_dbc.enums import WHEELS, ControllerState
+from rideblend_dbc.enums import WHEELS, ControllerState, GainMode, ImuStatus, InverterState
 
 N_INVERTERS = len(WHEELS)
 
@@ -33,8 +33,9 @@ class Inputs:
     """One cycle of decoded inputs, filled by the shell from codec output (never bytes).
 
     ``*_new`` says a frame of that source arrived this cycle (the latest one if several);
-    its value fields are then valid for this cycle. ``*_e2e_ok`` is the codec's CRC verdict.
-    ``rej_*`` are rejections the shell saw before decoding finished (counted this cycle).
+    its value fields are then valid for this cycle. ``*_e2e_ok`` is the codec's CRC verdict (a bad
+    CRC reaches the receive checks, which count it). ``rej_*`` are frames the shell rejected before
+    they could be given to a source (wrong DLC, unknown ID or frame kind), counted this cycle.
     ``overrun`` marks a cycle that follows a skipped deadline. Call :meth:`clear` per cycle.
     Only what a check or the law reads is here (inverter arrays in :data:`WHEELS` order).
     """
@@ -42,13 +43,13 @@ class Inputs:
     __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2",
                  "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps",
                  "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm",
-                 "rej_dlc", "rej_unknown_id", "rej_crc", "overrun")
+                 "rej_dlc", "rej_unknown_id", "overrun")
 
     def __init__(self) -> None:
         self.imu_new = False
         self.imu_e2e_ok = True
         self.imu_counter = 0
-        self.imu_status = 0
+        self.imu_status = ImuStatus.OK.value
         self.imu_zb_ddot_mps2 = 0.0
         self.speed_new = False
         self.speed_e2e_ok = True
@@ -57,11 +58,10 @@ class Inputs:
         self.inv_new = [False] * N_INVERTERS
         self.inv_e2e_ok = [True] * N_INVERTERS
         self.inv_counter = [0] * N_INVERTERS
-        self.inv_state = [0] * N_INVERTERS
+        self.inv_state = [InverterState.OFF.value] * N_INVERTERS
         self.inv_tq_avail_nm = [0.0] * N_INVERTERS
         self.rej_dlc = 0
         self.rej_unknown_id = 0
-        self.rej_crc = 0
         self.overrun = False
 
     def clear(self) -> None:
@@ -73,7 +73,6 @@ class Inputs:
             inv_new[i] = False
         self.rej_dlc = 0
         self.rej_unknown_id = 0
-        self.rej_crc = 0
         self.overrun = False
 
 
@@ -94,7 +93,7 @@ class Outputs:
         self.k_hat = math.nan
         self.k_hat_valid = False
         self.road_class = ROAD_CLASS_UNKNOWN
-        self.gain_mode = 0
+        self.gain_mode = GainMode.FIXED.value  # set from the calibration by State
         self.soft_limit_nm = 0.0
         self.thermal_derated = False
         self.request_front_nm = 0.0

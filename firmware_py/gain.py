@@ -22,6 +22,8 @@ _FIXED, _TABLE = GainMode.FIXED, GainMode.TABLE
 
 
 class GainSchedule:
+    """The scheduled, slew-limited Kp of one controller (preallocated; :meth:`update` per cycle)."""
+
     __slots__ = ("mode", "mode_code", "kp", "target", "step_kg", "table_k", "table_kp",
                  "budget", "kp_min", "kp_max", "kp_initial")
 

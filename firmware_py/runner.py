@@ -3,7 +3,7 @@
 Per cycle: drain the received frames (non-blocking, within a time budget), decode them into
 :class:`~firmware_py.core.Inputs` (:class:`~firmware_py.frames.FrameReader`), call
 :func:`~firmware_py.core.step` (timed with ``monotonic_ns``), then send RB_TorqueReq_F/R every
-cycle, RB_Status every 20 ms and the three diagnostic frames every 100 ms
+cycle, RB_Status and the three diagnostic frames at their DBC cycle times (20 ms, 100 ms)
 (:class:`~firmware_py.frames.FrameWriter`), all through the transmit allow-list. The Runner is a
 context manager: on exit -- normal, Ctrl-C or error -- it sends Enable = 0 with zero torque.
 
@@ -51,8 +51,6 @@ from rideblend_dbc.timing import Histogram, Pacer
 
 log = logging.getLogger(__name__)
 
-STATUS_PERIOD_NS = 20_000_000
-DIAG_PERIOD_NS = 100_000_000
 #: Most frames handled per cycle: a flooded bus cannot stretch a cycle without bound.
 MAX_DRAIN_PER_CYCLE = 256
 #: Step-time histogram: 1-us bins, the last one collects everything longer.
@@ -116,6 +114,9 @@ class Runner:
         self._ids = {name: self.codec.spec(name).frame_id for name in
                      ("RB_TorqueReq_F", "RB_TorqueReq_R", "RB_Status", "RB_DiagTiming",
                       "RB_DiagRejects", "RB_DiagRejects2")}
+        # the slower frames at their DBC cycle times (the diagnostic frames share one)
+        self._status_period_ns = self.codec.cycle_ms["RB_Status"] * 1_000_000
+        self._diag_period_ns = self.codec.cycle_ms["RB_DiagTiming"] * 1_000_000
 
     # -- context manager: zero torque on every exit -----------------------------------------
     def __enter__(self) -> "Runner":
@@ -164,10 +165,10 @@ class Runner:
             self._send_safe("RB_TorqueReq_F", front, now_ns)
             self._send_safe("RB_TorqueReq_R", rear, now_ns)
         if now_ns >= self._next_status_ns:
-            self._next_status_ns = max(self._next_status_ns + STATUS_PERIOD_NS, now_ns)
+            self._next_status_ns = max(self._next_status_ns + self._status_period_ns, now_ns)
             self._send_safe("RB_Status", self.writer.status_signals(out), now_ns)
         if now_ns >= self._next_diag_ns:
-            self._next_diag_ns = max(self._next_diag_ns + DIAG_PERIOD_NS, now_ns)
+            self._next_diag_ns = max(self._next_diag_ns + self._diag_period_ns, now_ns)
             self._send_diag(now_ns)
         if self.lockstep:
             self._send_safe("RB_TorqueReq_F", front, now_ns)

@@ -34,7 +34,8 @@ class Plant:
         self.inverters = tuple(Inverter(cfg.inverter, cfg.sim.period_s, w) for w in WHEELS)
         self.period_ns = cfg.sim.period_ns
         self._inv_rw = 1.0 / cfg.vehicle.wheel_radius_m
-        self._dv_per_n = cfg.sim.period_s / cfg.sim.vehicle_mass_kg
+        mass = cfg.sim.vehicle_mass_kg if cfg.sim.vehicle_mass_kg is not None else cfg.vehicle.total_mass_kg
+        self._dv_per_n = cfg.sim.period_s / mass
         self.speed_delta_mps = 0.0
         self.record = record
         self._rec: list[tuple] = []

@@ -1,6 +1,7 @@
 """The plant process shell: bus I/O, pacing (realtime) or lockstep, recording, summary.
 
-All modelling is in :mod:`plant_sim.plant`; this module only moves frames and time:
+All modelling is in :mod:`plant_sim.plant` and the modules it builds on; this module only builds
+the plant and its road from the options and moves frames and time:
 
 * **realtime**: absolute monotonic deadlines t0 + n*period (:class:`rideblend_dbc.timing.Pacer`:
   sleep until the deadline, never spin; missed slots are counted and skipped, so there is no

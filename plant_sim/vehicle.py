@@ -18,7 +18,8 @@ Conventions (the paper's, reconstructed where the text extraction lost signs):
 * **The pitch sign.** Our free-body derivation (either pivot geometry that gives the heave sign
   above: pivots inside or outside the wheelbase) gives a nose-down moment ``-X*F_xf``, i.e.
   ``N = +K_p X/M``. The paper's tables come out with the opposite sign: ``N = -K_p X/M``
-  reproduces every a_w decrease of Tables 3-5 within 0.001 pp, the derived sign within 0.03 pp.
+  reproduces the a_w decreases of Tables 3 and 5 within 0.001 pp (Table 4, where the paper is
+  inconsistent with its own k = 3 and k = 5, within 0.033 pp), the derived sign all within 0.04 pp.
   Both are available, named: ``pitch_moment="paper"`` (the default, to reproduce the paper) and
   ``"physical"``. The difference is small because X (0.126 m) is small against the wheelbase.
 
@@ -75,6 +76,11 @@ class VehicleParams:
     unsprung_rear_kg: float = _positive(110.0)
     tyre_front_n_per_m: float = _positive(500000.0)
     tyre_rear_n_per_m: float = _positive(500000.0)
+
+    @property
+    def total_mass_kg(self) -> float:
+        """Sprung plus unsprung mass, kg: what a net longitudinal force accelerates."""
+        return self.sprung_mass_kg + self.unsprung_front_kg + self.unsprung_rear_kg
 
     @property
     def heave_gain(self) -> float:

@@ -256,10 +256,10 @@ def test_shell_rejections_end_in_diagnostics():
     f.cycle(0.1)
     inp = f.inp
     inp.clear()
-    inp.rej_dlc, inp.rej_unknown_id, inp.rej_crc = 3, 2, 1
+    inp.rej_dlc, inp.rej_unknown_id = 3, 2
     core.step(f.state, inp, 10**9)
     d = f.state.monitor.diag
-    assert (d.dlc, d.unknown_id, d.crc) == (3, 2, 1)
+    assert (d.dlc, d.unknown_id) == (3, 2)
 
 
 # --- gain schedule ------------------------------------------------------------------------

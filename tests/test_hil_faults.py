@@ -37,7 +37,7 @@ PERIOD_S = CAL.control.period_ms * 1e-3
 TORQUE_PEAK_NM = CAL.limits.torque_peak_nm
 KP_KG = 300.0  # Table 9's gain for the k = 3 road: a clearly nonzero torque to withdraw
 ROAD_K = 3.0
-#: RB_Status_State / INV_xx_Status_State values (DBC value semantics, firmware_py.safety)
+#: RB_Status_State / INV_xx_Status_State values (DBC value semantics, rideblend_dbc.enums)
 INIT, STANDBY, ACTIVE, DEGRADED, FAULT = 0, 1, 2, 3, 4
 INV_RUNNING, INV_FAULT = 2, 4
 #: TqActual resolution (DBC scale 0.1 Nm): "zero" is a decoded 0.0, i.e. |T| below half an LSB
@@ -362,8 +362,8 @@ def _wait_for_actuation(s) -> int:
 def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
     s, m = system, system.monitor
     before = _wait_for_actuation(s)
-    # Frozen for half the latch window: a recoverable outage (FAULT would latch after
-    # imu_timeout_cycles + fault_latch_cycles periods without IMU data).
+    # Frozen for half the latch window of a data fault (a silent IMU never latches FAULT anyway:
+    # the outage must only ever be recoverable).
     outage_s = 0.5 * CAL.monitor.fault_latch_cycles * PERIOD_S
     s.plant.proc.send_signal(signal.SIGSTOP)
     t_stopped = time.time()

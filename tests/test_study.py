@@ -59,7 +59,7 @@ def test_physical_aw_is_sqrt2_times_paper_convention(studies, k):
 @pytest.mark.parametrize("k", [3, 4, 5])
 def test_rms_decrease_matches_tables_6_to_8(studies, k):
     # 0.10 pp. The published RMS has 4 significant digits, so the decrease computed from it carries
-    # up to ~0.06 pp of rounding at k = 5 (16.52 -> 16.40); ours stays within 0.03 pp.
+    # up to ~0.06 pp of rounding at k = 5 (16.52 -> 16.40); ours stays within 0.04 pp.
     for row in studies[k].rows:
         assert row.paper_rms_decrease_pct is not None
         assert row.rms_decrease_pct == pytest.approx(row.paper_rms_decrease_pct, abs=0.10), row.kp

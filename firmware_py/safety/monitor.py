@@ -8,7 +8,8 @@ available torque; then the fault bits and the state machine (RB_Status_State)::
     INIT --all sources seen--> STANDBY --N good cycles--> ACTIVE <--> DEGRADED --latch--> FAULT
 
 * INIT: not every source (RB_IMU, ESC_VehSpeed, the four INV_xx_Status) has delivered an
-  accepted frame yet. Zero torque, Enable = 0. Faults are reported but never latch here.
+  accepted frame yet. Zero torque, Enable = 0. Faults are reported but do not latch here, except
+  (c) below: an IMU reporting Status = FAULT.
 * STANDBY: all sources seen, not yet armed: needs ``recovery_good_frames`` consecutive cycles
   that each carry a good RB_IMU frame with no degrading condition (speed high enough, ...).
 * ACTIVE: the only state with permission to actuate.
@@ -199,7 +200,6 @@ class Monitor:
         # Rejections the shell saw before anything reached the core.
         diag.dlc += inp.rej_dlc
         diag.unknown_id += inp.rej_unknown_id
-        diag.crc += inp.rej_crc
         for rx in self.rx:
             rx.age += 1  # one more cycle since each source's last valid frame
 

@@ -100,7 +100,7 @@ class RxState:
             diag.crc += 1
             self._bad()
             return BAD
-        if not (isinstance(counter, int) and 0 <= counter <= 15):
+        if not (isinstance(counter, int) and 0 <= counter < e2e.COUNTER_MODULO):
             diag.counter += 1
             self._bad()
             return BAD

@@ -20,10 +20,14 @@ from plant_sim.body import make_road, road_band_hz, road_dx_m
 from plant_sim.config import PlantConfig, load_plant_config
 from plant_sim.plant import Plant
 from rideblend_dbc.codec import default_codec
+from rideblend_dbc.e2e import COUNTER_MODULO
 
 
 @dataclass
 class SilResult:
+    """One SIL run: the true body acceleration at the plant's boundaries, the controller's front
+    torque, k_hat and Kp per cycle, the loop's wall time and the controller states seen."""
+
     t_s: np.ndarray
     zb_ddot_mps2: np.ndarray
     torque_front_nm: np.ndarray
@@ -41,8 +45,9 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
 
     ``road``: the profile to drive (e.g. :func:`step_road`); ``None`` builds the Eq. (44) road of
     ``road_k`` with ``make_road`` (``road_k`` is ignored when a profile is given). The plant places
-    the wheels as it does for any profile (periodic: both start at x_m[0]; non-periodic: the rear
-    wheel at x_m[0], the front a wheelbase ahead).
+    the wheels as it does for any profile (periodic: the front wheel at x_m[0], the rear a
+    wheelbase behind it, wrapped; non-periodic: the rear wheel at x_m[0], the front a wheelbase
+    ahead).
     """
     cal = load_calibration().with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp)
     pcfg = load_plant_config() if model is None else load_plant_config(sim__model=model)
@@ -62,21 +67,22 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     states = set()
     step = core.step
     lsb = default_codec().signal("RB_IMU_ZbDdot").scale  # the bus's resolution of the sample
+    ctr = COUNTER_MODULO  # alive counters as the senders' codecs would count
     t0 = time.perf_counter()
     for n in range(n_steps):
         now = plant.now_ns
         inp.clear()
         inp.imu_new = True
-        inp.imu_counter = n & 15
+        inp.imu_counter = n % ctr
         inp.imu_zb_ddot_mps2 = round(plant.imu_zb_ddot_mps2 / lsb) * lsb
         if n % speed_every == 0:
             inp.speed_new = True
-            inp.speed_counter = (n // speed_every) & 15
+            inp.speed_counter = (n // speed_every) % ctr
             inp.speed_mps = plant.speed_mps
         if n % status_every == 0:
             for j, inv in enumerate(inverters):
                 inp.inv_new[j] = True
-                inp.inv_counter[j] = (n // status_every) & 15
+                inp.inv_counter[j] = (n // status_every) % ctr
                 inp.inv_state[j] = inv.state
                 inp.inv_tq_avail_nm[j] = inv.tq_avail_nm
         state, out = step(state, inp, n * period_ns)

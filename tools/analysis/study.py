@@ -122,6 +122,8 @@ def aw_rms(p: VehicleParams, k: float, speed_mps: float, kp: float, convention: 
 
 @dataclass(frozen=True)
 class TimeResponse:
+    """A time response of the paper's closed loop: front road, z_b_ddot and the front-axle force."""
+
     t_s: np.ndarray
     road_front_m: np.ndarray
     zb_ddot_mps2: np.ndarray
@@ -184,6 +186,8 @@ def time_response(
 
 @dataclass
 class StudyRow:
+    """One gain of a road's study: a_w and RMS (both conventions), decreases, forces, the paper's values."""
+
     kp: float
     aw_mps2: float
     aw_paper_mps2: float
@@ -203,6 +207,8 @@ class StudyRow:
 
 @dataclass
 class RoadStudy:
+    """Tables 3-8 rows of one road, the gain the Table 9 criterion selects and the paper's."""
+
     k: float
     rows: list[StudyRow]
     selected_kp: float | None

@@ -23,8 +23,6 @@ log = logging.getLogger(__name__)
 
 #: Default bit rate when neither --bitrate nor the DBC ``Baudrate`` attribute gives one, bit/s.
 DEFAULT_BITRATE_BPS = 500_000
-#: Cycle time of the control-rate frames that ``--period-ms`` rescales, ms.
-CONTROL_CYCLE_MS = 2
 
 
 def frame_bits_worst(dlc: int, extended: bool = False) -> int:
@@ -54,7 +52,8 @@ def compute_load(dbc_path: str | Path, bitrate_bps: int | None = None,
     """Bus load report of every cyclic frame in ``dbc_path``.
 
     ``bitrate_bps`` None takes the DBC ``Baudrate`` attribute (else 500 kbit/s).
-    ``period_ms`` replaces the cycle time of the control-rate frames (2 ms in the DBC).
+    ``period_ms`` replaces the cycle time of the control-rate frames: those with the DBC's shortest
+    cycle time (RB_IMU and RB_TorqueReq_F/R, 2 ms in the rideblend DBC).
     Returns ``{"bitrate", "period_ms", "frames": [FrameLoad as dict...], "skipped", "total_pct"}``;
     frames without ``GenMsgCycleTime`` are listed by name in ``skipped`` (event frames
     add no cyclic load).
@@ -69,12 +68,13 @@ def compute_load(dbc_path: str | Path, bitrate_bps: int | None = None,
         raise ValueError(f"--period-ms: must be > 0 ms, got {period_ms}")
     frames: list[FrameLoad] = []
     skipped: list[str] = []
+    control_cycle_ms = min((m.cycle_time for m in db.messages if m.cycle_time), default=None)
     for msg in sorted(db.messages, key=lambda m: m.frame_id):
         cycle_ms = msg.cycle_time
         if not cycle_ms:
             skipped.append(msg.name)
             continue
-        if period_ms is not None and cycle_ms == CONTROL_CYCLE_MS:
+        if period_ms is not None and cycle_ms == control_cycle_ms:
             cycle_ms = period_ms
         bits = frame_bits_worst(msg.length, msg.is_extended_frame)
         fps = 1000.0 / cycle_ms
@@ -137,6 +137,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bitrate", type=int, default=None, metavar="BPS",
                    help="bit rate in bit/s (default: the DBC's Baudrate attribute, else 500000)")
     p.add_argument("--period-ms", type=float, default=None, metavar="P",
-                   help=f"rescale the control-rate frames ({CONTROL_CYCLE_MS} ms) to period P ms")
+                   help="rescale the control-rate frames (the DBC's fastest: 2 ms) to period P ms")
     p.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE ('-': stdout, the table then goes to stderr)")
     p.set_defaults(func=run)

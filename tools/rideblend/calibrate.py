@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.calibration import DEFAULT_CALIBRATION_PATH, PERIOD_MS_MAX, PERIOD_MS_MIN, load_calibration, table_path_of
+from firmware_py.calibration import DEFAULT_CALIBRATION_PATH, load_calibration, table_path_of
 from rideblend.options import check_range
+from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
 from rideblend_analysis.estimator_table import (DEFAULT_KP_BP, DEFAULT_PERIODS_MS, DEFAULT_SPEED_BP_MPS, design_bandpass,
                                                 rms_ref_table)
 
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     cal_path = Path(args.calibration) if args.calibration else DEFAULT_CALIBRATION_PATH
     periods = tuple(args.periods_ms) if args.periods_ms else DEFAULT_PERIODS_MS
     for p in periods:
-        check_range("--periods-ms", p, PERIOD_MS_MIN, PERIOD_MS_MAX, unit="ms")
+        check_range("--periods-ms", p, CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX, unit="ms")
     text = generate(cal_path, periods)
     if args.out:
         out = Path(args.out)

@@ -53,11 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def load_for_args(args: argparse.Namespace):
     """Calibration with the CLI overrides applied (CalibrationError names the bad value)."""
-    from firmware_py.calibration import PERIOD_MS_MAX, PERIOD_MS_MIN, load_calibration
+    from firmware_py.calibration import load_calibration
+    from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
     from rideblend.options import OptionError, check_range
 
     if args.period_ms is not None:
-        check_range("--period-ms", args.period_ms, PERIOD_MS_MIN, PERIOD_MS_MAX, unit="ms")
+        check_range("--period-ms", args.period_ms, CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX, unit="ms")
     if args.kp is not None:
         check_range("--kp", args.kp, 0.0)
     if args.gain_mode == "fixed" and args.kp is None:

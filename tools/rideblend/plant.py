@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from plant_sim import process
+from plant_sim.config import MODELS
 from rideblend.options import add_bus_args
 
 
@@ -29,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--road-csv", metavar="FILE", help="measured road profile (columns x_m, z_m) instead of Eq. (44)")
     p.add_argument("--speed", type=float, help="vehicle speed, m/s (default plant.toml: 30)")
     p.add_argument("--seed", type=int, default=0, help="road and sensor-noise seed (default 0)")
-    p.add_argument("--model", choices=("rigid", "unsprung"), help="body model (default plant.toml: rigid)")
+    p.add_argument("--model", choices=MODELS, help="body model (default plant.toml: rigid)")
     p.add_argument("--mode", choices=process.MODES, default="realtime", help="realtime pacing or lockstep with the controller")
     p.add_argument("--period-ms", type=float, help="plant step = control period, ms (default plant.toml: 2)")
     p.add_argument("--seconds", type=float, help="simulated seconds, then exit (default: until SIGTERM/SIGINT)")

@@ -23,9 +23,10 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
 #: Default channel string.
 DEFAULT_CHANNEL = f"{DEFAULT_HOST}:{DEFAULT_PORT}"
-#: Queue depth on every socket [messages]. 1500 frames/s x 60 s = 90 000 frames must fit
-#: without a drop (ZeroMQ PUB/XPUB silently drop beyond the high-water mark); 2**20
-#: leaves a factor of ten and costs memory only while a reader really is behind.
+#: Queue depth on every socket [messages]. A minute of the full HIL traffic (1880 frames/s, see
+#: `rideblend busload`: 113 000 frames) must fit without a drop (ZeroMQ PUB/XPUB silently drop
+#: beyond the high-water mark); 2**20 leaves a factor of nine and costs memory only while a
+#: reader really is behind.
 HWM_MSGS = 1 << 20
 
 

@@ -3,8 +3,9 @@
 Every benchmark lives in this package: :mod:`rideblend.bench.loops` (analysis, codec, controller
 step, plant step, SIL, HIL) and :mod:`rideblend.bench.bus` (the bus's round trip). Each section is
 a function ``(quick: bool) -> dict`` named in :data:`SECTIONS` as ``"module:function"``; their dicts
-are merged into one JSON object. Timing here is noisy: sections report medians and percentiles of
-repeated runs, never one run.
+are merged into one JSON object. Timing here is noisy: the per-step sections report percentiles
+over many steps and the codec and analysis sections medians of repeats; the HIL runs and the
+controller's peak RSS are one run each (say so when you quote them).
 """
 from __future__ import annotations
 

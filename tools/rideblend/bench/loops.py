@@ -27,6 +27,9 @@ from rideblend.hil import HilConfig, run_hil
 from rideblend_analysis import study
 from rideblend_analysis.sil import run_sil
 from rideblend_dbc.codec import Codec, default_codec
+from rideblend_dbc.e2e import COUNTER_MODULO
+from rideblend_dbc.enums import ImuStatus, InverterState
+from rideblend_dbc.hardware import motor
 from rideblend_dbc.timing import percentiles
 
 
@@ -48,18 +51,21 @@ def codec_bench(quick: bool) -> dict:
     """Section "codec": codec encode/decode cost per frame, median over repeats, us."""
     codec = Codec()
     torque = {"RB_TorqueReq_F_Enable": 1, "RB_TorqueReq_F_Left": 812.3, "RB_TorqueReq_F_Right": -812.3}
-    imu = {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": -1.234, "RB_IMU_PitchRate": 0.0567}
+    imu = {"RB_IMU_Status": ImuStatus.OK, "RB_IMU_ZbDdot": -1.234, "RB_IMU_PitchRate": 0.0567}
     imu_frame = codec.encode("RB_IMU", imu)
-    inv_frame = codec.encode("INV_FL_Status", {"INV_FL_Status_State": 2, "INV_FL_Status_TqActual": 800.0,
-                                               "INV_FL_Status_TqAvail": 1500.0, "INV_FL_Status_Temp": 60,
-                                               "INV_FL_Status_Faults": 0})
+    inv_frame = codec.encode("INV_FL_Status", {"INV_FL_Status_State": InverterState.RUNNING,
+                                               "INV_FL_Status_TqActual": 800.0,
+                                               "INV_FL_Status_TqAvail": motor().peak_torque_nm,
+                                               "INV_FL_Status_Temp": 60, "INV_FL_Status_Faults": 0})
+    ids = codec.frame_ids
+    unknown_id = max(ids.values()) + 1  # no frame of the DBC
     number, repeat = (500, 5) if quick else (5000, 15)
     cases = {
         "encode_torque_req_us": lambda: codec.encode("RB_TorqueReq_F", torque),
         "encode_imu_us": lambda: codec.encode("RB_IMU", imu),
-        "decode_imu_us": lambda: codec.decode(0x0A0, imu_frame),
-        "decode_inv_status_us": lambda: codec.decode(0x1A0, inv_frame),
-        "decode_unknown_id_us": lambda: codec.decode(0x7FF, imu_frame),
+        "decode_imu_us": lambda: codec.decode(ids["RB_IMU"], imu_frame),
+        "decode_inv_status_us": lambda: codec.decode(ids["INV_FL_Status"], inv_frame),
+        "decode_unknown_id_us": lambda: codec.decode(unknown_id, imu_frame),
     }
     result: dict[str, float] = {}
     for key, fn in cases.items():
@@ -92,23 +98,28 @@ def _step_times_us(quick: bool) -> list[float]:
     period_ns = int(cal.control.period_ms * 1e6)
     n = 5_000 if quick else 30_000
     zb = _synthetic_zb(n, cal.control.period_s)
+    # the sources at their DBC cycle times, in control periods
+    cycle = default_codec().cycle_ms
+    speed_every = round(cycle["ESC_VehSpeed"] / cal.control.period_ms)
+    status_every = round(cycle["INV_FL_Status"] / cal.control.period_ms)
+    ctr = COUNTER_MODULO
     times = []
     clock = time.perf_counter_ns
     for i in range(n):
         inp.clear()
         inp.imu_new = True
-        inp.imu_counter = i & 15
+        inp.imu_counter = i % ctr
         inp.imu_zb_ddot_mps2 = zb[i]
-        if i % 5 == 0:
+        if i % speed_every == 0:
             inp.speed_new = True
-            inp.speed_counter = (i // 5) & 15
+            inp.speed_counter = (i // speed_every) % ctr
             inp.speed_mps = 30.0
-        if i % 10 == 0:
-            for j in range(4):
+        if i % status_every == 0:
+            for j in range(core.N_INVERTERS):
                 inp.inv_new[j] = True
-                inp.inv_counter[j] = (i // 10) & 15
-                inp.inv_state[j] = 2
-                inp.inv_tq_avail_nm[j] = 1500.0
+                inp.inv_counter[j] = (i // status_every) % ctr
+                inp.inv_state[j] = InverterState.RUNNING
+                inp.inv_tq_avail_nm[j] = motor().peak_torque_nm
         t0 = clock()
         core.step(state, inp, i * period_ns)
         times.append((clock() - t0) / 1e3)
@@ -170,7 +181,9 @@ def sil_bench(quick: bool) -> dict:
     seconds = 5.0 if quick else 20.0
     runs = [run_sil(seconds=seconds, record=False) for _ in range(3)]
     speedups = sorted(r.seconds / r.wall_s for r in runs)
-    return {"sil_speedup": speedups[len(speedups) // 2], "sil_step_us": 1e6 * min(r.wall_s for r in runs) / (seconds / 0.002)}
+    period_s = load_calibration().control.period_s
+    return {"sil_speedup": speedups[len(speedups) // 2],
+            "sil_step_us": 1e6 * min(r.wall_s for r in runs) / (seconds / period_s)}
 
 
 def hil_bench(quick: bool) -> dict:

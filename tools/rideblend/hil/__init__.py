@@ -9,10 +9,8 @@ Default mode: **lockstep** -- the plant advances one step per controller reply, 
 deterministic (same seed, same log) and faster than real time; ``--mode realtime`` paces the plant
 on the wall clock, as a real vehicle would, to measure timing.
 
-The package, one concept per module: :mod:`~rideblend.hil.config` (the options),
-:mod:`~rideblend.hil.processes` (children that are always stopped), :mod:`~rideblend.hil.phases`
-(the run), :mod:`~rideblend.hil.logstats` (what the log says), :mod:`~rideblend.hil.report` (JSON
-and Markdown), :mod:`~rideblend.hil.figures`.
+The package, one concept per module: config (the options), processes (children that are always
+stopped), phases (the run), logstats (what the log says), report (JSON and Markdown), figures.
 """
 from __future__ import annotations
 
@@ -62,9 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=d.speed_mps, help=f"vehicle speed, m/s (default {d.speed_mps:g})")
     p.add_argument("--seconds", type=float, default=d.seconds, help=f"simulated seconds per run (default {d.seconds:g})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"road seed, the same for both runs (default {d.seed})")
-    p.add_argument("--mode", default=d.mode, help=f"{' or '.join(MODES)} (default {d.mode}: deterministic, faster "
-                                                  "than real time)")
-    p.add_argument("--gain-mode", default=d.gain_mode, help=f"{', '.join(GAIN_MODES)} (default {d.gain_mode})")
+    p.add_argument("--mode", default=d.mode, choices=MODES,
+                   help=f"plant pacing (default {d.mode}: deterministic, faster than real time)")
+    p.add_argument("--gain-mode", default=d.gain_mode, choices=GAIN_MODES, help=f"how Kp is scheduled (default {d.gain_mode})")
     p.add_argument("--kp", type=float, help="gain for --gain-mode fixed, kg (N per m/s^2)")
     p.add_argument("--period-ms", type=float, default=d.period_ms, help=f"control and plant period, ms (default {d.period_ms:g})")
     p.add_argument("--model", default=d.model, choices=MODELS, help=f"plant body model (default {d.model}, as the paper)")

@@ -4,12 +4,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from firmware_py.calibration import PERIOD_MS_MAX, PERIOD_MS_MIN
 from plant_sim.process import MODES as PLANT_MODES
 from rideblend.hil.processes import pick_cpus
 from rideblend.options import OptionError, check_range
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.enums import GAIN_MODES
+from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
 
 #: Plant pacing modes, the default first: lockstep (deterministic) or realtime.
 MODES = ("lockstep", *(m for m in PLANT_MODES if m != "lockstep"))
@@ -34,7 +34,8 @@ class HilConfig:
     mode: str = MODES[0]
     gain_mode: str = "table"
     kp: float | None = None
-    period_ms: float = 2.0
+    #: the control cycle of the DBC's RB_IMU (and of both default configurations)
+    period_ms: float = float(default_codec().cycle_ms["RB_IMU"])
     model: str = "rigid"
     interface: str | None = None
     channel: str | None = None
@@ -65,5 +66,5 @@ class HilConfig:
             check_range("--kp", self.kp, 0.0)
         if self.gain_mode == "fixed" and self.kp is None:
             raise OptionError("--kp: required with --gain-mode fixed")
-        check_range("--period-ms", self.period_ms, PERIOD_MS_MIN, PERIOD_MS_MAX, unit="ms")
+        check_range("--period-ms", self.period_ms, CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX, unit="ms")
         self.cpu_set = pick_cpus(self.cpus)

@@ -12,15 +12,17 @@ from pathlib import Path
 
 import can
 
+from firmware_py.safety.transmit import CONTROLLER_NODE
 from rideblend.busload import frame_bits_worst
 from rideblend_dbc.codec import Codec
+from rideblend_dbc.enums import WHEELS
 
-#: an IMU frame older than this (s) when a torque request comes is taken as never answered
-LATENCY_MATCH_MAX_S = 0.010
 
 
 @dataclass
 class LogStats:
+    """What :func:`analyze_log` measured in one candump log."""
+
     frames: int
     span_s: float
     bits_worst: int
@@ -43,13 +45,19 @@ class LogStats:
     e2e_bad: int
 
 
-def analyze_log(path: Path) -> LogStats:
-    """Decode a candump log with the DBC and measure what the HIL report needs."""
+def analyze_log(path: Path, latency_match_max_s: float) -> LogStats:
+    """Decode a candump log with the DBC and measure what the HIL report needs.
+
+    ``latency_match_max_s``: an IMU frame older than this when a torque request comes is taken as
+    never answered (the controller's IMU timeout: it dropped or missed that frame).
+    """
     codec = Codec()
     ids = dict(codec.frame_ids)
-    controller_ids = {ids[n] for n in ids if n.startswith("RB_") and n != "RB_IMU"}
+    controller_ids = codec.sent_by(CONTROLLER_NODE)
     tq_ids = {ids["RB_TorqueReq_F"], ids["RB_TorqueReq_R"]}
-    inv_ids = {ids[n] for n in ids if n.startswith("INV_")}
+    inv_ids = {fid for w in WHEELS for fid in codec.sent_by(f"INV_{w}")}
+    diag_cycle_s = codec.cycle_ms["RB_DiagTiming"] * 1e-3
+    overrun_wrap = codec.signal("RB_DiagTiming_Overruns").raw_max
     imu_id, status_id, timing_id = ids["RB_IMU"], ids["RB_Status"], ids["RB_DiagTiming"]
     rej_ids = {ids["RB_DiagRejects"], ids["RB_DiagRejects2"]}
     frames = bits = tx = rx = e2e_bad = 0
@@ -92,7 +100,7 @@ def analyze_log(path: Path) -> LogStats:
             if fid == ids["RB_TorqueReq_F"]:
                 # In order: the oldest unanswered IMU frame, unless it is older than an IMU
                 # timeout (its reply never came: the controller dropped or missed it).
-                while pending_imu and t - pending_imu[0] > LATENCY_MATCH_MAX_S:
+                while pending_imu and t - pending_imu[0] > latency_match_max_s:
                     pending_imu.popleft()
                 if pending_imu:
                     latency.append((t - pending_imu.popleft()) * 1e6)
@@ -113,11 +121,11 @@ def analyze_log(path: Path) -> LogStats:
                 rejects[name.split("_", 2)[-1]] = int(v)
     # Deadline misses while the plant runs (first to last IMU frame): a controller that waits for
     # a plant still starting up is not missing the loop's deadlines.
-    inside = [ov for t, ov in overrun_samples if imu_first is not None and imu_first <= t <= imu_last + 0.1]
+    inside = [ov for t, ov in overrun_samples if imu_first is not None and imu_first <= t <= imu_last + diag_cycle_s]
     before = [ov for t, ov in overrun_samples if imu_first is not None and t < imu_first]
     if inside:
         base = before[-1] if before else inside[0]
-        overruns = (inside[-1] - base) & 0xFFFF
+        overruns = (inside[-1] - base) & overrun_wrap
     else:
         overruns = 0
     imu_bits = sum(b for t, b in frame_bits if imu_first is not None and imu_first <= t <= imu_last)

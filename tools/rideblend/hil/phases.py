@@ -23,6 +23,8 @@ RECORDER_NICE = 10
 
 @dataclass
 class PhaseResult:
+    """One phase's outputs: its log, the plant's ground-truth record and both summaries."""
+
     name: str
     log_path: Path
     record_path: Path

@@ -74,6 +74,8 @@ def _child_setup(nice: int, cpus: set[int] | None) -> None:  # in the child, bef
 
 @dataclass
 class Child:
+    """A started child process with its captured stdout/stderr files."""
+
     name: str
     proc: subprocess.Popen
     stdout_path: Path

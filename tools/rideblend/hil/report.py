@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_py.calibration import load_calibration
 from plant_sim import iso2631
 from plant_sim.config import load_plant_config
 from plant_sim.vehicle import load_vehicle_params
@@ -39,7 +40,7 @@ def _step_us(ctrl_summary: dict, st: "LogStats") -> dict:
     p = percentiles(st.step_us)
     if st.step_us:
         p["max"] = max(st.step_us_max, p["max"])
-    p["source"] = "RB_DiagTiming samples (10 Hz)"
+    p["source"] = f"RB_DiagTiming samples ({1e3 / default_codec().cycle_ms['RB_DiagTiming']:g} Hz)"
     return p
 
 
@@ -54,6 +55,9 @@ def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float]) -> di
 def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult]) -> tuple[dict, dict]:
     """The HIL JSON (issue contract) and the arrays the figures need."""
     cont_n, peak_n = axle_force_limits_n(load_vehicle_params())
+    # a torque request more than an IMU timeout after an IMU frame does not answer it
+    cal = load_calibration(cfg.calibration).with_overrides(period_ms=cfg.period_ms)
+    latency_match_s = cal.monitor.imu_timeout_cycles * cal.control.period_s
     data: dict = {}
     report: dict = {
         "road_k": cfg.road_k, "speed_mps": cfg.speed_mps, "seconds": cfg.seconds, "mode": cfg.mode, "bus": bus_desc,
@@ -61,7 +65,7 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
     }
     for name, res in results.items():
         rec = dict(np.load(res.record_path))
-        stats = analyze_log(res.log_path)
+        stats = analyze_log(res.log_path, latency_match_s)
         aw, rms = aw_of_record(rec)
         entry = {"aw_mps2": aw, "rms_mps2": rms, "wall_s": res.wall_s, "loop_wall_s": res.plant_summary.get("loop_wall_s"),
                  "log": str(res.log_path)}
