@@ -16,7 +16,7 @@ import can
 from firmware_py.core import Inputs, Outputs
 from firmware_py.safety import Diagnostics
 from rideblend_dbc.codec import Codec, DecodeFault
-from rideblend_dbc.enums import WHEELS
+from rideblend_dbc.enums import WHEELS, ImuStatus
 
 #: RB_IMU_Status given to the core for an SNA status (not a value of the DBC table: implausible).
 _IMU_STATUS_SNA = 15
@@ -52,7 +52,7 @@ class FrameReader:
             inp.imu_new = True
             inp.imu_e2e_ok = e2e_ok
             inp.imu_counter = d.counter
-            st = sig.get("RB_IMU_Status", math.nan)
+            st = sig.get("RB_IMU_Status", ImuStatus.FAULT)  # (the codec fills every signal)
             inp.imu_status = int(st) if st == st else _IMU_STATUS_SNA
             zb = sig.get("RB_IMU_ZbDdot", math.nan)
             # a value outside the DBC range is implausible: the core counts it as a range reject

@@ -420,3 +420,13 @@ def test_silent_inverters_degrade_without_latching_but_a_faulty_one_latches():
     for _ in range(MON.fault_latch_cycles + 10):
         out = f.cycle(wiggle(f.n), inverters=True)
     assert out.state == FAULT
+
+
+@pytest.mark.parametrize("garbage", [[2], 2.5, "RUNNING", None, 99])
+def test_an_inverter_state_of_any_value_is_a_fault_never_an_exception(garbage):
+    f = Feeder()
+    inp = f.inp
+    inp.clear()
+    inp.inv_new[0], inp.inv_e2e_ok[0], inp.inv_counter[0], inp.inv_state[0] = True, True, 0, garbage
+    _, out = core.step(f.state, inp, 0)
+    assert f.state.monitor.inv_state[0] == InverterState.FAULT and out.torque_front_nm == 0.0

@@ -64,7 +64,8 @@ _IMU_OK = ImuStatus.OK.value
 _IMU_INIT = ImuStatus.INIT.value
 _IMU_FAULT = ImuStatus.FAULT.value
 _INV_FAULT = InverterState.FAULT
-_INV_STATES = frozenset(s.value for s in InverterState)
+# a tuple, not a set: membership by ==, so a value of any type maps to FAULT instead of raising
+_INV_STATES = tuple(s.value for s in InverterState)
 
 
 class Monitor:
