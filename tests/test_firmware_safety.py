@@ -188,3 +188,13 @@ def test_limiter_invariants_for_any_sequence(seq):
         if not permitted:
             assert abs(out) <= max(0.0, abs(prev) - STEP) + 1e-9
         prev = out
+
+
+def test_the_receive_check_table_covers_every_frame_the_dbc_sends_to_the_controller():
+    db = cantools.database.load_file(str(rideblend_dbc.DBC_PATH), strict=True)
+    received = {m.name for m in db.messages if any("RBC" in s.receivers for s in m.signals)}
+    rows = safety.rx_checks(CAL.monitor)
+    assert {r.msg for r in rows} == received and len(rows) == len(received)
+    for r in rows:  # every row is an E2E-protected source with a timeout
+        assert "E2EDataIDBase" in db.get_message_by_name(r.msg).dbc.attributes
+        assert r.timeout_cycles >= 1 and 1 <= r.max_counter_jump and r.timeout_bit and r.e2e_bit

@@ -89,8 +89,9 @@ class Monitor:
         self.cal: MonitorCal = cal.monitor
         self.diag = Diagnostics()
         self.rx = tuple(RxState(c, self.diag) for c in rx_checks(cal.monitor))
-        self.rx_imu, self.rx_speed, *inv = self.rx
-        self.rx_inv = tuple(inv)
+        by_msg = {rx.check.msg: rx for rx in self.rx}
+        self.rx_imu, self.rx_speed = by_msg["RB_IMU"], by_msg["ESC_VehSpeed"]
+        self.rx_inv = tuple(by_msg[f"INV_{w}_Status"] for w in WHEELS)  # in Inputs' inverter order
         self.state = INIT
         self.faults = 0
         self.permitted = False
