@@ -10,7 +10,8 @@ deterministic (same seed, same log) and faster than real time; ``--mode realtime
 on the wall clock, as a real vehicle would, to measure timing.
 
 The package, one concept per module: config (the options), processes (children that are always
-stopped), phases (the run), logstats (what the log says), report (JSON and Markdown), figures.
+stopped), phases (one phase), run (the whole run), logstats (what the log says), report (JSON and
+Markdown), figures.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import argparse
 from pathlib import Path
 
 from rideblend.hil.config import MODES, HilConfig
-from rideblend.hil.phases import run_hil
+from rideblend.hil.run import run_hil
 from rideblend.hil.processes import Child, HilError, ProcessGroup, rideblend_argv, wait_for
 from rideblend.hil.report import pct_text
 from plant_sim.config import MODELS

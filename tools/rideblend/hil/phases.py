@@ -1,21 +1,19 @@
-"""A HIL run: the bus, then per phase a recorder, the controller and the plant as processes.
+"""One phase of a HIL run: a recorder, the controller and the plant as processes on the bus.
 
-:func:`run_hil` runs the phases (controller passive, then active, on the same road) and writes the
-report; :func:`run_phase` is one of them, from start to a clean stop.
+:func:`run_phase` runs one (the controller passive or active) from start to a clean stop and
+returns its :class:`PhaseResult`; :func:`rideblend.hil.run.run_hil` runs them all.
 """
 from __future__ import annotations
 
 import json
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rideblend.hil.config import HilConfig
 from rideblend.hil.processes import STARTUP_TIMEOUT_S, Child, HilError, ProcessGroup, rideblend_argv, wait_for
-from rideblend_dbc.busconfig import configured_bus
 
 #: scheduling niceness of the recorder process (see run_phase)
 RECORDER_NICE = 10
@@ -127,37 +125,3 @@ def _last_json_line(text: str) -> dict:
             except json.JSONDecodeError:
                 continue
     return {}
-
-
-def run_hil(cfg: HilConfig) -> dict:
-    """Run the phases and return the report dict (also writes JSON/Markdown/figures if asked)."""
-    cfg.validate()
-    workdir = Path(tempfile.mkdtemp(prefix="rideblend-hil-"))
-    log_dir = cfg.log_dir or (cfg.out if cfg.out else workdir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    interface, channel = cfg.interface, cfg.channel
-    if interface is None and channel is None:
-        interface, channel = configured_bus()
-    with ProcessGroup(workdir) as group:
-        if interface is None:
-            bus = group.start("bus", rideblend_argv("bus", "--port", "0"), cpus=cfg.cpu_set)
-            wait_for(lambda: "channel" in bus.text("stdout"), STARTUP_TIMEOUT_S, group, "the bus broker")
-            line = next(ln for ln in bus.text("stdout").splitlines() if "channel" in ln)
-            interface, channel = "rideblend", line.split("channel", 1)[1].split()[0]
-        bus_args = ["--interface", interface] + (["--channel", channel] if channel else [])
-        bus_desc = f"{interface}:{channel}" if channel else interface
-        results = {}
-        for phase in cfg.phases:
-            results[phase] = run_phase(cfg, phase, group, bus_args, workdir, log_dir)
-    from rideblend.hil.figures import write_figures  # matplotlib only when figures are written
-    from rideblend.hil.report import build_report, json_default, report_markdown
-
-    report, data = build_report(cfg, bus_desc, results)
-    if cfg.json_path:
-        cfg.json_path.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json_path.write_text(json.dumps(report, indent=2, default=json_default) + "\n")
-    if cfg.out:
-        figures = write_figures(cfg.out, cfg, report, data)
-        (cfg.out / "report.md").write_text(report_markdown(report, figures))
-        (cfg.out / "hil.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
-    return report
