@@ -317,9 +317,7 @@ class Codec:
 
         NaN passes unchanged (it encodes as the signal's SNA value, or is refused where there is none).
         """
-        sig = self._signals.get(signal)
-        if sig is None:
-            raise UnknownMessageError(f"signal {signal!r} is not in {self.dbc_path.name}")
+        sig = self.signal(signal)
         if value < sig.minimum:
             return sig.minimum
         if value > sig.maximum:

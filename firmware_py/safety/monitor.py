@@ -223,7 +223,7 @@ class Monitor:
         for rx in self.rx:
             if not rx.seen:
                 all_seen = False
-            if rx.age > rx.timeout_cycles and rx.timed_out():
+            if rx.timed_out():
                 now |= rx.timeout_bit
             if rx.bad:
                 latch_now |= rx.e2e_bit
