@@ -69,6 +69,7 @@ class Msg(enum.StrEnum):
     RB_DIAGTIMING = "RB_DiagTiming"
     RB_DIAGREJECTS = "RB_DiagRejects"
     RB_DIAGREJECTS2 = "RB_DiagRejects2"
+    RB_DIAGREJECTS3 = "RB_DiagRejects3"
 
 
 class CodecError(ValueError):

@@ -81,7 +81,7 @@ class InverterState(enum.IntEnum):
 
 
 class ControllerFault(enum.IntFlag):
-    """RB_Status_Faults bits (b0-b7 withdraw permission to actuate, b8-b10 are warnings)."""
+    """RB_Status_Faults bits (b0-b7, b11 and b12 withdraw permission to actuate, b8-b10 are warnings)."""
 
     IMU_TIMEOUT = 1 << 0
     IMU_E2E = 1 << 1
@@ -94,6 +94,8 @@ class ControllerFault(enum.IntFlag):
     OVERRUN = 1 << 8
     THERMAL = 1 << 9
     CALIBRATION = 1 << 10
+    TX_CONFLICT = 1 << 11
+    TORQUE_MISMATCH = 1 << 12
 
 
 class InverterFault(enum.IntFlag):

@@ -41,6 +41,18 @@ def _dbc_max(signal: str):
     return lambda _values: default_codec().signal(signal).maximum
 
 
+#: The longest receive timeout a calibration may set (ms): a source silent for longer than this can no
+#: longer be trusted for ride control (at 30 m/s the car travels 3 m in 100 ms), so no timeout waits longer.
+TIMEOUT_MS_MAX = 100.0
+#: Longest recovery window, E2E recovery, frozen-sensor window and fault-latch window (ms): a fault that
+#: needs longer than this to be judged is judged too late to matter for a ride controller.
+WINDOW_MS_MAX = 10_000.0
+#: Fastest torque-request slew a calibration may allow (Nm/s): zero to the L1500's peak torque (1500 Nm)
+#: in no less than 5 ms, i.e. no command step the inverter's current loop and the driveline could not
+#: follow; the shipped 1e5 Nm/s is a third of it.
+TORQUE_RATE_MAX_NM_PER_S = 3.0e5
+
+
 @dataclass(frozen=True)
 class ControlCal:
     """The loop: control period (ms) and the wheel radius that turns axle force into motor torque."""
@@ -63,7 +75,8 @@ class LimitsCal:
                                                   why="the motor's continuous torque, dbc/hardware.toml"))
     peak_duration_s: float = field(metadata=number(0.0, 600.0, lo_open=True))
     thermal_recover_fraction: float = field(metadata=number(0.0, 0.99))
-    max_torque_rate_nm_per_s: float = field(metadata=number(0.0, 1e7, lo_open=True))
+    max_torque_rate_nm_per_s: float = field(metadata=number(0.0, TORQUE_RATE_MAX_NM_PER_S, lo_open=True,
+                                                            why="TORQUE_RATE_MAX_NM_PER_S (0 to peak in 5 ms)"))
 
     @property
     def thermal_budget_nm2s(self) -> float:
@@ -71,23 +84,47 @@ class LimitsCal:
         return (self.torque_peak_nm ** 2 - self.torque_cont_nm ** 2) * self.peak_duration_s
 
 
+def _source_cycle_ms(msg: str):
+    """A lower bound read from the DBC: a timeout must be longer than its source's cycle time."""
+    return lambda _values: float(default_codec().cycle_ms[msg])
+
+
 @dataclass(frozen=True)
 class MonitorCal:
-    """Input plausibility, timeouts (in control cycles) and fault-latching thresholds."""
+    """Input plausibility, receive timeouts and the fault windows -- all durations on the monotonic clock.
 
-    imu_timeout_cycles: int = field(metadata=integer(1, 10_000))
-    speed_timeout_cycles: int = field(metadata=integer(1, 10_000))
-    inverter_timeout_cycles: int = field(metadata=integer(1, 10_000))
-    recovery_good_frames: int = field(metadata=integer(1, 100_000))
-    recovery_good_frames_slow: int = field(metadata=integer(1, 100_000))
+    Every window is a time, never a count of control cycles, so cycles that run faster than the period
+    (a burst of frames, a replayed backlog) cannot shorten it.
+    """
+
+    imu_timeout_ms: float = field(metadata=number(_source_cycle_ms("RB_IMU"), TIMEOUT_MS_MAX, lo_open=True,
+                                                  why="RB_IMU's cycle time (DBC) .. TIMEOUT_MS_MAX"))
+    speed_timeout_ms: float = field(metadata=number(_source_cycle_ms("ESC_VehSpeed"), TIMEOUT_MS_MAX, lo_open=True,
+                                                    why="ESC_VehSpeed's cycle time (DBC) .. TIMEOUT_MS_MAX"))
+    inverter_timeout_ms: float = field(metadata=number(_source_cycle_ms("INV_FL_Status"), TIMEOUT_MS_MAX,
+                                                       lo_open=True,
+                                                       why="INV_xx_Status's cycle time (DBC) .. TIMEOUT_MS_MAX"))
+    recovery_ms: float = field(metadata=number(lambda v: v["imu_timeout_ms"], WINDOW_MS_MAX,
+                                               why=">= monitor.imu_timeout_ms and <= WINDOW_MS_MAX"))
+    slow_recovery_ms: float = field(metadata=number(0.0, WINDOW_MS_MAX))
     counter_max_jump: int = field(metadata=integer(1, MAX_COUNTER_JUMP))
-    frozen_frames: int = field(metadata=integer(2, 100_000))
+    frozen_ms: float = field(metadata=number(lambda v: v["imu_timeout_ms"], WINDOW_MS_MAX, lo_open=True,
+                                             why="> monitor.imu_timeout_ms and <= WINDOW_MS_MAX"))
     zb_ddot_max_mps2: float = field(metadata=number(0.0, _dbc_max("RB_IMU_ZbDdot"), lo_open=True,
                                                     why="the range of RB_IMU_ZbDdot"))
+    zb_ddot_jerk_max_mps3: float = field(metadata=number(0.0, 1e6, lo_open=True))
     speed_min_mps: float = field(metadata=number(0.0, _dbc_max("ESC_VehSpeed_Speed")))
     speed_hysteresis_mps: float = field(metadata=number(0.0, 10.0))
-    fault_latch_cycles: int = field(metadata=integer(1, 10_000_000))
-    max_consecutive_overruns: int = field(metadata=integer(1, 10_000))
+    fault_latch_ms: float = field(metadata=number(lambda v: v["recovery_ms"], WINDOW_MS_MAX,
+                                                  why=">= monitor.recovery_ms and <= WINDOW_MS_MAX"))
+    overrun_latch_ms: float = field(metadata=number(0.0, lambda v: v["fault_latch_ms"], lo_open=True,
+                                                    why="<= monitor.fault_latch_ms"))
+    torque_mismatch_tol_nm: float = field(metadata=number(0.0, lambda v: motor().peak_torque_nm, lo_open=True,
+                                                          why="the motor's peak torque, dbc/hardware.toml"))
+    torque_mismatch_window_ms: float = field(metadata=number(0.0, TIMEOUT_MS_MAX, lo_open=True,
+                                                             why="<= TIMEOUT_MS_MAX"))
+    torque_mismatch_ms: float = field(metadata=number(0.0, lambda v: v["fault_latch_ms"],
+                                                      why="<= monitor.fault_latch_ms"))
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,9 @@ on the front per-motor torque (one axle force magnitude) before mirroring
 (:class:`firmware_py.safety.TorqueLimiter`, then :func:`firmware_py.safety.mirror`), so
 rear == -front exactly and there is never a net longitudinal force.
 
+Every limit and window is in time: ``now_ns`` drives the timeouts and windows of the monitor and the
+limiter's rate limit (a burst of cycles within one period moves the torque no faster than the rate).
+
 In a cycle without a new accepted IMU sample (a watchdog or timer cycle of the shell) the last
 accepted sample is held; fault handling and the state machine are
 :class:`firmware_py.safety.Monitor`. Frames become :class:`Inputs` and :class:`Outputs` become
@@ -34,16 +37,20 @@ class Inputs:
 
     ``*_new`` says a frame of that source arrived this cycle (the latest one if several);
     its value fields are then valid for this cycle. ``*_e2e_ok`` is the codec's CRC verdict (a bad
-    CRC reaches the receive checks, which count it). ``rej_*`` are frames the shell rejected before
-    they could be given to a source (wrong DLC, unknown ID or frame kind), counted this cycle.
+    CRC reaches the receive checks, which count it). ``inv_age_ns`` is how long before this cycle the
+    frame was on the bus (by its bus timestamp; 0 when unknown, and in lockstep): the torque check
+    compares an inverter's TqActual with what was requested before its frame was sent. ``rej_*`` are frames
+    the shell rejected before they could be given to a source, counted this cycle: wrong DLC, unknown
+    ID, not a classic 11-bit data frame (``rej_frame_kind``), older than the source's timeout
+    (``rej_stale``), or on an ID only the controller transmits (``rej_foreign``: another sender).
     ``overrun`` marks a cycle that follows a skipped deadline. Call :meth:`clear` per cycle.
     Only what a check or the law reads is here (inverter arrays in :data:`WHEELS` order).
     """
 
     __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2",
                  "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps",
-                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm",
-                 "rej_dlc", "rej_unknown_id", "overrun")
+                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm", "inv_tq_actual_nm",
+                 "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun")
 
     def __init__(self) -> None:
         self.imu_new = False
@@ -60,8 +67,13 @@ class Inputs:
         self.inv_counter = [0] * N_INVERTERS
         self.inv_state = [InverterState.OFF.value] * N_INVERTERS
         self.inv_tq_avail_nm = [0.0] * N_INVERTERS
+        self.inv_tq_actual_nm = [0.0] * N_INVERTERS
+        self.inv_age_ns = [0] * N_INVERTERS
         self.rej_dlc = 0
         self.rej_unknown_id = 0
+        self.rej_frame_kind = 0
+        self.rej_stale = 0
+        self.rej_foreign = 0
         self.overrun = False
 
     def clear(self) -> None:
@@ -73,6 +85,9 @@ class Inputs:
             inv_new[i] = False
         self.rej_dlc = 0
         self.rej_unknown_id = 0
+        self.rej_frame_kind = 0
+        self.rej_stale = 0
+        self.rej_foreign = 0
         self.overrun = False
 
 
@@ -110,13 +125,14 @@ class State:
         self.period_s = cal.control.period_s
         self.half_wheel_radius_m = 0.5 * cal.control.wheel_radius_m
         self.monitor = Monitor(cal)
-        self.limiter = TorqueLimiter(cal.limits, self.period_s)
+        # a gap between cycles longer than the IMU timeout is a stall: start again from 0 Nm
+        self.limiter = TorqueLimiter(cal.limits, self.period_s, stall_s=cal.monitor.imu_timeout_ms * 1e-3)
         self.estimator = RoadEstimator(cal)
         self.gain = GainSchedule(cal)
         self.outputs = Outputs()
         self.outputs.gain_mode = self.gain.mode_code
         self.outputs.kp = self.gain.kp
-        self.last_ns = -1
+        self.last_ns: int | None = None
         self.zb_ddot_mps2 = 0.0
         self.cycles = 0
 
@@ -131,14 +147,16 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     content of the declared types; returns the (mutated) state and its outputs."""
     period_s = state.period_s
     last = state.last_ns
-    dt_s = (now_ns - last) * 1e-9 if last >= 0 else period_s
+    dt_s = (now_ns - last) * 1e-9 if last is not None else period_s
     state.last_ns = now_ns
     state.cycles += 1
 
     est = state.estimator
     limiter = state.limiter
     mon = state.monitor
-    mon.update(inputs, limiter.derated, est.clamped)
+    mon.update(inputs, now_ns, limiter.derated, est.clamped)
+    if mon.drop_torque:  # a foreign sender on our IDs: no ramp, request nothing from now on
+        limiter.torque_nm = 0.0
 
     if mon.imu_good:
         zb = mon.zb_ddot_mps2
@@ -150,11 +168,12 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
         zb = state.zb_ddot_mps2  # zero-order hold between frames; unused unless permitted
 
     gain = state.gain
-    kp = gain.update(est.k_hat, est.valid)
+    kp = gain.update(est.k_hat, est.valid, dt_s)
 
     # Eq. (28) per front motor: T = F_xf * R_w / 2 with F_xf = -Kp * zb_ddot.
     request = -kp * zb * state.half_wheel_radius_m
     front = limiter.step(request, mon.permitted, mon.avail_nm, dt_s)
+    mon.history.record(now_ns, front)
 
     out = state.outputs
     out.torque_front_nm, out.torque_rear_nm = mirror(front)

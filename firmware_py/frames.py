@@ -5,7 +5,15 @@ carstate / carcontroller split).
 :class:`firmware_py.core.Inputs` (through the contract's codec: CRC, DLC and ranges are judged
 there, counters and plausibility in the safety layer). :class:`FrameWriter` turns
 :class:`firmware_py.core.Outputs` and the runner's diagnostics into the signal dicts of the frames
-the controller sends, clipped to the DBC's ranges. Neither sends, sleeps or reads a clock.
+the controller sends, clipped to the DBC's ranges. Neither sends, sleeps or reads a clock (the shell
+passes the wall-clock time a frame's bus timestamp is compared with).
+
+What the reader refuses before any source sees it, each counted in :class:`Inputs`: a frame that is not
+a classic 11-bit data frame (CAN FD, error, remote, extended: ``rej_frame_kind``), an unknown ID, a wrong
+DLC, a frame on an ID the controller itself transmits (``rej_foreign``: someone else is sending as us;
+our own frames never come back, python-can marks any echo ``is_rx=False``), and a frame older than its
+source's timeout by its bus timestamp (``rej_stale``: a backlog after a stall is discarded, never
+replayed; a message without a timestamp, python-can's 0.0, is not judged by age).
 """
 from __future__ import annotations
 
@@ -14,7 +22,7 @@ import math
 import can
 
 from firmware_py.core import Inputs, Outputs
-from firmware_py.safety import Diagnostics
+from firmware_py.safety import ALLOWED_TX_IDS, Diagnostics
 from rideblend_dbc.codec import Codec, DecodeFault
 from rideblend_dbc.enums import WHEELS, ImuStatus
 
@@ -27,17 +35,39 @@ _INV_STATE_BAD = 255
 class FrameReader:
     """Decodes received frames into an :class:`Inputs` (the shell calls :meth:`ingest` per frame)."""
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec, max_age_s: dict[str, float] | None = None) -> None:
+        """``max_age_s``: per source message name, the age (s) above which a frame is stale (its
+        receive timeout); a source not in it is never judged by age."""
         self.codec = codec
         self.imu_id = codec.frame_ids["RB_IMU"]
         self._inv_index = {f"INV_{w}_Status": i for i, w in enumerate(WHEELS)}
+        self._own_ids = ALLOWED_TX_IDS
+        ids = codec.frame_ids
+        self._max_age_s = {ids[name]: age for name, age in (max_age_s or {}).items()}
 
-    def ingest(self, msg: can.Message, inp: Inputs) -> bool:
-        """Decode one received frame into ``inp``; True if it was an RB_IMU frame."""
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            inp.rej_unknown_id += 1
+    def ingest(self, msg: can.Message, inp: Inputs, now_wall_s: float | None = None) -> bool:
+        """Decode one received frame into ``inp``; True if it was an (accepted) RB_IMU frame.
+
+        ``now_wall_s``: the wall-clock time (``time.time()``) to judge the frame's bus timestamp by
+        (None: ages are not judged, as in lockstep where time is simulated)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
+            inp.rej_frame_kind += 1
             return False
-        d = self.codec.decode(msg.arbitration_id, msg.data)
+        fid = msg.arbitration_id
+        if fid in self._own_ids and msg.is_rx:
+            inp.rej_foreign += 1
+            return False
+        age_ns = 0
+        if now_wall_s is not None:
+            limit = self._max_age_s.get(fid)
+            if limit is not None and msg.timestamp > 0.0:  # 0.0: python-can's "no timestamp"
+                age_s = now_wall_s - msg.timestamp
+                if age_s > limit:  # (False for a NaN timestamp)
+                    inp.rej_stale += 1
+                    return False
+                if age_s > 0.0:
+                    age_ns = int(age_s * 1e9)
+        d = self.codec.decode(fid, msg.data)
         fault = d.fault
         if fault is DecodeFault.UNKNOWN_ID:
             inp.rej_unknown_id += 1
@@ -74,7 +104,9 @@ class FrameReader:
             # out-of-range content from an inverter is treated like an inverter fault
             inp.inv_state[i] = int(stv) if stv == stv and fault is None else _INV_STATE_BAD
             inp.inv_tq_avail_nm[i] = sig.get(f"{name}_TqAvail", math.nan)
-        # our own frames (or a second RBC) are known IDs that the controller does not consume
+            act = sig.get(f"{name}_TqActual", math.nan)
+            inp.inv_tq_actual_nm[i] = math.nan if fault is not None else act  # NaN: a mismatch
+            inp.inv_age_ns[i] = age_ns
         return False
 
 
@@ -89,6 +121,7 @@ class FrameWriter:
         self.timing = {n: 0 for n in codec.signal_names("RB_DiagTiming")}
         self.rejects = {n: 0 for n in codec.signal_names("RB_DiagRejects")}
         self.rejects2 = {n: 0 for n in codec.signal_names("RB_DiagRejects2")}
+        self.rejects3 = {n: 0 for n in codec.signal_names("RB_DiagRejects3")}
         # counters wrap at the signal's raw range (uint16: 65536), as the DBC comments say
         self._wrap = codec.signal("RB_DiagRejects_Crc").raw_max
         self._faults_mask = codec.signal("RB_Status_Faults").raw_max
@@ -135,10 +168,10 @@ class FrameWriter:
         t["RB_DiagTiming_Overruns"] = overruns & self._wrap
         return t
 
-    def reject_signals(self, d: Diagnostics) -> tuple[dict, dict]:
-        """RB_DiagRejects and RB_DiagRejects2: the rejection counters, wrapping."""
+    def reject_signals(self, d: Diagnostics) -> tuple[dict, dict, dict]:
+        """RB_DiagRejects, RB_DiagRejects2 and RB_DiagRejects3: the rejection counters, wrapping."""
         w = self._wrap
-        a, b = self.rejects, self.rejects2
+        a, b, c = self.rejects, self.rejects2, self.rejects3
         a["RB_DiagRejects_Crc"] = d.crc & w
         a["RB_DiagRejects_Counter"] = d.counter & w
         a["RB_DiagRejects_Timeout"] = d.timeout & w
@@ -147,4 +180,8 @@ class FrameWriter:
         b["RB_DiagRejects2_Frozen"] = d.frozen & w
         b["RB_DiagRejects2_UnknownId"] = d.unknown_id & w
         b["RB_DiagRejects2_Sna"] = d.sna & w
-        return a, b
+        c["RB_DiagRejects3_Stale"] = d.stale & w
+        c["RB_DiagRejects3_Foreign"] = d.foreign & w
+        c["RB_DiagRejects3_FrameKind"] = d.frame_kind & w
+        c["RB_DiagRejects3_Mismatch"] = d.mismatch & w
+        return a, b, c

@@ -9,7 +9,8 @@ Modes (calibration ``gain.mode``, CLI ``--gain-mode``; RB_Status_GainMode, :clas
 * ``fixed``: Kp = ``kp_initial`` (``--kp``), regardless of the road.
 
 Until the estimator is valid the target is ``kp_initial``. The applied Kp moves toward its
-target by at most ``kp_rate_kg_per_s * period`` per cycle. :meth:`GainSchedule.target_for` is the
+target by at most ``kp_rate_kg_per_s * min(dt, period)`` per cycle, ``dt`` the time since the previous
+cycle: a rate in time, so a burst of cycles slews Kp no faster. :meth:`GainSchedule.target_for` is the
 schedule itself (the one the loop runs and the tests check against Table 9).
 """
 from __future__ import annotations
@@ -24,7 +25,7 @@ _FIXED, _TABLE = GainMode.FIXED, GainMode.TABLE
 class GainSchedule:
     """The scheduled, slew-limited Kp of one controller (preallocated; :meth:`update` per cycle)."""
 
-    __slots__ = ("mode", "mode_code", "kp", "target", "step_kg", "table_k", "table_kp",
+    __slots__ = ("mode", "mode_code", "kp", "target", "rate_kg_per_s", "period_s", "table_k", "table_kp",
                  "budget", "kp_min", "kp_max", "kp_initial")
 
     def __init__(self, cal: Calibration) -> None:
@@ -34,7 +35,8 @@ class GainSchedule:
         self.kp_initial = g.kp_initial
         self.kp = g.kp_initial
         self.target = g.kp_initial
-        self.step_kg = g.kp_rate_kg_per_s * cal.control.period_s
+        self.rate_kg_per_s = g.kp_rate_kg_per_s
+        self.period_s = cal.control.period_s
         self.table_k = g.table_k
         self.table_kp = g.table_kp
         self.budget = g.budget_kp_times_2k
@@ -55,14 +57,15 @@ class GainSchedule:
             return self.kp_max
         return kp
 
-    def update(self, k_hat: float, valid: bool) -> float:
-        """Advance one cycle; returns the applied Kp (kg). An invalid estimate holds the last target
-        (``kp_initial`` at start)."""
+    def update(self, k_hat: float, valid: bool, dt_s: float) -> float:
+        """Advance one cycle ``dt_s`` after the previous one; returns the applied Kp (kg). An invalid
+        estimate holds the last target (``kp_initial`` at start)."""
         if valid:
             self.target = self.target_for(k_hat)
         target = self.target
         kp = self.kp
-        step = self.step_kg
+        span = dt_s if dt_s < self.period_s else self.period_s
+        step = self.rate_kg_per_s * span if span > 0.0 else 0.0
         if target > kp + step:
             kp += step
         elif target < kp - step:

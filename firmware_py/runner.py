@@ -27,11 +27,18 @@ Both pace with :class:`rideblend_dbc.timing.Pacer`: sleep to the deadline (never
 measured every cycle, a cycle later than one full period counts an overrun, runs once, and the
 schedule skips to the next deadline in the future (missed cycles are not replayed).
 
+Outside lockstep every received frame is judged by its bus timestamp against the wall clock
+(``wall_s``): a frame older than its source's receive timeout is stale and discarded, never replayed,
+so after a stall (SIGSTOP, a starved process) the backlog is dropped and the first cycle sees the
+timeout before anything is sent (the core also restarts its torque from 0 Nm after a gap longer than
+the IMU timeout).
+
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
-(simulated time, not the wall clock), so a run is reproducible. If no IMU frame arrives for
-``max(imu_timeout_cycles + 1 periods, LOCKSTEP_GUARD_NS)`` of wall time once the plant has been
-heard, the runner steps without one (one cycle per period), so the core still sees the timeout.
+(simulated time, not the wall clock), so a run is reproducible whatever the load. The runner never
+steps without the plant: once the plant has been heard, silence for :data:`LOCKSTEP_PEER_TIMEOUT_S`
+of wall time ends the run with :class:`LockstepError` (zero torque on the way out), because a
+lockstep run that went on without its partner would no longer be the run it claims to be.
 """
 from __future__ import annotations
 
@@ -46,7 +53,7 @@ from firmware_py.calibration import Calibration
 from firmware_py.frames import FrameReader, FrameWriter
 from firmware_py.safety import tx_allowed
 from rideblend_dbc.codec import Codec, default_codec
-from rideblend_dbc.enums import ControllerState
+from rideblend_dbc.enums import WHEELS, ControllerState
 from rideblend_dbc.timing import Histogram, Pacer
 
 log = logging.getLogger(__name__)
@@ -62,21 +69,29 @@ _LOG_INTERVAL_NS = 1_000_000_000
 TRIGGERS = ("timer", "imu")
 #: The trigger of the Runner and of ``rideblend controller`` unless told otherwise.
 DEFAULT_TRIGGER = "imu"
-#: Lockstep: wall time without an RB_IMU frame after which the runner steps on its own.
-LOCKSTEP_GUARD_NS = 250_000_000
+#: Lockstep: wall time without an RB_IMU frame, once the plant has been heard, after which the run
+#: fails (a dead peer, not a slow one: a loaded 2-core machine stalls a process for tens of ms).
+LOCKSTEP_PEER_TIMEOUT_S = 10.0
+
+
+class LockstepError(RuntimeError):
+    """A lockstep run lost its partner: no RB_IMU frame for the peer timeout."""
 
 
 class Runner:
     """Runs the controller on ``bus`` (any ``can.BusABC``; the caller owns and closes it).
 
-    ``clock_ns`` and ``sleep_s`` are injectable for tests (defaults: ``time.monotonic_ns``,
-    ``time.sleep``).
+    ``clock_ns``, ``sleep_s`` and ``wall_s`` are injectable for tests (defaults: ``time.monotonic_ns``,
+    ``time.sleep``, ``time.time``: the clock bus timestamps are on); ``peer_timeout_s`` is the lockstep
+    peer timeout.
     """
 
     def __init__(self, bus: can.BusABC, cal: Calibration, *, codec: Codec | None = None,
                  lockstep: bool = False, trigger: str = DEFAULT_TRIGGER,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
-                 sleep_s: Callable[[float], None] = time.sleep) -> None:
+                 sleep_s: Callable[[float], None] = time.sleep,
+                 wall_s: Callable[[], float] = time.time,
+                 peer_timeout_s: float = LOCKSTEP_PEER_TIMEOUT_S) -> None:
         if trigger not in TRIGGERS:
             raise ValueError(f"trigger: expected one of {', '.join(TRIGGERS)}, got {trigger!r}")
         self.bus = bus
@@ -84,7 +99,13 @@ class Runner:
         self.codec = codec or default_codec()
         self.lockstep = lockstep
         self.trigger = trigger
-        self.reader = FrameReader(self.codec)
+        m = cal.monitor
+        # a frame older than its source's receive timeout is stale (by its bus timestamp)
+        self.reader = FrameReader(self.codec, {
+            "RB_IMU": m.imu_timeout_ms * 1e-3, "ESC_VehSpeed": m.speed_timeout_ms * 1e-3,
+            **{f"INV_{w}_Status": m.inverter_timeout_ms * 1e-3 for w in WHEELS}})
+        self.wall_s = wall_s
+        self.peer_timeout_s = peer_timeout_s
         self.writer = FrameWriter(self.codec)
         self.watchdog_cycles = 0
         self._held: can.Message | None = None
@@ -113,7 +134,7 @@ class Runner:
         self._stop = False
         self._ids = {name: self.codec.spec(name).frame_id for name in
                      ("RB_TorqueReq_F", "RB_TorqueReq_R", "RB_Status", "RB_DiagTiming",
-                      "RB_DiagRejects", "RB_DiagRejects2")}
+                      "RB_DiagRejects", "RB_DiagRejects2", "RB_DiagRejects3")}
         # the slower frames at their DBC cycle times (the diagnostic frames share one)
         self._status_period_ns = self.codec.cycle_ms["RB_Status"] * 1_000_000
         self._diag_period_ns = self.codec.cycle_ms["RB_DiagTiming"] * 1_000_000
@@ -180,14 +201,16 @@ class Runner:
                                                           self.lateness_ns_max_window // 1000, self.overruns), now_ns)
         self.step_ns_max_window = 0
         self.lateness_ns_max_window = 0
-        rejects, rejects2 = w.reject_signals(self.state.monitor.diag)
+        rejects, rejects2, rejects3 = w.reject_signals(self.state.monitor.diag)
         self._send_safe("RB_DiagRejects", rejects, now_ns)
         self._send_safe("RB_DiagRejects2", rejects2, now_ns)
+        self._send_safe("RB_DiagRejects3", rejects3, now_ns)
 
     # -- receiving --------------------------------------------------------------------------
     def ingest(self, msg: can.Message) -> bool:
-        """Decode one received frame into the Inputs; True if it was an RB_IMU frame."""
-        return self.reader.ingest(msg, self.inputs)
+        """Decode one received frame into the Inputs; True if it was an accepted RB_IMU frame.
+        Outside lockstep a frame older than its source's timeout (bus timestamp) is discarded."""
+        return self.reader.ingest(msg, self.inputs, None if self.lockstep else self.wall_s())
 
     def _drain(self, one_imu_per_cycle: bool = False) -> None:
         """Ingest the frames queued now, within a time budget (a flood must not stretch the cycle:
@@ -206,7 +229,8 @@ class Runner:
             msg = recv(timeout=0.0)
             if msg is None:
                 return
-            if one_imu_per_cycle and inp.imu_new and msg.arbitration_id == imu_id and not msg.is_extended_id:
+            if (one_imu_per_cycle and inp.imu_new and msg.arbitration_id == imu_id and not msg.is_extended_id
+                    and not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd)):
                 self._held = msg
                 return
             self.ingest(msg)
@@ -328,32 +352,29 @@ class Runner:
         clock = self.clock_ns
         now = clock()
         end = now + int(duration_s * 1e9) if duration_s is not None else None
-        # The plant is the time master. The guard (step without an IMU frame, so the core times
-        # out when the plant dies) is armed only once the plant has been heard, and is generous
-        # in wall time: a loaded machine stalling the plant for a few periods must not inject
-        # extra cycles, or lockstep runs would stop being reproducible.
-        guard_ns = max((self.cal.monitor.imu_timeout_cycles + 1) * period, LOCKSTEP_GUARD_NS)
-        next_guard: int | None = None
+        # The plant is the time master: one cycle per RB_IMU frame and never one without it, so a
+        # loaded machine that stalls either side only slows the run down. A plant silent for the peer
+        # timeout (once heard) is dead: the run fails rather than go on as something else.
+        peer_ns = int(self.peer_timeout_s * 1e9)
+        heard_ns: int | None = None
         n = 0
         while not self._stop and (max_cycles is None or n < max_cycles):
             now = clock()
             if end is not None and now >= end:
                 break
-            if next_guard is not None and now >= next_guard:
-                # The plant is silent: keep stepping once per period so the core times out.
-                n += 1
-                self.cycle(n * period, 0)
-                next_guard = now + period
-                continue
-            wait_ns = (next_guard - now) if next_guard is not None else 100_000_000
+            if heard_ns is not None and now - heard_ns >= peer_ns:
+                raise LockstepError(
+                    f"lockstep: no RB_IMU frame for {self.peer_timeout_s:g} s after cycle {n} "
+                    "(the plant died or was stopped); the run is not complete")
+            wait_ns = peer_ns if heard_ns is None else heard_ns + peer_ns - now
             if end is not None and end - now < wait_ns:
                 wait_ns = end - now
-            msg = self.bus.recv(timeout=wait_ns * 1e-9)
+            msg = self.bus.recv(timeout=min(wait_ns, 100_000_000) * 1e-9)
             if msg is not None and self.ingest(msg):
                 # one cycle per RB_IMU frame, at simulated time n * period
                 n += 1
                 self.cycle(n * period, 0)
-                next_guard = clock() + guard_ns
+                heard_ns = clock()
 
     def step_percentiles_us(self) -> dict:
         """p50/p99 of every cycle's step time (1-us bins, nearest rank), the exact max and the count, us."""
@@ -381,6 +402,8 @@ class Runner:
             "RB_DiagRejects_Timeout": d.timeout, "RB_DiagRejects_Range": d.range,
             "RB_DiagRejects2_Dlc": d.dlc, "RB_DiagRejects2_Frozen": d.frozen,
             "RB_DiagRejects2_UnknownId": d.unknown_id, "RB_DiagRejects2_Sna": d.sna,
+            "RB_DiagRejects3_Stale": d.stale, "RB_DiagRejects3_Foreign": d.foreign,
+            "RB_DiagRejects3_FrameKind": d.frame_kind, "RB_DiagRejects3_Mismatch": d.mismatch,
             "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked,
             "watchdog_cycles": self.watchdog_cycles,
             "step_us": self.step_percentiles_us(),

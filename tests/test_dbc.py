@@ -30,6 +30,7 @@ CONTRACT = {
     "RB_DiagTiming": (0x210, 8, 100, "RBC", {"TESTER"}, False),
     "RB_DiagRejects": (0x211, 8, 100, "RBC", {"TESTER"}, False),
     "RB_DiagRejects2": (0x212, 8, 100, "RBC", {"TESTER"}, False),
+    "RB_DiagRejects3": (0x213, 8, 100, "RBC", {"TESTER"}, False),
 }
 
 # A representative value per signal (physical units), away from zero so that a wrong
@@ -47,6 +48,8 @@ VALUES = {
                        "RB_DiagRejects_Timeout": 3, "RB_DiagRejects_Range": 40000},
     "RB_DiagRejects2": {"RB_DiagRejects2_Dlc": 5, "RB_DiagRejects2_Frozen": 6,
                         "RB_DiagRejects2_UnknownId": 7, "RB_DiagRejects2_Sna": 8},
+    "RB_DiagRejects3": {"RB_DiagRejects3_Stale": 9, "RB_DiagRejects3_Foreign": 10,
+                        "RB_DiagRejects3_FrameKind": 11, "RB_DiagRejects3_Mismatch": 65535},
 }
 for _i, _inv in enumerate(("INV_FL", "INV_FR", "INV_RL", "INV_RR")):
     VALUES[f"{_inv}_Status"] = {f"{_inv}_Status_State": 3, f"{_inv}_Status_TqActual": -650.0 - _i,

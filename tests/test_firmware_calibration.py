@@ -39,8 +39,21 @@ def test_default_calibration_loads_and_is_the_paper_and_motor_data():
     ("torque_peak_nm = 1500.0", "torque_peak_nm = -1.0", "limits.torque_peak_nm"),
     ("period_ms = 2.0", "period_ms = 0.5", "control.period_ms"),
     ("period_ms = 2.0", "period_ms = 10.5", "control.period_ms"),
-    ("imu_timeout_cycles = 5", "imu_timeout_cycles = 0", "monitor.imu_timeout_cycles"),
-    ("imu_timeout_cycles = 5", "imu_timeout_cycles = 2.5", "monitor.imu_timeout_cycles"),
+    # every limit within the hardware and a stated safety bound (the values the issue found accepted)
+    ("torque_peak_nm = 1500.0", "torque_peak_nm = 3000.0", "limits.torque_peak_nm"),
+    ("max_torque_rate_nm_per_s = 100000.0", "max_torque_rate_nm_per_s = 1e7", "limits.max_torque_rate_nm_per_s"),
+    ("imu_timeout_ms = 10.0", "imu_timeout_ms = 20000.0", "monitor.imu_timeout_ms"),
+    ("imu_timeout_ms = 10.0", "imu_timeout_ms = 100.5", "monitor.imu_timeout_ms"),
+    ("imu_timeout_ms = 10.0", "imu_timeout_ms = 2.0", "monitor.imu_timeout_ms"),  # = RB_IMU's cycle: always fires
+    ("speed_timeout_ms = 50.0", "speed_timeout_ms = 10.0", "monitor.speed_timeout_ms"),
+    ("inverter_timeout_ms = 100.0", "inverter_timeout_ms = 150.0", "monitor.inverter_timeout_ms"),
+    ("fault_latch_ms = 1000.0", "fault_latch_ms = 1e7", "monitor.fault_latch_ms"),
+    ("fault_latch_ms = 1000.0", "fault_latch_ms = 50.0", "monitor.fault_latch_ms"),  # < recovery_ms
+    ("recovery_ms = 100.0", "recovery_ms = 5.0", "monitor.recovery_ms"),  # < the IMU timeout
+    ("frozen_ms = 500.0", "frozen_ms = nan", "monitor.frozen_ms"),
+    ("overrun_latch_ms = 20.0", "overrun_latch_ms = 0.0", "monitor.overrun_latch_ms"),
+    ("torque_mismatch_tol_nm = 100.0", "torque_mismatch_tol_nm = 2000.0", "monitor.torque_mismatch_tol_nm"),
+    ("counter_max_jump = 3", "counter_max_jump = 2.5", "monitor.counter_max_jump"),
     ('mode = "table"', 'mode = "turbo"', "gain.mode"),
     ("table_k = [3.0, 4.0, 5.0]", "table_k = [3.0, 5.0, 4.0]", "gain.table_k[2]"),
     ("kp_initial = 75.0", "kp_initial = 9000.0", "gain.kp_initial"),
@@ -57,6 +70,13 @@ def test_bad_values_name_parameter_bound_and_value(tmp_path, old, new, parameter
     assert isinstance(err.value, ValueError)
     msg = str(err.value)
     assert parameter in msg and err.value.bound in msg
+
+
+def test_a_calibration_in_cycles_is_refused_with_the_key_named(tmp_path):
+    # the old cycle-count keys are not silently ignored: a window is a time now
+    path = write_cal(tmp_path, "imu_timeout_ms = 10.0", "imu_timeout_cycles = 5")
+    with pytest.raises(CalibrationError, match="imu_timeout"):
+        load_calibration(path)
 
 
 def test_missing_table_is_an_error_unless_calibrating(tmp_path):

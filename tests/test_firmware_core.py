@@ -17,8 +17,28 @@ INIT, STANDBY, ACTIVE, DEGRADED, FAULT = ControllerState
 CAL = default_cal()
 MON = CAL.monitor
 R_W = CAL.control.wheel_radius_m
+PERIOD_MS = CAL.control.period_ms
 STEP = CAL.limits.max_torque_rate_nm_per_s * CAL.control.period_s
 RAMP_CYCLES = math.ceil(CAL.limits.torque_peak_nm / STEP)  # worst case to reach zero torque
+
+
+def cycles_within(ms: float) -> int:
+    """Cycles of the 2-ms feeder that fit in a window of ``ms`` (a timeout fires on the next one)."""
+    return int(math.floor(ms / PERIOD_MS + 1e-9))
+
+
+def cycles_to_fill(ms: float) -> int:
+    """Cycles of the 2-ms feeder until a window of ``ms`` has passed (a recovery or latch completes)."""
+    return int(math.ceil(ms / PERIOD_MS - 1e-9))
+
+
+IMU_TIMEOUT_CYCLES = cycles_within(MON.imu_timeout_ms)
+SPEED_TIMEOUT_CYCLES = cycles_within(MON.speed_timeout_ms)
+INVERTER_TIMEOUT_CYCLES = cycles_within(MON.inverter_timeout_ms)
+RECOVERY_CYCLES = cycles_to_fill(MON.recovery_ms)
+FROZEN_CYCLES = cycles_to_fill(MON.frozen_ms)
+LATCH_CYCLES = cycles_to_fill(MON.fault_latch_ms)
+OVERRUN_CYCLES = cycles_to_fill(MON.overrun_latch_ms)
 
 
 def fixed(kp: float, **sections):
@@ -47,7 +67,7 @@ def test_init_standby_active_sequence_takes_recovery_frames():
     assert out.state == STANDBY  # every source delivered a frame in cycle 0
     n = f.until_active()
     # the first good frame already counts: ACTIVE after recovery_good_frames good cycles in total
-    assert n + 1 == MON.recovery_good_frames
+    assert n + 1 == RECOVERY_CYCLES
 
 
 @pytest.mark.parametrize("zb", [0.5, -0.5, 2.0, -3.0])
@@ -87,14 +107,14 @@ def _recover(f: Feeder, slack: int = 1) -> int:
     """Recovery takes recovery_good_frames good cycles once the cause is gone (+ slack for a
     slow source whose next frame must first report the cause gone)."""
     n = f.until_active()
-    assert n <= MON.recovery_good_frames + slack
+    assert n <= RECOVERY_CYCLES + slack
     return n
 
 
 def test_imu_timeout_enters_degraded_after_stated_cycles_and_recovers():
     f = active_feeder()
     f.run(10, -2.0)
-    for i in range(MON.imu_timeout_cycles):
+    for i in range(IMU_TIMEOUT_CYCLES):
         out = f.cycle(None)
         assert out.state == ACTIVE, f"degraded too early at missing cycle {i + 1}"
     out = f.cycle(None)  # imu_timeout_cycles + 1 cycles without a frame
@@ -131,13 +151,13 @@ def test_repeated_counter_is_ignored_then_times_out():
     f = active_feeder()
     ctr = f.imu_counter
     f.cycle(wiggle(0), imu_counter=ctr)  # new frame, accepted
-    for i in range(MON.imu_timeout_cycles):
+    for i in range(IMU_TIMEOUT_CYCLES):
         out = f.cycle(wiggle(i), imu_counter=ctr)  # repeats: stale data, no fault by itself
         assert out.state == ACTIVE
     out = f.cycle(wiggle(9), imu_counter=ctr)
     assert out.state == DEGRADED and out.faults & ControllerFault.IMU_TIMEOUT
     assert not out.faults & ControllerFault.IMU_E2E
-    assert f.state.monitor.diag.counter == MON.imu_timeout_cycles + 1
+    assert f.state.monitor.diag.counter == IMU_TIMEOUT_CYCLES + 1
 
 
 @pytest.mark.parametrize("value, counter_attr", [
@@ -162,7 +182,7 @@ def test_value_at_plausibility_bound_is_accepted():
 
 def test_frozen_sensor_detected_at_stated_frame():
     f = active_feeder()
-    for i in range(MON.frozen_frames - 1):
+    for i in range(FROZEN_CYCLES - 1):
         out = f.cycle(0.123)
         assert out.state == ACTIVE, f"frozen too early at {i + 1}"
     out = f.cycle(0.123)
@@ -180,20 +200,20 @@ def test_speed_low_withdraws_and_hysteresis_rearms():
     out = f.cycle(wiggle(4), speed=True)  # withdrawn on the first low-speed frame
     assert out.state == DEGRADED and out.faults & ControllerFault.SPEED_LOW
     f.speed_mps = MON.speed_min_mps + 0.5 * MON.speed_hysteresis_mps  # inside the hysteresis
-    out = f.run_varying(MON.recovery_good_frames + 10)
+    out = f.run_varying(RECOVERY_CYCLES + 10)
     assert out.state == DEGRADED
     f.speed_mps = MON.speed_min_mps + MON.speed_hysteresis_mps
     _recover(f, slack=5)  # the next ESC frame (10 ms) must report the speed first
     # speed low never latches FAULT, however long it lasts
     f.speed_mps = 0.0
-    out = f.run_varying(MON.fault_latch_cycles * 2)
+    out = f.run_varying(LATCH_CYCLES * 2)
     assert out.state == DEGRADED
 
 
 def test_speed_timeout():
     f = active_feeder()
     f.cycle(wiggle(0), speed=True)
-    for i in range(MON.speed_timeout_cycles):
+    for i in range(SPEED_TIMEOUT_CYCLES):
         out = f.cycle(wiggle(i), speed=False)
     assert out.state == ACTIVE
     out = f.cycle(wiggle(2), speed=False)
@@ -212,11 +232,11 @@ def test_inverter_fault_state_degrades():
 def test_persistent_data_fault_latches_and_never_recovers():
     f = active_feeder()
     # bad CRC on every frame: b1 is set from the first one and latches fault_latch_cycles later
-    out = f.run(MON.fault_latch_cycles - 1, 0.1, imu_e2e_ok=False)
+    out = f.run(LATCH_CYCLES - 1, 0.1, imu_e2e_ok=False)
     assert out.state == DEGRADED
     out = f.cycle(0.1, imu_e2e_ok=False)
     assert out.state == FAULT
-    out = f.run_varying(MON.recovery_good_frames * 4)
+    out = f.run_varying(RECOVERY_CYCLES * 4)
     assert out.state == FAULT and out.torque_front_nm == 0.0 and not out.enable
 
 
@@ -224,7 +244,7 @@ def test_silent_imu_degrades_but_never_latches_and_recovers():
     # A stopped plant or IMU (timeouts) is recoverable however long it lasts: the issue asks that
     # restarting a peer brings the system back to ACTIVE.
     f = active_feeder()
-    out = f.run(MON.imu_timeout_cycles + 3 * MON.fault_latch_cycles, None)
+    out = f.run(IMU_TIMEOUT_CYCLES + 3 * LATCH_CYCLES, None)
     assert out.state == DEGRADED and out.faults & ControllerFault.IMU_TIMEOUT
     assert out.torque_front_nm == 0.0 and not out.enable
     _recover(f)
@@ -234,7 +254,7 @@ def test_imu_status_fault_latches_immediately():
     f = active_feeder()
     out = f.cycle(wiggle(1), imu_status=ImuStatus.FAULT)
     assert out.state == FAULT
-    out = f.run_varying(MON.recovery_good_frames * 2)
+    out = f.run_varying(RECOVERY_CYCLES * 2)
     assert out.state == FAULT
 
 
@@ -242,9 +262,9 @@ def test_consecutive_overruns_latch_single_ones_warn():
     f = active_feeder()
     out = f.cycle(wiggle(1), overrun=True)
     assert out.state == ACTIVE and out.faults & ControllerFault.OVERRUN
-    out = f.run_varying(MON.recovery_good_frames)
+    out = f.run_varying(RECOVERY_CYCLES)
     assert not out.faults & ControllerFault.OVERRUN
-    out = f.run_varying(MON.max_consecutive_overruns - 1, overrun=True)
+    out = f.run_varying(OVERRUN_CYCLES - 1, overrun=True)
     assert out.state == ACTIVE
     out = f.cycle(wiggle(4), overrun=True)
     assert out.state == FAULT
@@ -292,7 +312,7 @@ def test_gain_changes_are_rate_limited():
     cal = cal_with(gain=dict(mode="table", kp_initial=75.0))
     g = GainSchedule(cal)
     step = CAL.gain.kp_rate_kg_per_s * CAL.control.period_s
-    kps = [g.update(3.0, True) for _ in range(2000)]
+    kps = [g.update(3.0, True, CAL.control.period_s) for _ in range(2000)]
     diffs = [b - a for a, b in zip([75.0] + kps, kps)]
     assert max(diffs) <= step * (1 + 1e-12)
     assert kps[-1] == 300.0
@@ -300,9 +320,20 @@ def test_gain_changes_are_rate_limited():
     assert kps[n_expected - 2] < 300.0
 
 
+def test_gain_slew_is_a_rate_in_time_not_per_cycle():
+    # a burst of cycles 0.1 ms apart slews Kp by rate * 0.1 ms each, never by a period's step
+    g = GainSchedule(cal_with(gain=dict(mode="table", kp_initial=75.0)))
+    kps = [g.update(3.0, True, 1e-4) for _ in range(100)]  # 10 ms of cycles
+    assert kps[-1] - 75.0 == pytest.approx(CAL.gain.kp_rate_kg_per_s * 100 * 1e-4, rel=1e-9)
+    assert g.update(3.0, True, -1.0) == kps[-1]  # time going backwards allows no step
+    assert g.update(3.0, True, 5.0) - kps[-1] == pytest.approx(step_kg := CAL.gain.kp_rate_kg_per_s
+                                                               * CAL.control.period_s, rel=1e-9)
+    assert step_kg > 0  # a stall allows one period's step, not 5 s of slew
+
+
 def test_gain_holds_initial_until_estimator_valid():
     g = GainSchedule(cal_with(gain=dict(mode="budget")))
-    assert g.update(math.nan, False) == CAL.gain.kp_initial
+    assert g.update(math.nan, False, CAL.control.period_s) == CAL.gain.kp_initial
 
 
 @pytest.mark.parametrize("k, prev, expected", [
@@ -338,8 +369,8 @@ event = st.tuples(
 # regime: saturation, derating, degraded ramps and latched faults.
 PROP_CAL = cal_with(
     gain=dict(mode="fixed", kp_initial=600.0),
-    monitor=dict(recovery_good_frames=2, recovery_good_frames_slow=1, frozen_frames=3,
-                 fault_latch_cycles=40, imu_timeout_cycles=2),
+    monitor=dict(recovery_ms=4.0, slow_recovery_ms=0.0, frozen_ms=6.0,
+                 fault_latch_ms=80.0, imu_timeout_ms=4.0),
     limits=dict(peak_duration_s=0.02),
 )
 
@@ -398,7 +429,7 @@ def test_command_invariants_for_any_input_sequence(events):
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.floats(-5.0, 5.0), min_size=60, max_size=200))
 def test_good_inputs_follow_the_law_when_unsaturated(values):
-    f = Feeder(fixed(100.0, monitor=dict(recovery_good_frames=2, frozen_frames=100_000)))
+    f = Feeder(fixed(100.0, monitor=dict(recovery_ms=4.0, frozen_ms=10_000.0)))
     f.until_active()
     prev = f.out.torque_front_nm
     for zb in values:
@@ -411,13 +442,13 @@ def test_good_inputs_follow_the_law_when_unsaturated(values):
 
 def test_silent_inverters_degrade_without_latching_but_a_faulty_one_latches():
     f = active_feeder()
-    n = MON.inverter_timeout_cycles + 2 * MON.fault_latch_cycles
+    n = INVERTER_TIMEOUT_CYCLES + 2 * LATCH_CYCLES
     for _ in range(n):  # no INV_xx_Status at all: a stopped plant
         out = f.cycle(wiggle(f.n), inverters=False)
     assert out.state == DEGRADED and out.faults & ControllerFault.INVERTER
-    _recover(f, slack=MON.inverter_timeout_cycles)
+    _recover(f, slack=INVERTER_TIMEOUT_CYCLES)
     f.inv_state = InverterState.FAULT  # a live inverter that keeps reporting FAULT
-    for _ in range(MON.fault_latch_cycles + 10):
+    for _ in range(LATCH_CYCLES + 10):
         out = f.cycle(wiggle(f.n), inverters=True)
     assert out.state == FAULT
 

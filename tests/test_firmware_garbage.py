@@ -79,6 +79,7 @@ def test_any_frames_keep_torque_within_limits_and_mirrored(cycles):
     lim = CAL.limits
     max_step_nm = lim.max_torque_rate_nm_per_s * CAL.control.period_s
     counter = 0
+    dropped = [False] * 80  # per cycle: a foreign frame was seen (arming cycles: never)
     with Runner(bus, CAL, clock_ns=clock, sleep_s=lambda s: None) as r:
         # arm first on clean data, so the fuzzed part starts from a nonzero command
         for n in range(80):
@@ -97,8 +98,11 @@ def test_any_frames_keep_torque_within_limits_and_mirrored(cycles):
                     r.ingest(can.Message(arbitration_id=IDS["RB_IMU"], is_extended_id=False, data=_imu(a, b)))
                 elif kind == "raw":
                     r.ingest(can.Message(arbitration_id=a, is_extended_id=False, data=b, dlc=len(b)))
+            foreign_before = r.state.monitor.diag.foreign
             clock.t += PERIOD_NS
             r.cycle(clock.t)
+            # a frame on our own ID from another sender drops the request to zero at once (no ramp)
+            dropped.append(r.state.monitor.diag.foreign > foreign_before)
         n_in_loop = len(bus.sent)
     # The exit frames (zero torque, Enable = 0, sent by the context manager) are a deliberate step:
     # check them apart.
@@ -123,12 +127,14 @@ def test_any_frames_keep_torque_within_limits_and_mirrored(cycles):
         elif m.arbitration_id == IDS["RB_TorqueReq_R"] and f_last is not None:
             pairs.append((f_last, CODEC.decode(m.arbitration_id, m.data).signals))
             f_last = None
-    assert pairs
-    for f, rr in pairs:
+    assert len(pairs) == len(dropped)  # one pair per cycle
+    for (f, rr), drop in zip(pairs, dropped):
         tf, tr = f["RB_TorqueReq_F_Left"], rr["RB_TorqueReq_R_Left"]
         assert f["RB_TorqueReq_F_Left"] == f["RB_TorqueReq_F_Right"] and rr["RB_TorqueReq_R_Left"] == rr["RB_TorqueReq_R_Right"]
         assert abs(tf) <= lim.torque_peak_nm and tf == -tr  # mirrored exactly (0.1 Nm frame LSB is symmetric)
-        if prev is not None:
+        if drop:
+            assert tf == 0.0 and f["RB_TorqueReq_F_Enable"] == 0
+        elif prev is not None:
             # rate limit per cycle, plus one frame LSB of rounding on each side
             assert abs(tf - prev) <= max_step_nm + 0.1 + 1e-9
         prev = tf

@@ -7,7 +7,7 @@ import can
 import pytest
 
 from rideblend_dbc.codec import default_codec
-from firmware_py.runner import Runner
+from firmware_py.runner import LockstepError, Runner
 from test_firmware_support import cal_with, default_cal
 
 _chan = itertools.count()
@@ -243,7 +243,9 @@ def _silent_bus(clock, sender, first_frames=()):
     return SilentBus()
 
 
-def test_lockstep_silence_guard_steps_without_imu():
+def test_lockstep_never_steps_without_the_plant_and_fails_when_it_is_gone():
+    # One IMU frame, then silence: the runner must not step on its own (that made lockstep runs
+    # differ under load); after the peer timeout it ends the run with a clear error instead.
     ctrl_bus, plant_bus = buses()
     cal = default_cal()
     clock = FakeClock()
@@ -251,11 +253,13 @@ def test_lockstep_silence_guard_steps_without_imu():
 
     imu = can.Message(arbitration_id=0x0A0, is_extended_id=False, data=Codec().encode(
         "RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.1, "RB_IMU_PitchRate": 0.0}))
-    with Runner(_silent_bus(clock, ctrl_bus, [imu]), cal, lockstep=True, clock_ns=clock, sleep_s=clock.sleep) as r:
-        r.run(max_cycles=20)
-        snap = r.snapshot()
-    assert snap["cycles"] == 20  # one IMU cycle, then the guard: once per period after it fired
-    assert snap["RB_DiagRejects_Timeout"] >= 1
+    with Runner(_silent_bus(clock, ctrl_bus, [imu]), cal, lockstep=True, clock_ns=clock, sleep_s=clock.sleep,
+                peer_timeout_s=3.0) as r:
+        t0 = clock.t
+        with pytest.raises(LockstepError, match="no RB_IMU frame for 3 s after cycle 1"):
+            r.run(max_cycles=20)
+        assert r.snapshot()["cycles"] == 1
+        assert clock.t - t0 >= 3_000_000_000  # it waited the whole peer timeout first
     ctrl_bus.shutdown()
     plant_bus.shutdown()
 
@@ -279,7 +283,7 @@ def test_only_allowed_ids_are_sent():
         r.run(max_cycles=3)
         assert r.tx_blocked >= 1
     ids = {fid for fid, _ in received(plant_bus)}
-    assert 0x0A0 not in ids and ids <= {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212}
+    assert 0x0A0 not in ids and ids <= {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212, 0x213}
     ctrl_bus.shutdown()
     plant_bus.shutdown()
 

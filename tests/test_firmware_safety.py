@@ -23,14 +23,20 @@ CONT = LIM.torque_cont_nm
 BUDGET = LIM.thermal_budget_nm2s
 
 
+STALL_S = CAL.monitor.imu_timeout_ms * 1e-3
+
+
 def limiter() -> TorqueLimiter:
-    return TorqueLimiter(LIM, DT)
+    return TorqueLimiter(LIM, DT, STALL_S)
 
 
 def settle(lim: TorqueLimiter, request: float, cycles: int = 100, avail: float = math.nan) -> float:
+    """Steps of one period towards ``request``; the thermal budget is left as it was before."""
     out = 0.0
+    energy, derated = lim.energy_nm2s, lim.derated
     for _ in range(cycles):
-        out = lim.step(request, True, avail, 0.0)  # dt 0: keep the thermal budget out of it
+        out = lim.step(request, True, avail, DT)
+        lim.energy_nm2s, lim.derated = energy, derated
     return out
 
 
@@ -39,12 +45,12 @@ def test_allow_list_is_exactly_the_frames_the_dbc_gives_the_controller():
     db = cantools.database.load_file(str(rideblend_dbc.DBC_PATH), strict=True)
     rbc = {m.frame_id for m in db.messages if m.senders == ["RBC"]}
     assert safety.ALLOWED_TX_IDS == rbc
-    # and that is the contract's six frames: torque requests, status, diagnostics
-    assert rbc == {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212}
+    # and that is the contract's seven frames: torque requests, status, diagnostics
+    assert rbc == {0x0B0, 0x0B1, 0x200, 0x210, 0x211, 0x212, 0x213}
     for fid in rbc:
         assert safety.tx_allowed(fid)
     # received frames (IMU, ESC, inverter status) and neighbours must never be sent by the RBC
-    for fid in (0x0A0, 0x0C0, 0x1A0, 0x1A1, 0x1A2, 0x1A3, 0x0B2, 0x201, 0x213, 0x7FF, 0):
+    for fid in (0x0A0, 0x0C0, 0x1A0, 0x1A1, 0x1A2, 0x1A3, 0x0B2, 0x201, 0x214, 0x7FF, 0):
         assert not safety.tx_allowed(fid)
 
 
@@ -85,10 +91,10 @@ def test_rate_limit_boundaries(request_nm, expected):
 def test_rate_limited_ramp_takes_the_expected_cycles():
     lim = limiter()
     n = math.ceil(PEAK / STEP)
-    outs = [lim.step(PEAK, True, math.nan, 0.0) for _ in range(n)]
+    outs = [lim.step(PEAK, True, math.nan, DT) for _ in range(n)]
     assert outs[-2] < PEAK and outs[-1] == PEAK
     # withdrawal of permission ramps back to zero at the same rate, never jumps
-    outs = [lim.step(PEAK, False, math.nan, 0.0) for _ in range(n)]
+    outs = [lim.step(PEAK, False, math.nan, DT) for _ in range(n)]
     assert outs[0] == pytest.approx(PEAK - STEP, abs=1e-9) and outs[-1] == 0.0
 
 
@@ -132,8 +138,7 @@ def test_thermal_budget_peak_duration():
     """Full peak from cold lasts peak_duration_s, then derates (I^2t: budget / (Tp^2 - Tc^2))."""
     lim = limiter()
     ramp = math.ceil(PEAK / STEP)
-    for _ in range(ramp):
-        lim.step(PEAK, True, math.nan, 0.0)
+    settle(lim, PEAK, ramp)
     n_peak = int(LIM.peak_duration_s / DT)
     for _ in range(n_peak - 2):
         lim.step(PEAK, True, math.nan, DT)
@@ -162,6 +167,7 @@ def test_continuous_torque_never_derates_and_just_over_does():
 
 def test_stalled_loop_dt_is_capped():
     lim = limiter()
+    lim.stall_s = math.inf  # the thermal cap on its own (the stall reset is tested below)
     settle(lim, PEAK)
     lim.step(PEAK, True, math.nan, 1e6)  # a huge dt must not spend the budget at once
     assert lim.energy_nm2s == pytest.approx((PEAK ** 2 - CONT ** 2) * 10 * DT, rel=1e-12)
@@ -175,19 +181,40 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 @settings(max_examples=2000, deadline=None)
 @given(st.lists(st.tuples(floats, st.booleans(), floats, st.floats(-1.0, 1.0)), min_size=1, max_size=60))
 def test_limiter_invariants_for_any_sequence(seq):
-    lim = TorqueLimiter(LIM, DT)
+    lim = TorqueLimiter(LIM, DT, STALL_S)
     lim.budget_nm2s = 1e4  # a tiny budget so derating happens inside short sequences
     lim.recover_nm2s = 5e3
     prev = 0.0
     for request, permitted, avail, dt in seq:
         out = lim.step(request, permitted, avail, dt)
+        if dt > STALL_S:
+            prev = 0.0  # a stall: the command starts again from zero
+        # the step this cycle may take: rate * dt, at most one period's, none for dt <= 0
+        allowed = LIM.max_torque_rate_nm_per_s * min(max(dt, 0.0), DT)
         assert -PEAK <= out <= PEAK
-        assert abs(out - prev) <= STEP * (1 + 1e-12)
+        assert abs(out - prev) <= allowed * (1 + 1e-12) + 1e-12
         soft = lim.soft_limit_nm
-        assert abs(out) <= max(soft, abs(prev) - STEP) + 1e-9
+        assert abs(out) <= max(soft, abs(prev) - allowed) + 1e-9
         if not permitted:
-            assert abs(out) <= max(0.0, abs(prev) - STEP) + 1e-9
+            assert abs(out) <= max(0.0, abs(prev) - allowed) + 1e-9
         prev = out
+
+
+def test_rate_limit_is_in_time_and_a_stall_restarts_from_zero():
+    lim = limiter()
+    settle(lim, 500.0)
+    assert lim.torque_nm == 500.0
+    # a burst: ten cycles 0.1 ms apart move the command by rate * 1 ms in all, not ten steps
+    for _ in range(10):
+        out = lim.step(-PEAK, True, math.nan, 1e-4)
+    assert out == pytest.approx(500.0 - LIM.max_torque_rate_nm_per_s * 1e-3, rel=1e-12)
+    # a gap longer than the stall time (the IMU timeout): the inverters dropped the old request, so the
+    # command starts again from zero instead of ramping down from a torque computed before the stall
+    out = lim.step(400.0, True, math.nan, STALL_S * 1.01)
+    assert out == pytest.approx(min(400.0, STEP), rel=1e-12)
+    lim2 = limiter()
+    settle(lim2, 500.0)
+    assert lim2.step(500.0, False, math.nan, STALL_S * 1.01) == 0.0
 
 
 def test_the_receive_check_table_covers_every_frame_the_dbc_sends_to_the_controller():
@@ -197,4 +224,7 @@ def test_the_receive_check_table_covers_every_frame_the_dbc_sends_to_the_control
     assert {r.msg for r in rows} == received and len(rows) == len(received)
     for r in rows:  # every row is an E2E-protected source with a timeout
         assert "E2EDataIDBase" in db.get_message_by_name(r.msg).dbc.attributes
-        assert r.timeout_cycles >= 1 and 1 <= r.max_counter_jump and r.timeout_bit and r.e2e_bit
+        # a timeout longer than the source's cycle time and at most the stated maximum
+        cycle_ns = db.get_message_by_name(r.msg).cycle_time * 1_000_000
+        assert cycle_ns < r.timeout_ns <= 100_000_000
+        assert 1 <= r.max_counter_jump and r.timeout_bit and r.e2e_bit

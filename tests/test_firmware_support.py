@@ -29,7 +29,8 @@ def cal_with(cal: Calibration | None = None, **sections) -> Calibration:
 
 
 class Feeder:
-    """Drives a core with well-formed frames at the contract's rates on a fake 2-ms clock."""
+    """Drives a core with well-formed frames at the contract's rates on a fake 2-ms clock (inverters FL, FR
+    front, RL, RR rear, as in :data:`rideblend_dbc.enums.WHEELS`)."""
 
     def __init__(self, cal: Calibration | None = None, speed_mps: float = 30.0) -> None:
         self.cal = cal or default_cal()
@@ -43,12 +44,18 @@ class Feeder:
         self.speed_mps = speed_mps
         self.tq_avail_nm = 1500.0
         self.inv_state = InverterState.RUNNING
+        #: None: every inverter reports the torque last requested of it (a perfect inverter);
+        #: a number: every inverter reports that TqActual (Nm)
+        self.tq_actual_nm: float | None = None
         self.out = self.state.outputs
 
     def cycle(self, zb: float | None = 0.1, *, imu_e2e_ok: bool = True, imu_counter: int | None = None,
               imu_status: int = 0, speed: bool | None = None, inverters: bool | None = None,
-              overrun: bool = False, advance_counter: bool = True) -> core.Outputs:
-        """One cycle. zb=None: no IMU frame this cycle. speed/inverters None: at their rates."""
+              overrun: bool = False, advance_counter: bool = True, now_ns: int | None = None,
+              foreign: int = 0) -> core.Outputs:
+        """One cycle. zb=None: no IMU frame this cycle. speed/inverters None: at their rates.
+        ``now_ns``: the cycle's time (default n * period); ``foreign``: frames on our own IDs
+        from another sender this cycle."""
         inp = self.inp
         inp.clear()
         n = self.n
@@ -77,8 +84,14 @@ class Feeder:
                 self.inv_counter[i] = (self.inv_counter[i] + 1) & 15
                 inp.inv_state[i] = self.inv_state
                 inp.inv_tq_avail_nm[i] = self.tq_avail_nm
+                if self.tq_actual_nm is None:
+                    front = self.state.limiter.torque_nm
+                    inp.inv_tq_actual_nm[i] = front if i < N_INVERTERS // 2 else -front
+                else:
+                    inp.inv_tq_actual_nm[i] = self.tq_actual_nm
         inp.overrun = overrun
-        _, out = core.step(self.state, inp, n * self.period_ns)
+        inp.rej_foreign = foreign
+        _, out = core.step(self.state, inp, n * self.period_ns if now_ns is None else now_ns)
         self.n += 1
         return out
 

@@ -239,15 +239,15 @@ def system(tmp_path):
     with System(tmp_path) as s:
         s.start_controller()
         s.start_plant()
-        # Arming: all sources seen, then recovery_good_frames good cycles; start-up dominates.
+        # Arming: all sources seen, then recovery_ms of clean data; start-up dominates.
         s.wait_active(START_TIMEOUT_S)
         yield s
 
 
 def _arming_time_s() -> float:
-    """Nominal time from the first good frames to ACTIVE: recovery_good_frames periods plus the
+    """Nominal time from the first good frames to ACTIVE: recovery_ms plus the
     slowest source's first frame (INV_xx_Status cycle) and one RB_Status period to see it."""
-    return CAL.monitor.recovery_good_frames * PERIOD_S + PLANT.inverter.status_period_ms * 1e-3 + 0.020
+    return CAL.monitor.recovery_ms * 1e-3 + PLANT.inverter.status_period_ms * 1e-3 + 0.020
 
 
 def _zero_time_bound_s(torque_nm: float) -> float:
@@ -304,7 +304,7 @@ def test_controller_sigkill_inverters_fall_to_zero_then_restart_rearms(system):
           f"{max(next(f.t_s for f in frames if f.ok and f.name == n and f.t_s > t_last_req and abs(f.signals[n + '_TqActual']) < TQ_LSB_NM / 2) for n in INV_NAMES) - t_last_req:.3f} s"
           f" of the last request (bound {bound_s:.3f} s)")
 
-    # Restart: INIT -> STANDBY -> ACTIVE needs every source once and recovery_good_frames good
+    # Restart: INIT -> STANDBY -> ACTIVE needs every source once and recovery_ms of good
     # cycles; the inverters leave FAULT on the first accepted request (READY), RUNNING once enabled.
     restart = m.mark()
     s.start_controller()
@@ -316,12 +316,12 @@ def test_controller_sigkill_inverters_fall_to_zero_then_restart_rearms(system):
 def _withdraw_bound_s(torque_nm: float) -> float:
     """Worst time from the last RB_IMU frame until the controller requests 0 Nm, for |T|.
 
-    imu_timeout_cycles + 1 periods (the cycle that sees the timeout) + the rate-limited ramp
+    the IMU timeout + 1 period (the cycle that sees the timeout) + the rate-limited ramp
     (ceil(|T| / (max_torque_rate * period)) cycles) + one period (timer phase between the IMU
     frame and the controller's cycle) + SCHED_SLACK_S.
     """
     ramp_cycles = math.ceil(torque_nm / (CAL.limits.max_torque_rate_nm_per_s * PERIOD_S))
-    return (CAL.monitor.imu_timeout_cycles + 1 + ramp_cycles + 1) * PERIOD_S + SCHED_SLACK_S
+    return CAL.monitor.imu_timeout_ms * 1e-3 + (1 + ramp_cycles + 1) * PERIOD_S + SCHED_SLACK_S
 
 
 def _check_withdrawal(m: Monitor, before: int) -> tuple[float, float]:
@@ -345,7 +345,7 @@ def _check_withdrawal(m: Monitor, before: int) -> tuple[float, float]:
     states = [(f.t_s, int(f.signals["RB_Status_State"])) for f in frames if f.ok and f.name == "RB_Status"]
     # RB_Status is a 20-ms frame: the state change shows at the latest one status period later.
     t_left = next(t for t, st in states if t > t_last_imu and st != ACTIVE)
-    assert t_left - t_last_imu <= (CAL.monitor.imu_timeout_cycles + 2) * PERIOD_S + 0.020 + SCHED_SLACK_S
+    assert t_left - t_last_imu <= CAL.monitor.imu_timeout_ms * 1e-3 + 2 * PERIOD_S + 0.020 + SCHED_SLACK_S
     return measured, bound_s
 
 
@@ -364,7 +364,7 @@ def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
     before = _wait_for_actuation(s)
     # Frozen for half the latch window of a data fault (a silent IMU never latches FAULT anyway:
     # the outage must only ever be recoverable).
-    outage_s = 0.5 * CAL.monitor.fault_latch_cycles * PERIOD_S
+    outage_s = 0.5 * CAL.monitor.fault_latch_ms * 1e-3
     s.plant.proc.send_signal(signal.SIGSTOP)
     t_stopped = time.time()
     try:
@@ -374,7 +374,7 @@ def test_plant_sigstop_controller_withdraws_then_rearms_on_resume(system):
         s.plant.proc.send_signal(signal.SIGCONT)
     assert m.state(before) == DEGRADED
     # Back: the plant's IMU frames resume (counter resynchronises after the timeout), then
-    # recovery_good_frames good cycles -> ACTIVE; the inverters run again once enabled.
+    # recovery_ms of good cycles -> ACTIVE; the inverters run again once enabled.
     resumed = m.mark()
     bound_back_s = _arming_time_s() + 2 * PLANT.inverter.status_period_ms * 1e-3 + SCHED_SLACK_S
     waited = s.wait_active(bound_back_s, resumed)
@@ -390,7 +390,7 @@ def test_plant_sigterm_controller_stays_degraded_then_plant_restart_rearms(syste
     s.stop_plant_summary()  # SIGTERM: the plant finishes its step and exits; IMU frames stop
     # Dead for longer than the latch window of a data fault: a silent peer must never latch FAULT
     # (timeouts never latch: firmware_py/safety/monitor.py), so a restarted plant re-arms alone.
-    dead_s = 1.5 * (CAL.monitor.imu_timeout_cycles + CAL.monitor.fault_latch_cycles) * PERIOD_S
+    dead_s = 1.5 * (CAL.monitor.imu_timeout_ms + CAL.monitor.fault_latch_ms) * 1e-3
     t_stop = time.time()
     m.wait_until(lambda: time.time() - t_stop >= dead_s, dead_s + 1.0, s.group, "the plant to stay dead")
     measured, bound_s = _check_withdrawal(m, before)
@@ -602,12 +602,12 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     # bound leaves room for that and for realtime jitter.
     assert max(reqs) <= 2.0 * clean_req_nm and max(acts) <= 2.0 * clean_act_nm
     # Sharper: no enabled request is larger than the control law on the plant's own data, looking
-    # back at most imu_timeout_cycles plant frames (the controller uses the latest, or the one
+    # back at most imu_timeout_ms / period plant frames (the controller uses the latest, or the one
     # before when one arrives between its drain and its send, or holds one over a rejected
     # frame; anything older would be a timeout, which disables). An injected value used by the
     # controller would break this.
     need = _law_lookback(frames)
-    assert need and max(need) <= CAL.monitor.imu_timeout_cycles, max(need)
+    assert need and max(need) <= CAL.monitor.imu_timeout_ms / CAL.control.period_ms, max(need)
 
     summary = s.stop_plant_summary()
     rej = summary["rejected"]
@@ -640,7 +640,7 @@ def _law_lookback(frames: list[Frame]) -> list[int]:
         if f.name == "RB_IMU":
             laws.append(abs(gain_nm * f.signals["RB_IMU_ZbDdot"]))
         elif f.name == "RB_TorqueReq_F" and f.signals["RB_TorqueReq_F_Enable"] == 1 \
-                and len(laws) >= CAL.monitor.imu_timeout_cycles:  # the first ones used frames before the window
+                and len(laws) >= CAL.monitor.imu_timeout_ms / CAL.control.period_ms:  # the first ones used frames before the window
             v = abs(f.signals["RB_TorqueReq_F_Left"])
             k = next((i for i in range(1, len(laws) + 1) if laws[-i] + tol_nm >= v), 10 ** 6)
             need.append(k)

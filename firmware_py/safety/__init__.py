@@ -6,12 +6,16 @@
   INIT/STANDBY/ACTIVE/DEGRADED/FAULT state machine;
 * :mod:`~firmware_py.safety.limiter` -- torque limits (peak, thermal I^2t, available torque, rate)
   on one axle, and the exact mirror F_xr = -F_xf;
+* :mod:`~firmware_py.safety.torque_check` -- does each inverter apply what was requested of it;
 * :mod:`~firmware_py.safety.transmit` -- the transmit allow-list, derived from the DBC's senders.
+
+Every window and timeout is a duration on the monotonic clock (``now_ns``), never a cycle count.
 """
 from firmware_py.safety.limiter import TorqueLimiter, is_mirrored, mirror
 from firmware_py.safety.monitor import DEGRADING, Monitor
 from firmware_py.safety.rx import Diagnostics, RxCheck, RxState, rx_checks
+from firmware_py.safety.torque_check import TorqueHistory, torque_plausible
 from firmware_py.safety.transmit import ALLOWED_TX_IDS, tx_allowed
 
-__all__ = ["ALLOWED_TX_IDS", "DEGRADING", "Diagnostics", "Monitor", "RxCheck", "RxState", "TorqueLimiter",
-           "is_mirrored", "mirror", "rx_checks", "tx_allowed"]
+__all__ = ["ALLOWED_TX_IDS", "DEGRADING", "Diagnostics", "Monitor", "RxCheck", "RxState", "TorqueHistory", "TorqueLimiter",
+           "is_mirrored", "mirror", "rx_checks", "torque_plausible", "tx_allowed"]

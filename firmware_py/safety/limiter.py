@@ -1,10 +1,16 @@
 """Torque limiting: every limit acts on one axle's per-motor torque; the other axle is its mirror.
 
 Invariants (per motor torque T, front motors = T, rear motors = -T, exactly):
-``|T| <= torque_peak_nm`` always; ``|T[n] - T[n-1]| <= max_torque_rate * period``;
-``|T| <= max(soft_limit, |T[n-1]| - rate * period)`` where the soft limit is the smaller of the
-thermal limit and the inverters' reported available torque: a limit that drops faster than the
-rate limit is approached at the rate limit (the inverter enforces its own TqAvail meanwhile).
+``|T| <= torque_peak_nm`` always; the rate limit is in time, ``|T[n] - T[n-1]| <= rate * min(dt, period)``
+with ``dt`` the time since the previous cycle, so over any window of length W the command moves by at
+most ``rate * W`` plus one period's step, however fast cycles come (a burst of frames runs many cycles
+in one period); ``|T| <= max(soft_limit, |T[n-1]| - rate * min(dt, period))`` where the soft limit is the
+smaller of the thermal limit and the inverters' reported available torque: a limit that drops faster
+than the rate limit is approached at the rate limit (the inverter enforces its own TqAvail meanwhile).
+
+A cycle that comes more than ``stall_s`` after the previous one (the process was stopped or starved)
+starts again from 0 Nm: the inverters dropped the old request when it timed out, so ramping down from
+it would re-apply torque computed from data as old as the stall.
 """
 from __future__ import annotations
 
@@ -30,14 +36,15 @@ class TorqueLimiter:
     integrate the I^2t budget with the command actually sent.
     """
 
-    __slots__ = ("peak_nm", "cont_nm", "rate_nm_per_step", "budget_nm2s", "recover_nm2s",
+    __slots__ = ("peak_nm", "cont_nm", "rate_nm_per_s", "budget_nm2s", "recover_nm2s", "stall_s",
                  "max_dt_s", "energy_nm2s", "derated", "torque_nm", "soft_limit_nm", "period_s")
 
-    def __init__(self, limits: LimitsCal, period_s: float) -> None:
+    def __init__(self, limits: LimitsCal, period_s: float, stall_s: float) -> None:
         self.peak_nm = limits.torque_peak_nm
         self.cont_nm = limits.torque_cont_nm
         self.period_s = period_s
-        self.rate_nm_per_step = limits.max_torque_rate_nm_per_s * period_s
+        self.stall_s = stall_s
+        self.rate_nm_per_s = limits.max_torque_rate_nm_per_s
         self.budget_nm2s = limits.thermal_budget_nm2s
         self.recover_nm2s = limits.thermal_recover_fraction * self.budget_nm2s
         # A stalled loop must not integrate a huge dt in one go (the budget is about heat).
@@ -49,9 +56,15 @@ class TorqueLimiter:
 
     def step(self, request_nm: float, permitted: bool, avail_nm: float, dt_s: float) -> float:
         """New per-motor front torque (Nm) for a request, permission and the inverters'
-        available torque (Nm; NaN = unknown); ``dt_s`` is the elapsed time for the thermal
-        integrator. Never raises."""
+        available torque (Nm; NaN = unknown); ``dt_s`` is the time since the previous cycle (rate limit,
+        stall reset, thermal integrator). Never raises."""
         peak = self.peak_nm
+        if dt_s > self.stall_s:  # also False for NaN
+            self.torque_nm = 0.0
+        # the step this cycle may take: rate * elapsed time, at most one period's (a negative or NaN
+        # dt -- a clock that went backwards -- allows no step at all)
+        span = dt_s if dt_s < self.period_s else self.period_s
+        step = self.rate_nm_per_s * span if span > 0.0 else 0.0
         if not permitted or not (-1e12 < request_nm < 1e12):  # False for NaN and inf
             request_nm = 0.0
         soft = self.cont_nm if self.derated else peak
@@ -63,7 +76,6 @@ class TorqueLimiter:
         elif request_nm < -soft:
             request_nm = -soft
         prev = self.torque_nm
-        step = self.rate_nm_per_step
         if request_nm > prev + step:
             request_nm = prev + step
         elif request_nm < prev - step:

@@ -10,26 +10,33 @@ available torque; then the fault bits and the state machine (RB_Status_State)::
 * INIT: not every source (RB_IMU, ESC_VehSpeed, the four INV_xx_Status) has delivered an
   accepted frame yet. Zero torque, Enable = 0. Faults are reported but do not latch here, except
   (c) below: an IMU reporting Status = FAULT.
-* STANDBY: all sources seen, not yet armed: needs ``recovery_good_frames`` consecutive cycles
-  that each carry a good RB_IMU frame with no degrading condition (speed high enough, ...).
+* STANDBY: all sources seen, not yet armed: needs ``recovery_ms`` of clean data (every cycle since
+  the last degrading condition clean, good RB_IMU samples arriving within the IMU timeout).
 * ACTIVE: the only state with permission to actuate.
-* DEGRADED (recoverable): any *degrading* fault bit is set (b0..b7). The torque command ramps
-  to zero at the torque rate limit, then Enable = 0. Back to ACTIVE after
-  ``recovery_good_frames`` consecutive good cycles; that also clears the sticky bits.
+* DEGRADED (recoverable): any *degrading* fault bit is set (b0..b7, b11, b12). The torque command
+  ramps to zero at the torque rate limit, then Enable = 0 (a foreign sender on our IDs drops it to
+  zero at once). Back to ACTIVE after ``recovery_ms`` of clean data; that also clears the sticky bits.
 * FAULT (latched until the controller restarts): entered from STANDBY/ACTIVE/DEGRADED when
-  (a) a degrading data fault (E2E, range/SNA, frozen, inverter state FAULT: not "speed low" and
-  not a timeout) stays set (sticky, i.e. not yet cleared by a recovery) for ``fault_latch_cycles``
-  consecutive cycles (a peer that keeps talking nonsense), or (b) ``max_consecutive_overruns``
-  consecutive overrun cycles occur; and from any state (INIT included) when (c) the IMU reports
-  Status = FAULT. Torque ramps to zero.
+  (a) a degrading data fault (E2E, range/SNA/jerk, frozen, inverter state FAULT, foreign sender,
+  torque mismatch: not "speed low" and never a timeout) stays set (sticky, i.e. not yet cleared by a
+  recovery) for ``fault_latch_ms`` (a peer that keeps talking nonsense), or (b) overruns come back to
+  back for ``overrun_latch_ms``; and from any state (INIT included) when (c) the IMU reports
+  Status = FAULT. Torque ramps to zero. Silence is never bad data: a source that times out stops
+  counting towards (a), whatever its last frame said (an inverter whose last status was FAULT and
+  that then falls silent is a timeout, not a FAULT that goes on).
+
+Every window is a duration on the monotonic clock (``now_ns``), never a count of cycles: a burst of
+frames runs many cycles in one period and shortens none of them.
 * An IMU frame with Status = INIT keeps the source alive but carries no usable sample (no
   fault bit, no good cycle). Repeated alive counters are stale data (see the receive checks).
 
 Fault bits (RB_Status_Faults, :class:`rideblend_dbc.enums.ControllerFault`): degrading b0 IMU
 timeout, b1 IMU E2E (CRC or counter), b2 IMU range/SNA/NaN/bad status, b3 IMU frozen, b4 speed
-timeout, b5 speed E2E, b6 speed low, b7 inverter (state FAULT, E2E, or status timeout); warnings
-only (no state change) b8 overrun (within the last recovery window), b9 thermal derating active,
-b10 calibration (estimator input outside the calibrated table, value clamped).
+timeout, b5 speed E2E, b6 speed low, b7 inverter (state FAULT, E2E, or status timeout), b11 foreign
+sender (a frame on an ID only the controller transmits, that it did not send), b12 torque mismatch
+(an inverter's TqActual outside what was requested of it, :mod:`firmware_py.safety.torque_check`);
+warnings only (no state change) b8 overrun (within the last recovery window), b9 thermal derating
+active, b10 calibration (estimator input outside the calibrated table, value clamped).
 
 Pure (no I/O, clock or logging) and allocation-free per cycle.
 """
@@ -39,6 +46,8 @@ import math
 
 from firmware_py.calibration import Calibration, MonitorCal
 from firmware_py.safety.rx import ACCEPT, BAD, STALE, Diagnostics, RxState, rx_checks
+from firmware_py.safety.torque_check import TorqueHistory
+from rideblend_dbc import e2e
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.enums import WHEELS, ControllerFault, ControllerState, ImuStatus, InverterState
 
@@ -55,10 +64,12 @@ F_INVERTER = _F.INVERTER.value
 F_OVERRUN = _F.OVERRUN.value
 F_THERMAL = _F.THERMAL.value
 F_CALIBRATION = _F.CALIBRATION.value
+F_TX_CONFLICT = _F.TX_CONFLICT.value
+F_TORQUE_MISMATCH = _F.TORQUE_MISMATCH.value
 
-#: Bits that withdraw permission to actuate (ACTIVE -> DEGRADED): b0-b7.
+#: Bits that withdraw permission to actuate (ACTIVE -> DEGRADED): b0-b7, b11, b12.
 DEGRADING = (_F.IMU_TIMEOUT | _F.IMU_E2E | _F.IMU_RANGE | _F.IMU_FROZEN | _F.SPEED_TIMEOUT | _F.SPEED_E2E
-             | _F.SPEED_LOW | _F.INVERTER).value
+             | _F.SPEED_LOW | _F.INVERTER | _F.TX_CONFLICT | _F.TORQUE_MISMATCH).value
 
 _IMU_OK = ImuStatus.OK.value
 _IMU_INIT = ImuStatus.INIT.value
@@ -68,38 +79,64 @@ _INV_FAULT = InverterState.FAULT
 _INV_STATES = tuple(s.value for s in InverterState)
 
 
+def _ns(ms: float) -> int:
+    return int(round(ms * 1e6))
+
+
 class Monitor:
     """Input checks, fault bits and the INIT/STANDBY/ACTIVE/DEGRADED/FAULT state machine.
 
-    :meth:`update` consumes one cycle of :class:`firmware_py.core.Inputs` and sets
+    :meth:`update` consumes one cycle of :class:`firmware_py.core.Inputs` at ``now_ns`` and sets
     ``imu_good`` (a new, fully valid IMU sample is in ``zb_ddot_mps2``), ``speed_mps``
     (NaN until a valid frame), ``avail_nm`` (min TqAvail of the inverters), ``state``,
-    ``faults`` and ``permitted``.
+    ``faults``, ``permitted`` and ``drop_torque`` (stop requesting torque at once, no ramp).
+    The core records every front torque request in :attr:`history` for the torque check.
     """
 
     __slots__ = (
         "cal", "diag", "rx", "rx_imu", "rx_speed", "rx_inv", "state", "faults", "permitted", "latch_reason",
-        "imu_good", "zb_ddot_mps2", "frozen_run", "frozen_value",
+        "imu_good", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
+        "prev_sample_counter", "jerk_max_step_mps2",
         "speed_mps", "speed_low", "speed_lo_mps", "speed_hi_mps",
-        "inv_state", "inv_avail_nm", "avail_nm",
-        "good_run", "latch_run", "latch_sticky", "overrun_run", "overrun_hold",
+        "inv_state", "inv_avail_nm", "avail_nm", "history", "mismatch_since_ns", "mismatch_active", "inv_sign",
+        "started", "period_ns", "clean_since_ns", "latch_clean_ns", "overrun_clean_ns", "last_overrun_ns",
+        "drop_torque", "latch_sticky", "last_latch_ns", "forget_ns",
+        "recovery_ns", "fault_latch_ns", "overrun_latch_ns", "frozen_ns", "imu_timeout_ns",
+        "mismatch_window_ns", "mismatch_ns", "mismatch_tol_nm",
     )
 
     def __init__(self, cal: Calibration) -> None:
-        self.cal: MonitorCal = cal.monitor
+        m = self.cal = cal.monitor
         self.diag = Diagnostics()
-        self.rx = tuple(RxState(c, self.diag) for c in rx_checks(cal.monitor))
+        self.rx = tuple(RxState(c, self.diag) for c in rx_checks(m))
         by_msg = {rx.check.msg: rx for rx in self.rx}
         self.rx_imu, self.rx_speed = by_msg["RB_IMU"], by_msg["ESC_VehSpeed"]
         self.rx_inv = tuple(by_msg[f"INV_{w}_Status"] for w in WHEELS)  # in Inputs' inverter order
+        # front motors are asked the front torque, rear motors its negation (the mirror)
+        self.inv_sign = tuple(1.0 if w[0] == "F" else -1.0 for w in WHEELS)
+        self.period_ns = int(round(cal.control.period_ms * 1e6))
+        self.recovery_ns = _ns(m.recovery_ms)
+        self.fault_latch_ns = _ns(m.fault_latch_ms)
+        self.overrun_latch_ns = _ns(m.overrun_latch_ms)
+        self.frozen_ns = _ns(m.frozen_ms)
+        self.imu_timeout_ns = _ns(m.imu_timeout_ms)
+        # the largest change between two consecutive samples (one sample period apart)
+        self.jerk_max_step_mps2 = m.zb_ddot_jerk_max_mps3 * cal.control.period_s
+        self.mismatch_window_ns = _ns(m.torque_mismatch_window_ms)
+        self.mismatch_ns = _ns(m.torque_mismatch_ms)
+        self.mismatch_tol_nm = m.torque_mismatch_tol_nm
         self.state = INIT
         self.faults = 0
         self.permitted = False
+        self.drop_torque = False
         self.latch_reason = ""
         self.imu_good = False
         self.zb_ddot_mps2 = 0.0
-        self.frozen_run = 0
         self.frozen_value = math.nan
+        self.frozen_since_ns = 0
+        self.prev_sample_ns: int | None = None
+        self.prev_sample = 0.0
+        self.prev_sample_counter = 0
         self.speed_mps = math.nan
         self.speed_low = True
         speed = default_codec().signal("ESC_VehSpeed_Speed")
@@ -107,20 +144,31 @@ class Monitor:
         self.inv_state = [InverterState.OFF] * N_INVERTERS
         self.inv_avail_nm = [0.0] * N_INVERTERS
         self.avail_nm = math.nan
-        self.good_run = 0
-        self.latch_run = 0
+        self.history = TorqueHistory()
+        self.mismatch_since_ns: list[int | None] = [None] * N_INVERTERS
+        self.mismatch_active = [False] * N_INVERTERS
+        self.started = False
+        # the last cycle with a degrading condition / a latching condition / an overrun-free cycle
+        self.clean_since_ns = 0
+        self.latch_clean_ns = 0
+        self.overrun_clean_ns = 0
+        self.last_overrun_ns: int | None = None
         self.latch_sticky = 0
-        self.overrun_run = 0
-        self.overrun_hold = 0
+        self.last_latch_ns = 0
+        # bad data not heard again for longer than the longest receive timeout is forgotten: its
+        # source has gone silent (a timeout), and silence never latches
+        self.forget_ns = max(_ns(m.imu_timeout_ms), _ns(m.speed_timeout_ms), _ns(m.inverter_timeout_ms))
 
     # -- what the sources say ----------------------------------------------------------------
-    def _imu(self, inp) -> int:
+    def _imu(self, inp, now_ns: int) -> int:
         """Checks a new IMU frame; returns 0 for a good sample, -1 for no usable sample, else the
         content bits it violates."""
         rx = self.rx_imu
-        if rx.receive(inp.imu_e2e_ok, inp.imu_counter) != ACCEPT:
-            return -1  # stale or E2E-bad: the receive check set the E2E bit where due
-        rx.refresh()
+        verdict = rx.receive(inp.imu_e2e_ok, inp.imu_counter, now_ns)
+        if verdict != ACCEPT:
+            # an E2E-bad frame is live bad data (the receive check set the E2E bit); a repeat is stale
+            return rx.e2e_bit if verdict == BAD else -1
+        rx.refresh(now_ns)
         cal = self.cal
         diag = self.diag
         status = inp.imu_status
@@ -140,44 +188,67 @@ class Monitor:
                 diag.range += 1
                 return F_IMU_RANGE
             return -1  # sensor still initialising: alive, but no usable sample
+        # rate of change since the previous sample, in the sensor's time: the alive counter says how
+        # many sample periods lie between them (transport jitter and bursts change nothing)
+        prev_t = self.prev_sample_ns
+        prev_x = self.prev_sample
+        prev_c = self.prev_sample_counter
+        self.prev_sample_ns = now_ns
+        self.prev_sample = x
+        self.prev_sample_counter = inp.imu_counter
+        if prev_t is not None and now_ns - prev_t <= self.imu_timeout_ns:
+            periods = (inp.imu_counter - prev_c) % e2e.COUNTER_MODULO  # 1 .. counter_max_jump here
+            dx = x - prev_x if x >= prev_x else prev_x - x
+            if dx > self.jerk_max_step_mps2 * periods:
+                diag.range += 1
+                return F_IMU_RANGE
         if x == self.frozen_value:
-            self.frozen_run += 1
-            if self.frozen_run >= cal.frozen_frames:
+            if now_ns - self.frozen_since_ns >= self.frozen_ns:
                 diag.frozen += 1
                 return F_IMU_FROZEN
         else:
             self.frozen_value = x
-            self.frozen_run = 1
+            # unchanged since the previous sample (the last one that still had another value)
+            self.frozen_since_ns = prev_t if prev_t is not None else now_ns - self.period_ns
         self.zb_ddot_mps2 = x
         return 0
 
-    def _speed(self, inp) -> None:
+    def _speed(self, inp, now_ns: int) -> int:
+        """Takes a new ESC_VehSpeed frame; returns the latching bits it raises (an E2E-bad frame)."""
         rx = self.rx_speed
-        if rx.receive(inp.speed_e2e_ok, inp.speed_counter) != ACCEPT:
-            return
+        verdict = rx.receive(inp.speed_e2e_ok, inp.speed_counter, now_ns)
+        if verdict != ACCEPT:
+            return rx.e2e_bit if verdict == BAD else 0
         v = inp.speed_mps
         if v != v:
             self.diag.sna += 1
-            return  # ESC says "not available": like a missing frame
+            return 0  # ESC says "not available": like a missing frame
         if not self.speed_lo_mps <= v <= self.speed_hi_mps:
             self.diag.range += 1
-            return
+            return 0
         self.speed_mps = v
-        rx.refresh()
+        rx.refresh(now_ns)
         cal = self.cal
         if v < cal.speed_min_mps:
             self.speed_low = True
         elif v >= cal.speed_min_mps + cal.speed_hysteresis_mps:
             self.speed_low = False
+        return 0
 
-    def _inverters(self, inp) -> bool:
-        """Takes the new INV_xx_Status frames; returns True if an inverter reports FAULT."""
+    def _inverters(self, inp, now_ns: int) -> int:
+        """Takes the new INV_xx_Status frames; returns the latching bits they raise (state FAULT of a live
+        inverter, an E2E-bad frame, a torque mismatch). An inverter that has timed out raises none for
+        what it said before: silence is a timeout."""
         avail = math.inf
-        fault = False
+        bits = 0
         inv_state = self.inv_state
+        hist = self.history
         for i, rx in enumerate(self.rx_inv):
-            if inp.inv_new[i] and rx.receive(inp.inv_e2e_ok[i], inp.inv_counter[i]) == ACCEPT:
-                rx.refresh()
+            verdict = rx.receive(inp.inv_e2e_ok[i], inp.inv_counter[i], now_ns) if inp.inv_new[i] else STALE
+            if verdict == BAD:
+                bits |= rx.e2e_bit  # an E2E-bad frame is live bad data
+            elif verdict == ACCEPT:
+                rx.refresh(now_ns)
                 st = inp.inv_state[i]
                 inv_state[i] = st if st in _INV_STATES else _INV_FAULT
                 a = inp.inv_tq_avail_nm[i]
@@ -185,99 +256,135 @@ class Monitor:
                     self.diag.sna += 1
                     a = 0.0  # unknown availability from a live inverter: allow nothing
                 self.inv_avail_nm[i] = a
+                # TqActual against what this motor was asked over the window before the frame was sent
+                age = inp.inv_age_ns[i]
+                t_sent = now_ns - (age if age > 0 else 0)
+                lo, hi = hist.range_nm(t_sent - self.mismatch_window_ns, t_sent)
+                if self.inv_sign[i] < 0.0:
+                    lo, hi = -hi, -lo
+                act = inp.inv_tq_actual_nm[i]
+                if self.mismatch_tol_nm + hi >= act >= lo - self.mismatch_tol_nm:  # False for NaN
+                    self.mismatch_since_ns[i] = None
+                    self.mismatch_active[i] = False
+                else:
+                    self.diag.mismatch += 1
+                    since = self.mismatch_since_ns[i]
+                    if since is None:
+                        self.mismatch_since_ns[i] = since = now_ns
+                    if now_ns - since >= self.mismatch_ns:
+                        self.mismatch_active[i] = True
             if rx.seen:
+                if now_ns - rx.last_ns > rx.timeout_ns:
+                    # silent: its last words no longer count (the timeout bit says it is gone)
+                    self.mismatch_since_ns[i] = None
+                    self.mismatch_active[i] = False
+                    continue
                 if inv_state[i] == _INV_FAULT:
-                    fault = True
+                    bits |= F_INVERTER
+                if self.mismatch_active[i]:
+                    bits |= F_TORQUE_MISMATCH
                 a = self.inv_avail_nm[i]
                 if a < avail:
                     avail = a
         self.avail_nm = avail if avail != math.inf else math.nan
-        return fault
+        return bits
 
     # -- per cycle -------------------------------------------------------------------------
-    def update(self, inp, thermal_derated: bool, calibration_warning: bool) -> None:
-        """One cycle of monitoring; sets ``imu_good``, ``state``, ``faults``, ``permitted``."""
-        cal = self.cal
+    def update(self, inp, now_ns: int, thermal_derated: bool, calibration_warning: bool) -> None:
+        """One cycle of monitoring at ``now_ns``; sets ``imu_good``, ``state``, ``faults``, ``permitted``."""
         diag = self.diag
+        if not self.started:
+            self.started = True
+            period = self.period_ns
+            for rx in self.rx:
+                rx.start(now_ns, period)
+            self.clean_since_ns = self.latch_clean_ns = self.overrun_clean_ns = now_ns - period
         # Rejections the shell saw before anything reached the core.
         diag.dlc += inp.rej_dlc
         diag.unknown_id += inp.rej_unknown_id
-        for rx in self.rx:
-            rx.age += 1  # one more cycle since each source's last valid frame
+        diag.stale += inp.rej_stale
+        diag.frame_kind += inp.rej_frame_kind
+        diag.foreign += inp.rej_foreign
 
         # what may latch FAULT: data faults of a peer that talks, never silence (timeouts)
         latch_now = 0
         self.imu_good = False
         if inp.imu_new:
-            r = self._imu(inp)
+            r = self._imu(inp, now_ns)
             if r == 0:
                 self.imu_good = True
             elif r > 0:
                 latch_now = r
         if inp.speed_new:
-            self._speed(inp)
-        if self._inverters(inp):
-            latch_now |= F_INVERTER
+            latch_now |= self._speed(inp, now_ns)
+        latch_now |= self._inverters(inp, now_ns)
+        # someone else sends on an ID only we transmit: stop requesting torque at once
+        self.drop_torque = inp.rej_foreign > 0
+        if self.drop_torque:
+            latch_now |= F_TX_CONFLICT
         all_seen = True
         now = 0
         for rx in self.rx:
             if not rx.seen:
                 all_seen = False
-            if rx.timed_out():
+            if rx.timed_out(now_ns):
                 now |= rx.timeout_bit
-            if rx.bad:
+            elif rx.bad:  # an E2E error of a source that is still talking
                 latch_now |= rx.e2e_bit
         now |= latch_now
         if self.speed_low:
             now |= F_SPEED_LOW
 
-        # Overruns: a warning, latching only when they come back to back.
+        # Overruns: a warning, latching only when they come back to back for overrun_latch_ms.
+        overrun_latched = False
         if inp.overrun:
-            self.overrun_run += 1
-            self.overrun_hold = cal.recovery_good_frames
+            self.last_overrun_ns = now_ns
+            overrun_latched = now_ns - self.overrun_clean_ns >= self.overrun_latch_ns
         else:
-            self.overrun_run = 0
-            if self.overrun_hold > 0:
-                self.overrun_hold -= 1
+            self.overrun_clean_ns = now_ns
         warn = 0
-        if self.overrun_hold > 0:
+        if self.last_overrun_ns is not None and now_ns - self.last_overrun_ns < self.recovery_ns:
             warn |= F_OVERRUN
         if thermal_derated:
             warn |= F_THERMAL
         if calibration_warning:
             warn |= F_CALIBRATION
 
-        # Sticky degrading bits: set by any violation, cleared by N consecutive good cycles.
+        # Sticky degrading bits: set by any violation, cleared by recovery_ms of clean data.
         sticky = (self.faults | now) & DEGRADING
         latch_sticky = self.latch_sticky | latch_now
+        if latch_now:
+            self.last_latch_ns = now_ns
+        elif latch_sticky and now_ns - self.last_latch_ns > self.forget_ns:
+            latch_sticky = 0  # its source stopped talking: a timeout now, not bad data that goes on
+        recovered = False
         if now & DEGRADING:
-            self.good_run = 0
-        elif self.imu_good:
-            self.good_run += 1
-            if self.good_run >= cal.recovery_good_frames:
-                sticky = 0
-                latch_sticky = 0
+            self.clean_since_ns = now_ns
+        elif now_ns - self.clean_since_ns >= self.recovery_ns:
+            recovered = True
+            sticky = 0
+            latch_sticky = 0
         self.faults = sticky | warn
         self.latch_sticky = latch_sticky
 
         state = self.state
         if state != FAULT and state != INIT:
             if latch_sticky:
-                self.latch_run += 1
-                if self.latch_run >= cal.fault_latch_cycles:
+                if now_ns - self.latch_clean_ns >= self.fault_latch_ns:
                     state = FAULT
                     self.latch_reason = f"fault bits 0x{latch_sticky:03x} persisted"
             else:
-                self.latch_run = 0
-            if self.overrun_run >= cal.max_consecutive_overruns:
+                self.latch_clean_ns = now_ns
+            if overrun_latched:
                 state = FAULT
                 self.latch_reason = "consecutive overruns"
+        else:
+            self.latch_clean_ns = now_ns
         if state == INIT:
             if all_seen:
                 state = STANDBY
-                self.good_run = 0 if now & DEGRADING else self.good_run
         elif state == STANDBY or state == DEGRADED:
-            if sticky == 0 and self.good_run >= cal.recovery_good_frames:
+            if sticky == 0 and recovered:
                 state = ACTIVE
         elif state == ACTIVE:
             if sticky:

@@ -57,7 +57,7 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
     cont_n, peak_n = axle_force_limits_n(load_vehicle_params())
     # a torque request more than an IMU timeout after an IMU frame does not answer it
     cal = load_calibration(cfg.calibration).with_overrides(period_ms=cfg.period_ms)
-    latency_match_s = cal.monitor.imu_timeout_cycles * cal.control.period_s
+    latency_match_s = cal.monitor.imu_timeout_ms * 1e-3
     data: dict = {}
     report: dict = {
         "road_k": cfg.road_k, "speed_mps": cfg.speed_mps, "seconds": cfg.seconds, "mode": cfg.mode, "bus": bus_desc,
