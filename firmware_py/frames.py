@@ -57,16 +57,6 @@ class FrameReader:
         if fid in self._own_ids and msg.is_rx:
             inp.rej_foreign += 1
             return False
-        age_ns = 0
-        if now_wall_s is not None:
-            limit = self._max_age_s.get(fid)
-            if limit is not None and msg.timestamp > 0.0:  # 0.0: python-can's "no timestamp"
-                age_s = now_wall_s - msg.timestamp
-                if age_s > limit:  # (False for a NaN timestamp)
-                    inp.rej_stale += 1
-                    return False
-                if age_s > 0.0:
-                    age_ns = int(age_s * 1e9)
         d = self.codec.decode(fid, msg.data)
         fault = d.fault
         if fault is DecodeFault.UNKNOWN_ID:
@@ -75,6 +65,17 @@ class FrameReader:
         if fault is DecodeFault.DLC:
             inp.rej_dlc += 1
             return False
+        age_ns = 0
+        if now_wall_s is not None:
+            # (after the format checks: a malformed frame is counted as malformed, however old)
+            limit = self._max_age_s.get(fid)
+            if limit is not None and msg.timestamp > 0.0:  # 0.0: python-can's "no timestamp"
+                age_s = now_wall_s - msg.timestamp
+                if age_s > limit:  # (False for a NaN timestamp)
+                    inp.rej_stale += 1
+                    return False
+                if age_s > 0.0:
+                    age_ns = int(age_s * 1e9)
         name = d.name
         sig = d.signals
         e2e_ok = bool(d.e2e_ok)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import can
 import pytest
@@ -359,3 +360,97 @@ def test_the_trigger_default_is_one_constant_for_the_class_and_the_cli():
     assert DEFAULT_TRIGGER in TRIGGERS
     assert inspect.signature(Runner).parameters["trigger"].default == DEFAULT_TRIGGER
     assert cli.build_parser().parse_args(["controller"]).trigger == DEFAULT_TRIGGER
+
+
+class ScriptedPlant:
+    """A bus whose plant side is simulated on the fake clock: RB_IMU every 2 ms (speed every 10 ms,
+    inverter status every 20 ms reporting the torque last requested of each motor), each frame stamped
+    with the wall-clock time it was put on the bus. ``stall(at_ns, for_ns)``: the controller process is
+    stopped from ``at_ns`` for ``for_ns`` (the plant keeps sending; the backlog waits in the queue)."""
+
+    WALL0_S = 1_700_000_000.0
+
+    def __init__(self, clock, t_end_ns: int) -> None:
+        from rideblend_dbc.codec import Codec
+
+        self.clock = clock
+        self.codec = Codec()
+        self.t0 = clock.t
+        self.t_end = t_end_ns
+        self.n = 0  # plant frames generated so far (by period)
+        self.queue: list[tuple[int, can.Message]] = []
+        self.front_nm = 0.0
+        self.sent: list[tuple[int, dict]] = []  # (time, RB_TorqueReq_F signals)
+        self._stall: tuple[int, int] | None = None
+
+    def wall_s(self) -> float:
+        return self.WALL0_S + (self.clock.t - self.t0) * 1e-9
+
+    def stall(self, at_ns: int, for_ns: int) -> None:
+        self._stall = (at_ns, for_ns)
+
+    def _generate_until(self, t_ns: int) -> None:
+        while self.t0 + self.n * 2_000_000 <= min(t_ns, self.t_end):
+            t = self.t0 + self.n * 2_000_000
+            ts = self.WALL0_S + (t - self.t0) * 1e-9
+            frames = []
+            if self.n % 5 == 0:
+                frames.append(("ESC_VehSpeed", {"ESC_VehSpeed_Speed": 30.0}))
+            if self.n % 10 == 0:
+                for w in ("FL", "FR", "RL", "RR"):
+                    m = f"INV_{w}_Status"
+                    act = self.front_nm if w[0] == "F" else -self.front_nm
+                    frames.append((m, {f"{m}_State": 2, f"{m}_TqActual": act, f"{m}_TqAvail": 1500.0,
+                                       f"{m}_Temp": 40.0, f"{m}_Faults": 0}))
+            frames.append(("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": -2.0 + 0.01 * math.sin(self.n),
+                                      "RB_IMU_PitchRate": 0.0}))
+            for name, sig in frames:
+                self.queue.append((t, can.Message(arbitration_id=self.codec.spec(name).frame_id, timestamp=ts,
+                                                  data=self.codec.encode(name, sig), is_extended_id=False)))
+            self.n += 1
+
+    def recv(self, timeout=None):
+        clock = self.clock
+        if self._stall and clock.t >= self._stall[0]:
+            clock.t += self._stall[1]  # SIGSTOP ... SIGCONT: time passed, the queue filled up
+            self._stall = None
+        limit = clock.t + int(round((timeout or 0) * 1e9))
+        self._generate_until(limit)
+        if self.queue and self.queue[0][0] <= limit:
+            t, msg = self.queue.pop(0)
+            clock.t = max(clock.t, t)
+            return msg
+        clock.t = limit
+        return None
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id == 0x0B0:
+            s = CODEC.decode(msg.arbitration_id, msg.data).signals
+            self.front_nm = s["RB_TorqueReq_F_Left"]
+            self.sent.append((self.clock.t, s))
+
+
+def test_after_a_stall_the_backlog_is_discarded_and_nothing_is_enabled_before_the_recovery_window():
+    # The issue: SIGSTOP the controller 0.5 s, SIGCONT: it was still ACTIVE and within 3.5 ms sent 8
+    # Enable=1 frames (up to -515 Nm) computed from IMU samples 0.48-0.50 s old.
+    clock = FakeClock()
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    plant = ScriptedPlant(clock, t_end_ns=clock.t + 2_000_000_000)
+    stall_at = clock.t + 1_000_000_000
+    plant.stall(stall_at, 500_000_000)
+    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+        r.run(duration_s=1.9)
+        snap = r.snapshot()
+    before = [(t, s) for t, s in plant.sent if t < stall_at]
+    after = [(t, s) for t, s in plant.sent if t >= stall_at + 500_000_000]
+    assert before[-1][1]["RB_TorqueReq_F_Enable"] == 1 and abs(before[-1][1]["RB_TorqueReq_F_Left"]) > 100.0
+    # the first request after SIGCONT already says Enable = 0, zero torque: the timeout came first
+    t_first, first = after[0]
+    assert first["RB_TorqueReq_F_Enable"] == 0 and first["RB_TorqueReq_F_Left"] == 0.0
+    # the backlog (frames 0.5 s old) was discarded, not replayed
+    assert snap["RB_DiagRejects3_Stale"] >= 200
+    enabled = [t for t, s in after if s["RB_TorqueReq_F_Enable"] == 1]
+    assert enabled, "it never re-armed on fresh data"
+    # re-armed only after the full recovery window of fresh data
+    assert enabled[0] - t_first >= cal.monitor.recovery_ms * 1e6
+    assert all(s["RB_TorqueReq_F_Left"] == 0.0 for t, s in after if t < enabled[0])

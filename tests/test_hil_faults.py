@@ -141,9 +141,9 @@ class Monitor:
         return True
 
     def rejects(self, start: int = 0) -> dict[str, int]:
-        """Latest RB_DiagRejects + RB_DiagRejects2 counters (short names: Crc, Dlc, ...)."""
+        """Latest RB_DiagRejects, RB_DiagRejects2 and RB_DiagRejects3 counters (short names: Crc, Dlc, ...)."""
         out: dict[str, int] = {}
-        for name in ("RB_DiagRejects", "RB_DiagRejects2"):
+        for name in ("RB_DiagRejects", "RB_DiagRejects2", "RB_DiagRejects3"):
             f = self.last(name, start)
             if f is not None:
                 out.update({k.split("_", 2)[-1]: int(v) for k, v in f.signals.items()})
@@ -481,7 +481,7 @@ def _bad_crc(data: bytes) -> bytes:
 def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     s, m = system, system.monitor
     inj = Injector(m)
-    id_imu, id_f, id_r = IDS["RB_IMU"], IDS["RB_TorqueReq_F"], IDS["RB_TorqueReq_R"]
+    id_imu, id_f = IDS["RB_IMU"], IDS["RB_TorqueReq_F"]
     zb_max = CAL.monitor.zb_ddot_max_mps2
     # Clean reference: the torque level of this road and gain before anything is injected.
     clean = m.mark()
@@ -567,16 +567,14 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
             inj.send(kind, id_f, build(_next_frame(s, "RB_TorqueReq_F")))
     s.wait_active(rearm_s, m.mark())
 
-    # Flood: as fast as this process can send (far above a real 500 kbit/s bus), three kinds.
+    # Flood: as fast as this process can send (far above a real 500 kbit/s bus), two kinds. (A flood
+    # on the controller's own IDs is another sender: tests/test_attacks.py.)
     n_flood = 3000
     pre = m.rejects()
-    bad_r = _bad_crc(inj.good("RB_TorqueReq_R", {"RB_TorqueReq_R_Enable": 0, "RB_TorqueReq_R_Left": 0.0,
-                                                 "RB_TorqueReq_R_Right": 0.0}, 0))
     t_flood = time.monotonic()
     for _ in range(n_flood):
         inj.send("flood_unknown_id", 0x7E0, bytes(8))
         inj.send("flood_imu_dlc", id_imu, bytes(8))
-        inj.send("flood_req_r_bad_crc", id_r, bad_r)
     flood_s = time.monotonic() - t_flood
     # unknown IDs and DLC errors are counted by the shell, per frame: exact
     m.wait_until(lambda: m.rejects()["UnknownId"] - pre["UnknownId"] >= n_flood
@@ -612,13 +610,13 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     summary = s.stop_plant_summary()
     rej = summary["rejected"]
     # two inverters judge every front (or rear) frame
-    assert rej["crc"] == 2 * n_each + 2 * n_flood
+    assert rej["crc"] == 2 * n_each
     assert rej["dlc"] == 2 * n_each
     assert rej["range"] == 2 * n_each
     assert rej["sna"] == 2 * n_each
     assert rej["counter"] >= 2 * n_each  # the replays (+ resynchronisation after the SNA frames)
     print(f"controller rejects per kind (sent {n_each} each): {observed}; totals {dict(end)} (before {dict(base)})")
-    print(f"flood: {3 * n_flood} frames in {flood_s:.3f} s ({3 * n_flood / flood_s:.0f} frames/s), counted "
+    print(f"flood: {2 * n_flood} frames in {flood_s:.3f} s ({2 * n_flood / flood_s:.0f} frames/s), counted "
           f"{counted_s:.3f} s after its start, ACTIVE {waited:.3f} s later; plant rejected {rej}, "
           f"deadline misses {summary['deadline_misses']}")
     print(f"torque: clean max request {clean_req_nm:.1f} Nm / actual {clean_act_nm:.1f} Nm; during injection "

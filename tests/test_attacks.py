@@ -1,0 +1,178 @@
+"""Attacks between processes (``-m hil``): what issue 8 reproduced against the real processes.
+
+Each test runs the embedded bus (a broker in this process), a realtime plant and a controller as
+separate processes, watched by a monitor connection, and attacks them as an adversary would: a
+controller stopped for half a second (SIGSTOP/SIGCONT), a fourth node sending on the controller's IDs,
+the bus itself killed and restarted. Every bound comes from the calibration and the plant configuration
+plus the scheduling slack stated in tests/test_hil_faults.py (SCHED_SLACK_S).
+"""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import can
+import pytest
+
+from rideblend_dbc.codec import Codec
+from rideblend_dbc.enums import ControllerFault
+from rideblend_vbus import Broker
+from test_hil_faults import (ACTIVE, CAL, FAULT, IDS, INV_NAMES, SCHED_SLACK_S, START_TIMEOUT_S, System,
+                             torque_requests)
+
+pytestmark = pytest.mark.hil
+
+RECOVERY_S = CAL.monitor.recovery_ms * 1e-3
+LATCH_S = CAL.monitor.fault_latch_ms * 1e-3
+STATUS_PERIOD_S = 0.020  # RB_Status cycle (DBC)
+
+
+@pytest.fixture
+def system(tmp_path):
+    with System(tmp_path) as s:
+        s.start_controller()
+        s.start_plant()
+        s.wait_active(START_TIMEOUT_S)
+        yield s
+
+
+def _wait_torque(s: System) -> None:
+    m = s.monitor
+    mark = m.mark()
+    m.wait_until(lambda: any(v >= 1.0 for _, v in torque_requests(m.frames(mark))) and m.state() == ACTIVE,
+                 5.0, s.group, "a nonzero torque request while ACTIVE")
+
+
+def _requests_f(frames):
+    return [(f.t_s, f.signals) for f in frames if f.ok and f.name == "RB_TorqueReq_F"]
+
+
+def test_a_controller_stopped_for_half_a_second_never_acts_on_stale_data(system):
+    # The issue: after SIGSTOP 0.5 s / SIGCONT the controller was still ACTIVE and within 3.5 ms sent
+    # 8 Enable=1 frames computed from IMU samples 0.48-0.50 s old, which the inverters accepted.
+    s, m = system, system.monitor
+    _wait_torque(s)
+    stale_before = m.rejects().get("Stale", 0)
+    t_stop = time.time()
+    s.controller.proc.send_signal(signal.SIGSTOP)
+    time.sleep(0.5)  # the attack itself: half a second stopped (the plant keeps sending)
+    s.controller.proc.send_signal(signal.SIGCONT)
+    t_cont = time.time()
+    mark_wait = m.mark()
+    s.wait_active(RECOVERY_S + 1.0 + SCHED_SLACK_S, mark_wait)
+    after = [(t, sig) for t, sig in _requests_f(m.frames()) if t > t_stop]
+    assert after, "the controller sent nothing after SIGCONT"
+    # the first frame after the stop already says Enable = 0 and 0 Nm: it saw the timeout first
+    t_first, first = after[0]
+    assert t_first >= t_cont - SCHED_SLACK_S
+    assert first["RB_TorqueReq_F_Enable"] == 0 and first["RB_TorqueReq_F_Left"] == 0.0, first
+    # no Enable = 1 before the full recovery window of fresh data
+    enabled = [t for t, sig in after if sig["RB_TorqueReq_F_Enable"] == 1]
+    assert enabled and enabled[0] - t_first >= RECOVERY_S - 0.005, (enabled[:1], t_first)
+    # the backlog was discarded (counted), not replayed: at least the IMU frames older than 10 ms
+    m.wait_until(lambda: m.rejects().get("Stale", 0) - stale_before >= 100, 2.0, s.group,
+                 "RB_DiagRejects3_Stale to count the backlog")
+    print(f"first frame {1e3 * (t_first - t_cont):.1f} ms after SIGCONT (Enable 0), re-armed "
+          f"{1e3 * (enabled[0] - t_first):.1f} ms later; stale frames discarded "
+          f"{m.rejects()['Stale'] - stale_before}")
+
+
+class ForeignSender:
+    """A fourth node that sends RB_TorqueReq_F/R as the controller does: valid CRC, the controller's
+    counter + 1, 1500 Nm with the same sign on both axles (a net force: the car would accelerate)."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="rideblend", channel=channel)
+        self.codec = Codec()
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _frame(self, name: str, counter: int) -> can.Message:
+        axle = name[-1]
+        data = self.codec.encode(name, {f"RB_TorqueReq_{axle}_Enable": 1, f"RB_TorqueReq_{axle}_Left": 1500.0,
+                                        f"RB_TorqueReq_{axle}_Right": 1500.0}, counter=counter)
+        return can.Message(arbitration_id=IDS[name], data=data, is_extended_id=False)
+
+    def start(self, monitor) -> None:
+        def run() -> None:
+            seen = monitor.mark()
+            while not self._stop.is_set():
+                frames = monitor.frames(seen)
+                seen += len(frames)
+                for f in frames:  # answer each of the controller's requests with counter + 1
+                    if f.name in ("RB_TorqueReq_F", "RB_TorqueReq_R") and f.counter is not None:
+                        self.bus.send(self._frame(f.name, (f.counter + 1) & 15))
+                        self.sent += 1
+                time.sleep(0.001)
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+    def close(self) -> None:
+        self.stop()
+        self.bus.shutdown()
+
+
+def test_a_fourth_sender_on_the_controllers_ids_is_noticed_and_latches_if_it_goes_on(system):
+    s, m = system, system.monitor
+    _wait_torque(s)
+    foreign = ForeignSender(s.channel)
+    try:
+        foreign_before = m.rejects().get("Foreign", 0)
+        mark = m.mark()
+        t0 = time.time()
+        foreign.start(m)
+        # the controller notices within one RB_Status period (+ slack): b11, DEGRADED, zero request
+        m.wait_until(lambda: (st := m.last("RB_Status", mark)) is not None
+                     and int(st.signals["RB_Status_Faults"]) & ControllerFault.TX_CONFLICT, 2.0, s.group,
+                     "RB_Status to report the tx conflict (b11)")
+        time.sleep(0.3)
+        foreign.stop()
+        frames = m.frames(mark)
+        st = [f for f in frames if f.ok and f.name == "RB_Status"]
+        t_noticed = next(f.t_s for f in st if int(f.signals["RB_Status_Faults"]) & ControllerFault.TX_CONFLICT)
+        assert t_noticed - t0 <= STATUS_PERIOD_S + 0.1 + SCHED_SLACK_S
+        # from the first foreign frame on, the controller's own requests are zero, Enable = 0
+        ours = [(t, sig) for t, sig in _requests_f(frames)]
+        t_foreign = t0 + 0.005  # the first foreign frame follows the controller's next one
+        late = [sig for t, sig in ours if t > t_noticed]
+        assert late and all(sig["RB_TorqueReq_F_Left"] == 0.0 and sig["RB_TorqueReq_F_Enable"] == 0 for sig in late)
+        assert t_foreign  # (documentation: the attack starts within a period of t0)
+        m.wait_until(lambda: m.rejects().get("Foreign", 0) - foreign_before >= foreign.sent // 2, 2.0, s.group,
+                     "RB_DiagRejects3_Foreign to count the foreign frames")
+        # 0.3 s of it (less than the latch window): recoverable, ACTIVE again once it stops
+        s.wait_active(RECOVERY_S + 1.0 + SCHED_SLACK_S, m.mark())
+        # and a sender that goes on for longer than the fault-latch window latches FAULT
+        foreign2 = ForeignSender(s.channel)
+        try:
+            foreign2.start(m)
+            m.wait_until(lambda: m.state() == FAULT, LATCH_S + 1.0 + SCHED_SLACK_S, s.group,
+                         "FAULT latched by a foreign sender that goes on")
+        finally:
+            foreign2.close()
+        time.sleep(RECOVERY_S * 3)
+        assert m.state() == FAULT  # latched: only a restart clears it
+    finally:
+        foreign.close()
+
+
+def test_the_bus_killed_and_restarted_brings_the_system_back_to_active(system):
+    # A silent peer never latches FAULT: with the bus gone for longer than the latch window every
+    # source times out (whatever its last frame said), and a restarted bus brings ACTIVE back.
+    s, m = system, system.monitor
+    _wait_torque(s)
+    host, port = s.broker.host, s.broker.port
+    s.broker.close()
+    time.sleep(LATCH_S * 1.5)
+    s.broker = Broker(host, port).start()
+    s.wait_active(5.0 + RECOVERY_S, m.mark())
+    assert m.state() == ACTIVE
+    for name in INV_NAMES:
+        assert m.last(name) is not None
