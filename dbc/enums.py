@@ -104,3 +104,6 @@ class InverterFault(enum.IntFlag):
     OVER_TEMPERATURE = 1 << 2
     DERATING = 1 << 3
     RANGE = 1 << 4
+    #: two senders on one RB_TorqueReq_x ID (a repeated counter with other data, or interleaved
+    #: counter sequences): zero torque, FAULT, held for the plant's ``conflict_hold_ms``
+    SENDER_CONFLICT = 1 << 5

@@ -1,9 +1,34 @@
-"""One Elaphe L1500 inverter as the bus sees it: request checks, state machine, thermal limit, lag.
+"""One Elaphe L1500 inverter as the bus sees it: request checks, sender conflicts, state machine,
+thermal limit, lag.
 
 Pure: time is passed in as ``now_ns``, nothing is sent here (:mod:`plant_sim.process` sends the
 status the plant reports). States and fault bits are the contract's
 (:class:`rideblend_dbc.enums.InverterState`, :class:`~rideblend_dbc.enums.InverterFault`); the
 ratings default to the motor the DBC drives (:mod:`rideblend_dbc.hardware`).
+
+**Sender conflict** (fault bit SENDER_CONFLICT). One sender's alive counter on one CAN ID rises by
+1 per frame (a few more after lost frames) and a CAN bus never reorders one node's frames of one
+ID, so with a valid CRC two things can only come from a second sender:
+
+* *repeat with another payload*: the counter of the last tracked frame again, but other signal
+  values (the same values again are a stale repeat: rejected as ``counter``, no conflict);
+* *interleaving*: a counter that is a wrong sequence after the last tracked frame but a valid
+  successor (1..``max_counter_delta``) of the frame before it -- the last frame was inserted
+  into someone else's sequence.
+
+"Tracked" frames are those with a good DLC, CRC and range (SNA ones included); the tracking is
+forgotten after ``request_timeout_ms`` without one, so a restarted controller starts afresh. The
+first frame of a second sender is indistinguishable from the real one's and is used (for at most
+one request period); the next frame of either sender reveals the conflict.
+
+**Conflict state.** A revealing frame at time t_c starts (or restarts) the hold: while
+``now_ns - t_c < conflict_hold_ms`` (bounded by ``config.CONFLICT_HOLD_MS_MAX``) the torque target
+is zero at once (the request in effect may be the intruder's: no ramp from it), the state is FAULT
+with SENDER_CONFLICT set, and no request is used (each otherwise valid one is rejected as
+``conflict``; tracking goes on, so a conflict that continues keeps restarting the hold and never
+clears). The request is dropped on entry: after the hold the inverter is READY (zero torque) until
+the next valid request arrives, or FAULT/timeout if none has come for ``request_timeout_ms``.
+``conflicts`` counts conflict episodes (entries).
 """
 from __future__ import annotations
 
@@ -21,19 +46,22 @@ FAULT_E2E = InverterFault.E2E.value
 FAULT_OVERTEMP = InverterFault.OVER_TEMPERATURE.value
 FAULT_DERATING = InverterFault.DERATING.value
 FAULT_RANGE = InverterFault.RANGE.value
+FAULT_CONFLICT = InverterFault.SENDER_CONFLICT.value
 
-#: Reasons a torque request is rejected, in summary order.
-REJECT_REASONS = ("crc", "counter", "range", "sna", "dlc")
+#: Reasons a torque request is rejected, in summary order (``conflict``: otherwise valid, not used
+#: because a sender conflict holds).
+REJECT_REASONS = ("crc", "counter", "range", "sna", "dlc", "conflict")
 
 
 class Inverter:
     """One Elaphe L1500 inverter (pure; time is passed in as ``now_ns``).
 
     Requests: :meth:`receive` (a decoded CAN frame: CRC/DLC/range via the codec, alive counter via
-    :func:`rideblend_dbc.e2e.check_counter`, SNA) or :meth:`accept` (an already checked request, SIL).
+    :func:`rideblend_dbc.e2e.check_counter`, sender conflict (module docstring), SNA) or
+    :meth:`accept` (an already checked request, SIL).
     :meth:`step` then runs one period: thermal model -> TqAvail, state machine, target (rate
-    limit, then the thermal limit; ramp to zero on timeout/over-temperature, zero when disabled),
-    first-order lag. ``start_nm``/``target_nm`` describe the period for the body model,
+    limit, then the thermal limit; zero during a sender conflict; ramp to zero on
+    timeout/over-temperature, zero when disabled), first-order lag. ``start_nm``/``target_nm`` describe the period for the body model,
     ``torque_nm`` is the actual torque at its end.
     """
 
@@ -41,7 +69,8 @@ class Inverter:
                  "_k_th", "_rise_per_nm2", "_window_ns", "prev_counter", "req_enable", "req_torque_nm",
                  "last_accept_ns", "last_e2e_err_ns", "last_range_ns", "rejected", "accepted", "state",
                  "faults", "temp_degc", "tq_avail_nm", "target_nm", "start_nm", "torque_nm", "_overtemp", "_codec",
-                 "_status_names")
+                 "_status_names", "_hold_ns", "prev2_counter", "prev_values", "last_tracked_ns", "last_valid_ns",
+                 "last_conflict_ns", "conflicts")
 
     def __init__(self, cfg: InverterConfig, period_s: float, name: str = "FL") -> None:
         if name not in WHEELS:
@@ -55,6 +84,7 @@ class Inverter:
         self._dt_s = period_s
         self._timeout_ns = int(round(cfg.request_timeout_ms * 1e6))
         self._window_ns = int(round(cfg.status_period_ms * 1e6))
+        self._hold_ns = int(round(cfg.conflict_hold_ms * 1e6))
         self._ramp = cfg.ramp_down_nm_per_s * period_s
         self._rate = cfg.rate_limit_nm_per_s * period_s
         tau = cfg.torque_tau_ms * 1e-3
@@ -62,6 +92,12 @@ class Inverter:
         self._k_th = -math.expm1(-period_s / cfg.thermal_tau_s)
         self._rise_per_nm2 = cfg.rise_at_continuous_k / cfg.continuous_torque_nm ** 2
         self.prev_counter: int | None = None
+        self.prev2_counter: int | None = None  # the tracked frame's counter before prev_counter
+        self.prev_values: tuple | None = None  # signal values of the last tracked frame
+        self.last_tracked_ns: int | None = None
+        self.last_valid_ns: int | None = None  # last request that passed every check (used or held off)
+        self.last_conflict_ns: int | None = None
+        self.conflicts = 0
         self.req_enable = False
         self.req_torque_nm = 0.0
         self.last_accept_ns: int | None = None
@@ -88,20 +124,52 @@ class Inverter:
             self.last_range_ns = now_ns
         return False
 
+    def conflict_held(self, now_ns: int) -> bool:
+        """True while a sender conflict holds at ``now_ns`` (module docstring)."""
+        t = self.last_conflict_ns
+        return t is not None and now_ns - t < self._hold_ns
+
+    def _conflict(self, now_ns: int) -> None:
+        if not self.conflict_held(now_ns):
+            self.conflicts += 1
+        self.last_conflict_ns = now_ns
+        self.req_enable = False  # the request in effect may be the intruder's
+        self.req_torque_nm = 0.0
+
     def receive(self, d: Decoded, now_ns: int) -> bool:
-        """Check one decoded RB_TorqueReq_x frame; True if accepted. Rejections are counted."""
+        """Check one decoded RB_TorqueReq_x frame; True if accepted. Rejections are counted.
+
+        Order: DLC/CRC/range (codec), counter and sender conflict, SNA, conflict hold.
+        """
         if d.fault is not None:
             reason = {DecodeFault.CRC: "crc", DecodeFault.RANGE: "range"}.get(d.fault, "dlc")
             return self._reject(reason, now_ns)
-        status = e2e.check_counter(self.prev_counter, d.counter, self.cfg.max_counter_delta)
-        if status is not e2e.E2EStatus.REPEATED:
-            self.prev_counter = d.counter  # resynchronise after a wrong sequence
-        if not status.usable:
-            return self._reject("counter", now_ns)
+        last = self.last_tracked_ns
+        if last is not None and now_ns - last > self._timeout_ns:
+            self.prev_counter = self.prev2_counter = self.prev_values = None  # a new sender may start afresh
+        c = d.counter
+        values = tuple(v if v == v else None for v in d.signals.values())  # None: SNA (nan != nan)
+        status = e2e.check_counter(self.prev_counter, c, self.cfg.max_counter_delta)
+        if status is e2e.E2EStatus.REPEATED:
+            if values == self.prev_values:
+                return self._reject("counter", now_ns)  # stale: the same frame again
+            self._conflict(now_ns)  # the same counter with other data: a second sender
+        elif status is e2e.E2EStatus.WRONG_SEQUENCE:
+            p2 = self.prev2_counter
+            if p2 is not None and 1 <= e2e.counter_delta(p2, c) <= self.cfg.max_counter_delta:
+                self._conflict(now_ns)  # continues the sequence the last frame broke into
+        self.prev2_counter, self.prev_counter, self.prev_values = self.prev_counter, c, values
+        self.last_tracked_ns = now_ns
+        if status is e2e.E2EStatus.WRONG_SEQUENCE and not self.conflict_held(now_ns):
+            return self._reject("counter", now_ns)  # resynchronised to the new sequence
         tq = d.signals.get(self.sig_torque, math.nan)
         en = d.signals.get(self.sig_enable, math.nan)
         if tq != tq or en != en:
             return self._reject("sna", now_ns)
+        self.last_valid_ns = now_ns
+        if self.conflict_held(now_ns):
+            self.rejected["conflict"] += 1
+            return False
         self.accept(bool(en), float(tq), now_ns)
         return True
 
@@ -110,6 +178,7 @@ class Inverter:
         self.req_enable = enable
         self.req_torque_nm = torque_nm
         self.last_accept_ns = now_ns
+        self.last_valid_ns = now_ns
         self.accepted += 1
         if not -self.cfg.peak_torque_nm <= torque_nm <= self.cfg.peak_torque_nm:
             self.last_range_ns = now_ns
@@ -132,8 +201,13 @@ class Inverter:
         faults = 0
         prev = self.target_nm
         last = self.last_accept_ns
-        timed_out = last is not None and now_ns - last > self._timeout_ns
-        if self._overtemp or timed_out:
+        valid = self.last_valid_ns
+        timed_out = valid is not None and now_ns - valid > self._timeout_ns
+        if self.conflict_held(now_ns):
+            # zero at once, not a ramp: the request in effect may be the intruder's
+            state, tgt = FAULT, 0.0
+            faults |= FAULT_CONFLICT | (FAULT_OVERTEMP if self._overtemp else 0) | (FAULT_TIMEOUT if timed_out else 0)
+        elif self._overtemp or timed_out:
             state = FAULT
             faults |= (FAULT_OVERTEMP if self._overtemp else 0) | (FAULT_TIMEOUT if timed_out else 0)
             r = self._ramp

@@ -226,7 +226,7 @@ def test_bad_crc_repeated_counter_and_sna_are_rejected_and_counted():
     assert not inv.receive(CODEC.decode(fid, data), 4_000_000)  # counter 0 again: repeated
     _, sna = _frame("F", math.nan, 50.0, counter=1)
     assert not inv.receive(CODEC.decode(fid, sna), 6_000_000)
-    assert inv.rejected == {"crc": 1, "counter": 1, "range": 0, "sna": 1, "dlc": 0}
+    assert inv.rejected == {"crc": 1, "counter": 1, "range": 0, "sna": 1, "dlc": 0, "conflict": 0}
     assert inv.req_torque_nm == pytest.approx(100.0)  # rejected requests are ignored
     inv.step(6_000_000)
     assert inv.faults & FAULT_E2E
