@@ -9,10 +9,20 @@ the plant and its road from the options and moves frames and time:
   frames (``recv(0)``), feed the inverters, step the plant, send RB_IMU (ESC_VehSpeed and the
   four INV_xx_Status at their DBC cycles).
 * **lockstep**: send RB_IMU (and the periodic frames due) for boundary n, wait (``recv`` with the
-  remaining timeout) until a RB_TorqueReq_F and a RB_TorqueReq_R have arrived — valid or not,
-  the inverters judge them — or the lockstep timeout expires, then step once. Simulated time
-  advances even with a dead controller, so inverter timeouts happen in simulated time, and a
-  seed gives identical frames.
+  remaining timeout, in slices of at most :data:`STOP_POLL_S` so a stop request is seen) until a
+  RB_TorqueReq_F and a RB_TorqueReq_R request have arrived -- classic data frames of the right
+  ID and DLC, whose content the inverters judge -- then step once, so a seed gives identical
+  frames whatever the load. The timeout (``lockstep_timeout_ms``, default
+  :data:`LOCKSTEP_TIMEOUT_MS_DEFAULT`) is for a dead peer, not a slow one: on it the run fails
+  (``on_lockstep_timeout="fail"``, the default: the loop ends without that step, the record and
+  summary are written, the summary's ``error`` says why and ``rideblend plant`` exits nonzero).
+  ``on_lockstep_timeout="step"`` steps on without the requests instead, for fault experiments
+  (inverter timeouts then happen in simulated time).
+
+Only classic data frames with the exact 11-bit ID and the DBC's DLC are torque requests. On the
+request IDs, CAN FD, remote and extended-ID frames, and error frames on any ID, are counted per
+kind (summary ``ignored_frames``) and dropped; a request ID's frame of the wrong length goes to
+the inverters, which count it as ``dlc``. Neither paces lockstep.
 
 SIGTERM/SIGINT set a flag: the current step finishes, the record is written (FILE.tmp, then
 renamed), the bus is closed and a one-line JSON summary goes to stdout. Nothing is sent on exit:
@@ -47,7 +57,21 @@ from rideblend_dbc.timing import Pacer, percentiles
 log = logging.getLogger(__name__)
 
 MODES = ("realtime", "lockstep")
+#: What lockstep does when the controller's requests do not come within the timeout.
+ON_LOCKSTEP_TIMEOUT = ("fail", "step")
+#: Lockstep wait for the controller's two requests: long enough for any slow or loaded peer
+#: (a lockstep cycle takes well under 10 ms here even beside two CPU-bound processes), short
+#: enough that a dead one ends the run soon.
+LOCKSTEP_TIMEOUT_MS_DEFAULT = 5000.0
+#: Longest single blocking receive of the lockstep wait: a stop request (SIGTERM) is seen this soon.
+STOP_POLL_S = 0.1
+#: Frame kinds that are never torque requests, in summary order (``ignored_frames``).
+IGNORED_KINDS = ("error", "remote", "fd", "extended")
 _LOG_EVERY_NS = 1_000_000_000  # rate limit of loop warnings
+
+
+class LockstepTimeout(RuntimeError):
+    """Lockstep: the controller's torque requests did not come within the lockstep timeout."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +88,8 @@ class PlantOptions:
     mode: str = "realtime"
     period_ms: float | None = None
     seconds: float | None = None
-    lockstep_timeout_ms: float = 200.0
+    lockstep_timeout_ms: float = LOCKSTEP_TIMEOUT_MS_DEFAULT
+    on_lockstep_timeout: str = "fail"
     record: str | None = None
     config: str | None = None
     progress: bool = False
@@ -78,6 +103,9 @@ def make_plant(opts: PlantOptions) -> Plant:
         raise ValueError(f"--seconds: must be > 0, got {opts.seconds!r}")
     if not (math.isfinite(opts.lockstep_timeout_ms) and opts.lockstep_timeout_ms > 0):
         raise ValueError(f"--lockstep-timeout-ms: must be > 0, got {opts.lockstep_timeout_ms!r}")
+    if opts.on_lockstep_timeout not in ON_LOCKSTEP_TIMEOUT:
+        raise ValueError(f"--on-lockstep-timeout: expected one of {', '.join(ON_LOCKSTEP_TIMEOUT)}, "
+                         f"got {opts.on_lockstep_timeout!r}")
     over: dict[str, Any] = {}
     if opts.model is not None:
         over["sim__model"] = opts.model
@@ -134,10 +162,14 @@ class PlantProcess:
         self.id_imu, self.id_speed = ids["RB_IMU"], ids["ESC_VehSpeed"]
         self.id_req_f, self.id_req_r = ids["RB_TorqueReq_F"], ids["RB_TorqueReq_R"]
         self.id_status = [self.codec.spec(f"INV_{w}_Status").frame_id for w in WHEELS]
+        self.req_dlc = {fid: self.codec.spec(name).dlc for fid, name in ((self.id_req_f, "RB_TorqueReq_F"),
+                                                                        (self.id_req_r, "RB_TorqueReq_R"))}
         inv = plant.inverters
         self._front, self._rear = (inv[0], inv[1]), (inv[2], inv[3])
         self.deadline_misses = 0
         self.lockstep_timeouts = 0
+        self.ignored_frames = dict.fromkeys(IGNORED_KINDS, 0)
+        self.error: str | None = None
         self.frames_sent = 0
         self.frames_received = 0
         self.send_errors = 0
@@ -183,24 +215,52 @@ class PlantProcess:
             return
         self._send(frame_id, data)
 
-    def handle(self, msg: Any) -> None:
-        """Feed one received frame to the inverters it addresses (other frames are ignored)."""
+    def _ignored_kind(self, msg: Any) -> str | None:
+        """The kind of a frame that cannot be a request (error frames on any ID), else None."""
+        if msg.is_error_frame:
+            return "error"
+        if msg.arbitration_id not in self.req_dlc:
+            return None
+        if msg.is_remote_frame:
+            return "remote"
+        if msg.is_fd:
+            return "fd"
+        if msg.is_extended_id:
+            return "extended"
+        return None
+
+    def handle(self, msg: Any) -> bool:
+        """Feed one received frame to the inverters it addresses; True if it paces lockstep.
+
+        Only a classic data frame with a request's 11-bit ID goes to the inverters; it paces
+        lockstep only with the DBC's DLC (the inverters count a wrong one as ``dlc``). Other kinds
+        on the request IDs and error frames are counted in ``ignored_frames``; other IDs are
+        other nodes' traffic.
+        """
+        kind = self._ignored_kind(msg)
+        if kind is not None:
+            self.ignored_frames[kind] += 1
+            return False
         fid = msg.arbitration_id
         if fid == self.id_req_f:
             pair = self._front
-            self._got_f = True
         elif fid == self.id_req_r:
             pair = self._rear
-            self._got_r = True
         else:
-            return
-        if msg.is_extended_id or msg.is_remote_frame:
-            return
+            return False
         self.frames_received += 1
-        d = self.codec.decode(fid, msg.data)
+        data = msg.data
+        d = self.codec.decode(fid, data)
         now = self.plant.now_ns
         pair[0].receive(d, now)
         pair[1].receive(d, now)
+        if len(data) != self.req_dlc[fid] or msg.dlc != len(data):
+            return False
+        if fid == self.id_req_f:
+            self._got_f = True
+        else:
+            self._got_r = True
+        return True
 
     def send_outputs(self) -> None:
         """ESC_VehSpeed and INV_xx_Status when due (by step index), then RB_IMU every step.
@@ -254,39 +314,64 @@ class PlantProcess:
             pacer.advance()
 
     def run_lockstep(self) -> None:
+        """Step once per pair of requests; on a timeout fail (raise) or step on, as configured."""
         timeout_ns = int(round(self.opts.lockstep_timeout_ms * 1e6))
+        fail = self.opts.on_lockstep_timeout == "fail"
         recv = self.bus.recv
         while not self._done():
             self._got_f = self._got_r = False
             self.send_outputs()
             t_end = self.clock_ns() + timeout_ns
             while not (self._got_f and self._got_r):
+                if self.stop_requested:
+                    return
                 left = t_end - self.clock_ns()
-                if left <= 0 or self.stop_requested:
+                if left <= 0:
                     self.lockstep_timeouts += 1
+                    if fail:
+                        missing = " and ".join(n for n, got in (("RB_TorqueReq_F", self._got_f),
+                                                                ("RB_TorqueReq_R", self._got_r)) if not got)
+                        raise LockstepTimeout(
+                            f"lockstep: no {missing} within --lockstep-timeout-ms {self.opts.lockstep_timeout_ms:g} "
+                            f"after RB_IMU of step {self.plant.n} (t = {self.plant.t_s:.3f} s): the controller is "
+                            f"dead or stalled (--on-lockstep-timeout step steps on instead)")
                     break
-                msg = recv(left * 1e-9)
+                msg = recv(min(left * 1e-9, STOP_POLL_S))
                 if msg is not None:
                     self.handle(msg)
             self.plant.step()
             self._after_step()
 
     def run(self) -> dict:
-        """Run until --seconds or a stop request; write the record; return the summary."""
+        """Run until --seconds, a stop request or a lockstep failure; write the record; return the summary.
+
+        A lockstep failure does not raise: the summary's ``error`` holds it (None when the run
+        ended as asked) and ``completed`` is False.
+        """
         t0 = self.clock_ns()
         try:
             if self.opts.mode == "lockstep":
                 self.run_lockstep()
             else:
                 self.run_realtime()
+        except LockstepTimeout as exc:
+            self.error = str(exc)  # the run is incomplete: the record and summary say so
         finally:
             self.loop_wall_s = (self.clock_ns() - t0) * 1e-9
             if self.opts.progress:
                 # before the (slow) record is written: an orchestrator may stop the peers now
                 print(f"progress done t={self.plant.t_s:.3f}", file=sys.stderr, flush=True)
             if self.opts.record:
-                write_record(self.opts.record, self.plant.ground_truth())
+                data = self.plant.ground_truth()
+                # the record tells, like the summary, whether the run ended as asked and why not
+                data["completed"] = np.array(self._completed())
+                data["error"] = np.array(self.error or "")
+                write_record(self.opts.record, data)
         return self.summary()
+
+    def _completed(self) -> bool:
+        """True when the loop ended as asked: no failure, and --seconds reached (if given)."""
+        return self.error is None and (self.max_steps is None or self.plant.n >= self.max_steps)
 
     def summary(self) -> dict:
         p = self.plant
@@ -297,7 +382,11 @@ class PlantProcess:
             "rejected_per_inverter": {i.name: dict(i.rejected) for i in p.inverters},
             "accepted": sum(i.accepted for i in p.inverters),
             "deadline_misses": self.deadline_misses, "lateness_us": percentiles(x * 1e-3 for x in self.lateness_ns),
-            "lockstep_timeouts": self.lockstep_timeouts,
+            "lockstep_timeouts": self.lockstep_timeouts, "on_lockstep_timeout": self.opts.on_lockstep_timeout,
+            "ignored_frames": dict(self.ignored_frames),
+            "sender_conflicts": {i.name: i.conflicts for i in p.inverters},
+            "error": self.error,
+            "completed": self._completed(),
             "max_abs_torque_nm": self.max_abs_torque_nm,
             "frames_sent": self.frames_sent, "frames_received": self.frames_received, "send_errors": self.send_errors,
             "speed_delta_mps": p.speed_delta_mps,

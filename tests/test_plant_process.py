@@ -130,12 +130,32 @@ def test_lockstep_with_fake_controller_is_deterministic(tmp_path):
 
 
 @pytest.mark.hil
-def test_lockstep_without_controller_advances_and_inverters_time_out(tmp_path):
+def test_lockstep_without_controller_steps_on_only_when_asked(tmp_path):
+    # --on-lockstep-timeout step (fault experiments): every step waits the timeout, then steps
     with Broker(port=0) as broker:
         opts = process.PlantOptions(mode="lockstep", seconds=0.02, seed=1, interface="rideblend", channel=broker.channel,
-                                    lockstep_timeout_ms=5.0)
+                                    lockstep_timeout_ms=5.0, on_lockstep_timeout="step")
         summary = process.run_plant(opts, install_signals=False)
     assert summary["steps"] == 10 and summary["lockstep_timeouts"] == 10
+    assert summary["error"] is None and summary["completed"]
+
+
+@pytest.mark.hil
+def test_lockstep_without_controller_fails_the_run_by_default(tmp_path):
+    # the CLI over the real bus: one error line, exit 1, and still a summary and a record that say so
+    rec = tmp_path / "ls.npz"
+    with Broker(port=0) as broker:
+        cmd = [sys.executable, "-m", "rideblend.cli", "plant", "--interface", "rideblend", "--channel", broker.channel,
+               "--mode", "lockstep", "--seconds", "1", "--lockstep-timeout-ms", "300", "--record", str(rec)]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done.stderr
+    err_lines = [ln for ln in done.stderr.splitlines() if ln.startswith("error: ")]
+    assert len(err_lines) == 1 and "lockstep: no RB_TorqueReq_F and RB_TorqueReq_R" in err_lines[0]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["steps"] == 0 and summary["lockstep_timeouts"] == 1 and not summary["completed"]
+    assert summary["error"] == err_lines[0][len("error: "):]
+    data = dict(np.load(rec))
+    assert data["t_s"].size == 0 and not bool(data["completed"]) and str(data["error"]) == summary["error"]
 
 
 @pytest.mark.hil

@@ -1,10 +1,13 @@
 """`rideblend plant`: the half-car + four L1500 inverters + IMU/ESC on the CAN bus.
 
-Thin wrapper over :mod:`plant_sim.process`; prints one JSON summary line on stdout at exit.
+Thin wrapper over :mod:`plant_sim.process`; prints one JSON summary line on stdout at exit. A
+failed run (lockstep: no reply from the controller within the timeout) still prints the summary
+(and writes the record), then one ``error: ...`` line on stderr, and exits with 1.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 
 from plant_sim import process
 from plant_sim.config import MODELS
@@ -15,11 +18,14 @@ def run(args: argparse.Namespace) -> int:
     opts = process.PlantOptions(
         interface=args.interface, channel=args.channel, road_k=args.road_k, road_csv=args.road_csv,
         speed_mps=args.speed, seed=args.seed, model=args.model, mode=args.mode, period_ms=args.period_ms,
-        seconds=args.seconds, lockstep_timeout_ms=args.lockstep_timeout_ms, record=args.record,
-        config=args.config, progress=args.progress,
+        seconds=args.seconds, lockstep_timeout_ms=args.lockstep_timeout_ms,
+        on_lockstep_timeout=args.on_lockstep_timeout, record=args.record, config=args.config, progress=args.progress,
     )
     summary = process.run_plant(opts)
     print(process.summary_line(summary), flush=True)
+    if summary["error"] is not None:
+        print(f"error: {summary['error']}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 
@@ -34,7 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=process.MODES, default="realtime", help="realtime pacing or lockstep with the controller")
     p.add_argument("--period-ms", type=float, help="plant step = control period, ms (default plant.toml: 2)")
     p.add_argument("--seconds", type=float, help="simulated seconds, then exit (default: until SIGTERM/SIGINT)")
-    p.add_argument("--lockstep-timeout-ms", type=float, default=200.0, help="lockstep: step anyway after this wait (default 200)")
+    p.add_argument("--lockstep-timeout-ms", type=float, default=process.LOCKSTEP_TIMEOUT_MS_DEFAULT,
+                   help="lockstep: longest wait for the controller's two torque requests, for a dead peer "
+                        f"(default {process.LOCKSTEP_TIMEOUT_MS_DEFAULT:g})")
+    p.add_argument("--on-lockstep-timeout", choices=process.ON_LOCKSTEP_TIMEOUT, default="fail",
+                   help="lockstep timeout: fail the run (default: record and summary written, exit 1) or "
+                        "step on without the requests (fault experiments)")
     p.add_argument("--record", metavar="FILE.npz", help="write per-step ground truth at exit")
     p.add_argument("--config", metavar="FILE", help="plant TOML (default plant_sim/plant.toml)")
     p.add_argument("--progress", action="store_true", help="print 'progress t=<s>' lines on stderr")
