@@ -1,0 +1,190 @@
+"""The plant shell against hostile and slow peers: frame kinds, lockstep pacing, a dead controller.
+
+No wall clock: a fake monotonic clock and a scripted in-process bus (a peer that answers every
+RB_IMU after a given latency, or never).
+"""
+from collections import deque
+
+import can
+import numpy as np
+import pytest
+
+from plant_sim import process
+from rideblend_dbc.codec import Codec
+
+CODEC = Codec()
+ID_IMU = CODEC.spec("RB_IMU").frame_id
+ID_F = CODEC.spec("RB_TorqueReq_F").frame_id
+ID_R = CODEC.spec("RB_TorqueReq_R").frame_id
+
+
+def request(axle: str, torque_nm: float, counter: int, enable: int = 1) -> bytes:
+    name = f"RB_TorqueReq_{axle}"
+    return CODEC.encode(name, {f"{name}_Enable": enable, f"{name}_Left": torque_nm, f"{name}_Right": torque_nm},
+                        counter=counter & 0x0F)
+
+
+class Clock:
+    """Fake monotonic ns clock; only the bus's waits advance it."""
+
+    def __init__(self):
+        self.t = 10**9
+
+    def now(self):
+        return self.t
+
+
+class ScriptedBus:
+    """Bus whose peer answers each RB_IMU with ``answer(step)`` frames after ``latency_ns``.
+
+    ``recv(timeout)`` returns the next frame once it is due; else it advances the clock by the
+    wait (up to the frame's due time) and returns None when nothing came.
+    """
+
+    def __init__(self, clock, answer, latency_ns=0):
+        self.clock, self.answer, self.latency_ns = clock, answer, latency_ns
+        self.queue = deque()
+        self.sent = []
+        self.recv_timeouts = []
+        self.imu = 0
+
+    def send(self, msg, timeout=None):
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+        if msg.arbitration_id == ID_IMU:
+            for m in self.answer(self.imu):
+                self.queue.append((self.clock.t + self.latency_ns, m))
+            self.imu += 1
+
+    def recv(self, timeout=None):
+        self.recv_timeouts.append(timeout)
+        wait_ns = int(round(timeout * 1e9))
+        if self.queue:
+            due, msg = self.queue[0]
+            if due <= self.clock.t + wait_ns:
+                self.clock.t = max(self.clock.t, due)
+                self.queue.popleft()
+                return msg
+        self.clock.t += wait_ns
+        return None
+
+
+def good_pair(step, torque_nm=20.0):
+    return [can.Message(arbitration_id=ID_F, data=request("F", torque_nm, step), is_extended_id=False),
+            can.Message(arbitration_id=ID_R, data=request("R", -torque_nm, step), is_extended_id=False)]
+
+
+def hostile(step, torque_nm=1500.0):
+    """Every frame that is not a request, each carrying a 1500 N m request with a valid CRC."""
+    f, r = request("F", torque_nm, step), request("R", torque_nm, step)
+    return [
+        can.Message(arbitration_id=ID_F, data=f, is_extended_id=False, is_fd=True),
+        can.Message(arbitration_id=ID_R, data=r, is_extended_id=False, is_fd=True, bitrate_switch=True),
+        can.Message(arbitration_id=ID_F, data=f, is_extended_id=False, is_error_frame=True),
+        can.Message(arbitration_id=0, data=b"", is_extended_id=False, is_error_frame=True),
+        can.Message(arbitration_id=ID_R, is_extended_id=False, is_remote_frame=True, dlc=6),
+        can.Message(arbitration_id=ID_F, data=f, is_extended_id=True),
+        can.Message(arbitration_id=ID_R, data=r, is_extended_id=True),
+    ]
+
+
+def make(opts, bus, clock):
+    plant = process.make_plant(opts)
+    return process.PlantProcess(plant, bus, opts, clock_ns=clock.now, sleep_s=lambda s: None)
+
+
+def test_only_classic_data_frames_of_the_dbc_length_are_requests():
+    clock = Clock()
+    opts = process.PlantOptions(mode="realtime", seconds=0.1, seed=1)
+    proc = make(opts, ScriptedBus(clock, lambda n: []), clock)
+    for step in range(5):
+        for m in hostile(step):
+            assert proc.handle(m) is False
+        proc.plant.step()
+    assert proc.ignored_frames == {"error": 10, "remote": 5, "fd": 10, "extended": 10}
+    assert proc.frames_received == 0 and not proc._got_f and not proc._got_r
+    for inv in proc.plant.inverters:
+        assert inv.accepted == 0 and inv.last_accept_ns is None and inv.torque_nm == 0.0
+    # a request ID's frame of the wrong length: judged by the inverters (dlc), never a pace
+    short = can.Message(arbitration_id=ID_F, data=request("F", 1500.0, 5)[:-1], is_extended_id=False)
+    assert proc.handle(short) is False
+    assert [i.rejected["dlc"] for i in proc.plant.inverters] == [1, 1, 0, 0]
+    # and the one kind that is a request
+    assert all(proc.handle(m) for m in good_pair(6))
+    assert all(i.accepted == 1 for i in proc.plant.inverters)
+    s = proc.summary()
+    assert s["ignored_frames"] == proc.ignored_frames and s["rejected"]["dlc"] == 2
+
+
+@pytest.mark.parametrize("latency_ms", [0.0, 1500.0])
+def test_lockstep_waits_for_the_reply_however_slow_and_is_deterministic(latency_ms):
+    # 1.5 s per reply: far beyond the old 200 ms timeout that stepped on without the requests.
+    # The frames the plant sends (RB_IMU ...) do not depend on the peer's latency at all.
+    runs = []
+    for lat in (0.0, latency_ms):
+        clock = Clock()
+        bus = ScriptedBus(clock, lambda n: [*hostile(n), *good_pair(n, 50.0)], latency_ns=int(lat * 1e6))
+        proc = make(process.PlantOptions(mode="lockstep", seconds=0.05, seed=3), bus, clock)
+        s = proc.run()
+        assert s["steps"] == 25 and s["lockstep_timeouts"] == 0 and s["error"] is None and s["completed"]
+        assert s["accepted"] == 4 * 25 and sum(s["rejected"].values()) == 0
+        assert s["ignored_frames"] == {"error": 50, "remote": 25, "fd": 50, "extended": 50}
+        assert max(bus.recv_timeouts) <= process.STOP_POLL_S  # a stop request is seen within 0.1 s
+        runs.append(bus.sent)
+    assert runs[0] == runs[1]
+
+
+def test_non_request_frames_never_pace_lockstep():
+    clock = Clock()
+    bus = ScriptedBus(clock, hostile)
+    opts = process.PlantOptions(mode="lockstep", seconds=0.01, seed=1, lockstep_timeout_ms=50.0,
+                                on_lockstep_timeout="step")
+    proc = make(opts, bus, clock)
+    t0 = clock.t
+    s = proc.run()
+    # each of the 5 steps waited the whole timeout: the hostile frames did not end the wait
+    assert s["steps"] == 5 and s["lockstep_timeouts"] == 5 and s["accepted"] == 0
+    assert clock.t - t0 == 5 * 50_000_000
+    assert s["max_abs_torque_nm"] == 0.0 and s["error"] is None
+
+
+@pytest.mark.parametrize("answer,missing", [
+    (lambda n: good_pair(n) if n < 3 else [], "no RB_TorqueReq_F and RB_TorqueReq_R"),
+    (lambda n: good_pair(n) if n < 3 else good_pair(n)[:1], "no RB_TorqueReq_R within"),
+])
+def test_dead_controller_fails_the_run_with_record_and_summary(tmp_path, answer, missing):
+    clock = Clock()
+    bus = ScriptedBus(clock, answer)
+    rec = tmp_path / "rec.npz"
+    proc = make(process.PlantOptions(mode="lockstep", seconds=1.0, seed=1, record=str(rec)), bus, clock)
+    t0 = clock.t
+    s = proc.run()
+    assert s["steps"] == 3 and s["lockstep_timeouts"] == 1 and not s["completed"]
+    assert missing in s["error"] and "step 3 (t = 0.006 s)" in s["error"] and "\n" not in s["error"]
+    # it waited the whole default timeout (5 s on the fake clock), in slices of at most STOP_POLL_S
+    assert clock.t - t0 == pytest.approx(process.LOCKSTEP_TIMEOUT_MS_DEFAULT * 1e6, abs=1)
+    assert max(bus.recv_timeouts) <= process.STOP_POLL_S
+    data = dict(np.load(rec))
+    assert data["t_s"].size == 3 and not bool(data["completed"]) and str(data["error"]) == s["error"]
+
+
+def test_stop_request_during_the_lockstep_wait_is_no_timeout():
+    clock = Clock()
+    calls = []
+
+    class StoppingBus(ScriptedBus):
+        def recv(self, timeout=None):
+            calls.append(timeout)
+            if len(calls) == 3:
+                proc.stop_requested = True  # SIGTERM arrives while waiting
+            return super().recv(timeout)
+
+    bus = StoppingBus(clock, lambda n: [])
+    proc = make(process.PlantOptions(mode="lockstep", seconds=1.0, seed=1), bus, clock)
+    s = proc.run()
+    assert s["steps"] == 0 and s["lockstep_timeouts"] == 0 and s["error"] is None and not s["completed"]
+    assert len(calls) == 3
+
+
+def test_bad_on_lockstep_timeout_is_a_clear_error():
+    with pytest.raises(ValueError, match="--on-lockstep-timeout: expected one of fail, step, got 'skip'"):
+        process.make_plant(process.PlantOptions(mode="lockstep", on_lockstep_timeout="skip"))
