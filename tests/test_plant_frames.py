@@ -188,3 +188,33 @@ def test_stop_request_during_the_lockstep_wait_is_no_timeout():
 def test_bad_on_lockstep_timeout_is_a_clear_error():
     with pytest.raises(ValueError, match="--on-lockstep-timeout: expected one of fail, step, got 'skip'"):
         process.make_plant(process.PlantOptions(mode="lockstep", on_lockstep_timeout="skip"))
+
+
+def test_the_issues_attack_through_the_shell_is_a_conflict_on_the_bus(tmp_path):
+    # a fourth node answers every RB_IMU right after the controller: RB_TorqueReq_F/R with a
+    # valid CRC, counter = controller's + 1, 1500 N m, the same sign front and rear
+    def answer(n):
+        intruder = [can.Message(arbitration_id=fid, data=request(axle, 1500.0, n + 1), is_extended_id=False)
+                    for fid, axle in ((ID_F, "F"), (ID_R, "R"))]
+        return [*good_pair(n, 20.0), *(intruder if n >= 50 else [])]
+
+    clock = Clock()
+    bus = ScriptedBus(clock, answer)
+    rec = tmp_path / "attack.npz"
+    proc = make(process.PlantOptions(mode="lockstep", seconds=0.4, seed=2, record=str(rec)), bus, clock)
+    s = proc.run()
+    assert s["completed"] and s["sender_conflicts"] == {"FL": 1, "FR": 1, "RL": 1, "RR": 1}
+    cfg = proc.plant.cfg
+    # one period of the intruder's request at most (rate limited), never 1500 N m
+    assert s["max_abs_torque_nm"] <= 20.0 + cfg.inverter.rate_limit_nm_per_s * cfg.sim.period_s
+    data = dict(np.load(rec))
+    # Lockstep steps on the controller's pair; the intruder's pair behind it is read in the next
+    # step's wait (and paces it: valid data frames), so step 51 uses the intruder's request and
+    # the controller's next frame (a repeat with other data) reveals the conflict in step 52.
+    state = data["inverter_state"]
+    first = int(np.argmax((state == 4).all(axis=1)))
+    assert (state[:first] == 2).all() and first == 52
+    assert (state[first:] == 4).all() and (data["inverter_faults"][first:] & (1 << 5)).all()
+    # the status frames on the bus say so: FAULT with the sender-conflict bit
+    sent = [CODEC.decode(fid, d) for fid, d in bus.sent if fid == CODEC.spec("INV_FL_Status").frame_id]
+    assert sent[-1].signals["INV_FL_Status_State"] == 4 and sent[-1].signals["INV_FL_Status_Faults"] & (1 << 5)
