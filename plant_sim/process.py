@@ -59,9 +59,10 @@ log = logging.getLogger(__name__)
 MODES = ("realtime", "lockstep")
 #: What lockstep does when the controller's requests do not come within the timeout.
 ON_LOCKSTEP_TIMEOUT = ("fail", "step")
-#: Lockstep wait for the controller's two requests: long enough for any slow or loaded peer
-#: (a lockstep cycle takes well under 10 ms here even beside two CPU-bound processes), short
-#: enough that a dead one ends the run soon.
+#: Lockstep wait for the controller's two requests: for a dead peer, not a slow one. Measured
+#: here (`rideblend controller --lockstep` and this plant on the embedded bus, 5000 steps; summary
+#: ``lockstep_wait_us``): p99 1.6 ms, max 9 ms on a quiet machine; p99 6.3 ms, max 16 ms beside two
+#: CPU-bound processes. 5 s is ~300x that maximum and still ends a run with a dead peer soon.
 LOCKSTEP_TIMEOUT_MS_DEFAULT = 5000.0
 #: Longest single blocking receive of the lockstep wait: a stop request (SIGTERM) is seen this soon.
 STOP_POLL_S = 0.1
@@ -174,6 +175,7 @@ class PlantProcess:
         self.frames_received = 0
         self.send_errors = 0
         self.lateness_ns = array("d")
+        self.lockstep_wait_ns = array("d")  # per step: RB_IMU sent -> both requests in (the margin to the timeout)
         self.max_abs_torque_nm = 0.0
         self._last_warn_ns = -_LOG_EVERY_NS
         self._got_f = self._got_r = False
@@ -339,6 +341,7 @@ class PlantProcess:
                 msg = recv(min(left * 1e-9, STOP_POLL_S))
                 if msg is not None:
                     self.handle(msg)
+            self.lockstep_wait_ns.append(float(self.clock_ns() - t_end + timeout_ns))
             self.plant.step()
             self._after_step()
 
@@ -382,7 +385,8 @@ class PlantProcess:
             "rejected_per_inverter": {i.name: dict(i.rejected) for i in p.inverters},
             "accepted": sum(i.accepted for i in p.inverters),
             "deadline_misses": self.deadline_misses, "lateness_us": percentiles(x * 1e-3 for x in self.lateness_ns),
-            "lockstep_timeouts": self.lockstep_timeouts, "on_lockstep_timeout": self.opts.on_lockstep_timeout,
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "lockstep_wait_us": percentiles(x * 1e-3 for x in self.lockstep_wait_ns), "on_lockstep_timeout": self.opts.on_lockstep_timeout,
             "ignored_frames": dict(self.ignored_frames),
             "sender_conflicts": {i.name: i.conflicts for i in p.inverters},
             "error": self.error,
