@@ -377,6 +377,11 @@ class PlantProcess:
         return self.error is None and (self.max_steps is None or self.plant.n >= self.max_steps)
 
     def summary(self) -> dict:
+        """The run's one-line summary. Besides counts and timing: ``rejected`` per reason
+        (:data:`plant_sim.inverter.REJECT_REASONS`, summed over the inverters),
+        ``sender_conflicts`` (episodes per inverter), ``ignored_frames`` (per kind of
+        :data:`IGNORED_KINDS`), ``lockstep_wait_us`` (RB_IMU sent -> both requests in, per step),
+        ``error`` (why the run failed, else None) and ``completed`` (ended as asked)."""
         p = self.plant
         return {
             "steps": p.n, "sim_time_s": p.t_s, "mode": self.opts.mode, "model": p.cfg.sim.model,

@@ -129,6 +129,7 @@ def test_lockstep_waits_for_the_reply_however_slow_and_is_deterministic(latency_
         assert s["accepted"] == 4 * 25 and sum(s["rejected"].values()) == 0
         assert s["ignored_frames"] == {"error": 50, "remote": 25, "fd": 50, "extended": 50}
         assert max(bus.recv_timeouts) <= process.STOP_POLL_S  # a stop request is seen within 0.1 s
+        assert s["lockstep_wait_us"]["max"] == pytest.approx(lat * 1e3)  # the peer's latency, measured
         runs.append(bus.sent)
     assert runs[0] == runs[1]
 
