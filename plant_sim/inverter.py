@@ -139,7 +139,8 @@ class Inverter:
     def receive(self, d: Decoded, now_ns: int) -> bool:
         """Check one decoded RB_TorqueReq_x frame; True if accepted. Rejections are counted.
 
-        Order: DLC/CRC/range (codec), counter and sender conflict, SNA, conflict hold.
+        Order: DLC/CRC/range (codec), counter and sender conflict, SNA, conflict hold. A frame
+        that reveals a conflict is rejected as ``sna`` if it is one, else as ``conflict``.
         """
         if d.fault is not None:
             reason = {DecodeFault.CRC: "crc", DecodeFault.RANGE: "range"}.get(d.fault, "dlc")
@@ -150,17 +151,20 @@ class Inverter:
         c = d.counter
         values = tuple(v if v == v else None for v in d.signals.values())  # None: SNA (nan != nan)
         status = e2e.check_counter(self.prev_counter, c, self.cfg.max_counter_delta)
+        revealed = False
         if status is e2e.E2EStatus.REPEATED:
             if values == self.prev_values:
                 return self._reject("counter", now_ns)  # stale: the same frame again
-            self._conflict(now_ns)  # the same counter with other data: a second sender
+            revealed = True  # the same counter with other data: a second sender
         elif status is e2e.E2EStatus.WRONG_SEQUENCE:
             p2 = self.prev2_counter
-            if p2 is not None and 1 <= e2e.counter_delta(p2, c) <= self.cfg.max_counter_delta:
-                self._conflict(now_ns)  # continues the sequence the last frame broke into
+            # continues the sequence the last frame broke into
+            revealed = p2 is not None and 1 <= e2e.counter_delta(p2, c) <= self.cfg.max_counter_delta
+        if revealed:
+            self._conflict(now_ns)
         self.prev2_counter, self.prev_counter, self.prev_values = self.prev_counter, c, values
         self.last_tracked_ns = now_ns
-        if status is e2e.E2EStatus.WRONG_SEQUENCE and not self.conflict_held(now_ns):
+        if status is e2e.E2EStatus.WRONG_SEQUENCE and not revealed:
             return self._reject("counter", now_ns)  # resynchronised to the new sequence
         tq = d.signals.get(self.sig_torque, math.nan)
         en = d.signals.get(self.sig_enable, math.nan)
