@@ -16,9 +16,9 @@ import can
 import pytest
 
 from rideblend_dbc.codec import Codec
-from rideblend_dbc.enums import ControllerFault
+from rideblend_dbc.enums import ControllerFault, InverterFault
 from rideblend_vbus import Broker
-from test_hil_faults import (ACTIVE, CAL, FAULT, IDS, INV_NAMES, SCHED_SLACK_S, START_TIMEOUT_S, System,
+from test_hil_faults import (ACTIVE, CAL, FAULT, IDS, INV_NAMES, PERIOD_S, PLANT, SCHED_SLACK_S, START_TIMEOUT_S, System,
                              torque_requests)
 
 pytestmark = pytest.mark.hil
@@ -61,11 +61,13 @@ def test_a_controller_stopped_for_half_a_second_never_acts_on_stale_data(system)
     t_cont = time.time()
     mark_wait = m.mark()
     s.wait_active(RECOVERY_S + 1.0 + SCHED_SLACK_S, mark_wait)
-    after = [(t, sig) for t, sig in _requests_f(m.frames()) if t > t_stop]
+    # (a frame sent just as SIGSTOP arrived may carry a time a little after t_stop; 50 ms later the
+    # process was certainly stopped, and it sends nothing until SIGCONT)
+    after = [(t, sig) for t, sig in _requests_f(m.frames()) if t > t_stop + 0.05]
     assert after, "the controller sent nothing after SIGCONT"
     # the first frame after the stop already says Enable = 0 and 0 Nm: it saw the timeout first
     t_first, first = after[0]
-    assert t_first >= t_cont - SCHED_SLACK_S
+    assert t_first >= t_cont - 0.05
     assert first["RB_TorqueReq_F_Enable"] == 0 and first["RB_TorqueReq_F_Left"] == 0.0, first
     # no Enable = 1 before the full recovery window of fresh data
     enabled = [t for t, sig in after if sig["RB_TorqueReq_F_Enable"] == 1]
@@ -86,6 +88,8 @@ class ForeignSender:
         self.bus = can.Bus(interface="rideblend", channel=channel)
         self.codec = Codec()
         self.sent = 0
+        #: every payload it sent (to tell its frames from the controller's on the bus)
+        self.payloads: set[bytes] = set()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -95,6 +99,9 @@ class ForeignSender:
                                         f"RB_TorqueReq_{axle}_Right": 1500.0}, counter=counter)
         return can.Message(arbitration_id=IDS[name], data=data, is_extended_id=False)
 
+    def _last_data(self, f) -> bytes:
+        return self.codec.encode(f.name, f.signals, counter=f.counter)
+
     def start(self, monitor) -> None:
         def run() -> None:
             seen = monitor.mark()
@@ -103,7 +110,11 @@ class ForeignSender:
                 seen += len(frames)
                 for f in frames:  # answer each of the controller's requests with counter + 1
                     if f.name in ("RB_TorqueReq_F", "RB_TorqueReq_R") and f.counter is not None:
-                        self.bus.send(self._frame(f.name, (f.counter + 1) & 15))
+                        if bytes(self._last_data(f)) in self.payloads:
+                            continue  # (our own frame, seen on the bus)
+                        msg = self._frame(f.name, (f.counter + 1) & 15)
+                        self.payloads.add(bytes(msg.data))
+                        self.bus.send(msg)
                         self.sent += 1
                 time.sleep(0.001)
 
@@ -126,6 +137,8 @@ def test_a_fourth_sender_on_the_controllers_ids_is_noticed_and_latches_if_it_goe
     foreign = ForeignSender(s.channel)
     try:
         foreign_before = m.rejects().get("Foreign", 0)
+        pre = m.frames(max(0, m.mark() - 400))
+        clean_act_nm = max([abs(f.signals[f"{f.name}_TqActual"]) for f in pre if f.ok and f.name in INV_NAMES] + [0.0])
         mark = m.mark()
         t0 = time.time()
         foreign.start(m)
@@ -139,12 +152,20 @@ def test_a_fourth_sender_on_the_controllers_ids_is_noticed_and_latches_if_it_goe
         st = [f for f in frames if f.ok and f.name == "RB_Status"]
         t_noticed = next(f.t_s for f in st if int(f.signals["RB_Status_Faults"]) & ControllerFault.TX_CONFLICT)
         assert t_noticed - t0 <= STATUS_PERIOD_S + 0.1 + SCHED_SLACK_S
-        # from the first foreign frame on, the controller's own requests are zero, Enable = 0
-        ours = [(t, sig) for t, sig in _requests_f(frames)]
-        t_foreign = t0 + 0.005  # the first foreign frame follows the controller's next one
+        # once it noticed, the controller's own requests (not the foreign ones) are zero, Enable = 0
+        ours = [(f.t_s, f.signals) for f in frames if f.ok and f.name == "RB_TorqueReq_F"
+                and bytes(foreign._last_data(f)) not in foreign.payloads]
         late = [sig for t, sig in ours if t > t_noticed]
         assert late and all(sig["RB_TorqueReq_F_Left"] == 0.0 and sig["RB_TorqueReq_F_Enable"] == 0 for sig in late)
-        assert t_foreign  # (documentation: the attack starts within a period of t0)
+        # the inverters see two senders on one ID (a sender conflict) and go to their safe state: the
+        # foreign 1500 Nm never builds up (at most the one period before the conflict shows)
+        acts = [abs(f.signals[f"{f.name}_TqActual"]) for f in frames if f.ok and f.name in INV_NAMES]
+        inv_faults = [int(f.signals[f"{f.name}_Faults"]) for f in frames if f.ok and f.name in INV_NAMES]
+        assert any(x & InverterFault.SENDER_CONFLICT for x in inv_faults)
+        print(f"tx conflict on RB_Status {1e3 * (t_noticed - t0):.1f} ms after the attack began; "
+              f"largest TqActual during it {max(acts):.1f} Nm; foreign frames sent {foreign.sent}")
+        # the road's own torque plus one period of the intruder's request at the inverter's slew limit
+        assert max(acts) <= clean_act_nm + PLANT.inverter.rate_limit_nm_per_s * PERIOD_S + 1.0
         m.wait_until(lambda: m.rejects().get("Foreign", 0) - foreign_before >= foreign.sent // 2, 2.0, s.group,
                      "RB_DiagRejects3_Foreign to count the foreign frames")
         # 0.3 s of it (less than the latch window): recoverable, ACTIVE again once it stops

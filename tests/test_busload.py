@@ -34,13 +34,13 @@ def test_total_at_defaults_is_under_50_percent():
     report = busload.compute_load(rideblend_dbc.DBC_PATH)
     assert report["bitrate"] == 500_000  # from the DBC Baudrate attribute
     assert report["total_pct"] <= 50.0
-    # hand sum: 3 x 115 bit / 2 ms + 95 bit / 10 ms + 5 x 135 bit / 20 ms + 3 x 135 bit / 100 ms
-    hand_bps = 3 * 115 * 500 + 95 * 100 + 5 * 135 * 50 + 3 * 135 * 10
-    assert report["total_pct"] == pytest.approx(100 * hand_bps / 500_000, rel=1e-12)  # 43.96 %
+    # hand sum: 3 x 115 bit / 2 ms + 95 bit / 10 ms + 5 x 135 bit / 20 ms + 4 x 135 bit / 100 ms
+    hand_bps = 3 * 115 * 500 + 95 * 100 + 5 * 135 * 50 + 4 * 135 * 10
+    assert report["total_pct"] == pytest.approx(100 * hand_bps / 500_000, rel=1e-12)  # 44.23 %
     imu = next(f for f in report["frames"] if f["name"] == "RB_IMU")
     assert (imu["id"], imu["dlc"], imu["cycle_ms"], imu["bits_worst"]) == (0x0A0, 6, 2, 115)
     assert imu["load_pct"] == pytest.approx(100 * 115 * 500 / 500_000, rel=1e-12)
-    assert len(report["frames"]) == 12 and report["skipped"] == []
+    assert len(report["frames"]) == 13 and report["skipped"] == []
 
 
 def test_period_rescale_only_touches_control_frames():
@@ -67,7 +67,7 @@ def test_cli_table_and_json(tmp_path, capsys):
     out = tmp_path / "load.json"
     assert _run(["--json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "0x0A0  RB_IMU" in text and "43.96" in text
+    assert "0x0A0  RB_IMU" in text and "44.23" in text
     data = json.loads(out.read_text())
     assert set(data) >= {"bitrate", "frames", "total_pct"}
     assert set(data["frames"][0]) >= {"id", "name", "dlc", "cycle_ms", "bits_worst", "load_pct"}
@@ -80,4 +80,4 @@ def test_frames_without_cycle_time_are_skipped(tmp_path):
     path = tmp_path / "event.dbc"
     path.write_text(text)
     report = busload.compute_load(path)
-    assert report["skipped"] == ["RB_DiagTiming"] and len(report["frames"]) == 11
+    assert report["skipped"] == ["RB_DiagTiming"] and len(report["frames"]) == 12
