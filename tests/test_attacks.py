@@ -197,3 +197,32 @@ def test_the_bus_killed_and_restarted_brings_the_system_back_to_active(system):
     assert m.state() == ACTIVE
     for name in INV_NAMES:
         assert m.last(name) is not None
+
+
+def _lockstep_log(tmp_path, tag: str) -> list[str]:
+    from rideblend import hil
+
+    out = tmp_path / tag
+    cfg = hil.HilConfig(road_k=4, speed_mps=25, seconds=4, seed=9, mode="lockstep", gain_mode="table",
+                        phases=("closed",), out=None, log_dir=out, progress=False)
+    report = hil.run_hil(cfg)
+    # timestamps and RB_DiagTiming (its payload is the measured wall-clock step time) aside
+    return [line.split(" ", 1)[1] for line in open(report["log"]).read().splitlines() if " 210#" not in line]
+
+
+def test_lockstep_is_bit_identical_with_two_cpu_bound_processes_beside_it(tmp_path):
+    # The issue measured 5.09 % against 6.15 % predicted under load: wall-clock guards let one side
+    # step without its partner. Now neither side steps without the other, so load only slows it down.
+    import subprocess
+    import sys
+
+    quiet = _lockstep_log(tmp_path, "quiet")
+    hogs = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(2)]
+    try:
+        loaded = _lockstep_log(tmp_path, "loaded")
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert len(quiet) > 1000
+    assert loaded == quiet
