@@ -16,6 +16,23 @@ log = logging.getLogger(__name__)
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
+def wait_stop_signal(alive, poll_s: float = 1.0, wait=signal.sigtimedwait) -> int | None:
+    """Block until a stop signal (SIGINT/SIGTERM, blocked by the caller) arrives and return its number,
+    or None as soon as ``alive()`` is false (checked every *poll_s*; a signal wakes it at once).
+
+    ``sigtimedwait`` may return a siginfo that names no signal we asked for: after SIGSTOP/SIGCONT
+    Python retries the interrupted call and, when the timeout has meanwhile run out, hands back an
+    uninitialised siginfo (a random si_signo). Only a signal of the set counts; anything else is
+    a timeout. *wait* is ``signal.sigtimedwait`` (a parameter for tests).
+    """
+    while True:
+        info = wait(_STOP_SIGNALS, poll_s)
+        if info is not None and info.si_signo in _STOP_SIGNALS:
+            return info.si_signo
+        if not alive():
+            return None
+
+
 def run(args: argparse.Namespace) -> int:
     # Block the stop signals before the broker thread starts (threads inherit the mask),
     # so they are taken synchronously by sigtimedwait below, never inside the proxy.
@@ -28,13 +45,10 @@ def run(args: argparse.Namespace) -> int:
                 f"(buses publish to {broker.pub_endpoint}, subscribe at {broker.sub_endpoint}); Ctrl-C stops",
                 flush=True,
             )
-            received = None
-            while received is None:
-                # 1 s timeout only to notice a broker thread that died; signals wake it at once.
-                received = signal.sigtimedwait(_STOP_SIGNALS, 1.0)
-                if received is None and not broker.alive:
-                    raise RuntimeError(f"rideblend bus broker on {broker.channel} stopped unexpectedly")
-            log.info("rideblend bus: %s received, stopping", signal.Signals(received.si_signo).name)
+            signo = wait_stop_signal(lambda: broker.alive)
+            if signo is None:
+                raise RuntimeError(f"rideblend bus broker on {broker.channel} stopped unexpectedly")
+            log.info("rideblend bus: %s received, stopping", signal.Signals(signo).name)
         finally:
             broker.close()
         print("rideblend bus: stopped", flush=True)

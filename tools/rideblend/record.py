@@ -1,17 +1,32 @@
-"""`rideblend record LOG`: record every frame on the configured bus to a candump ``-L`` log.
+"""`rideblend record LOG`: record every frame on the configured bus to a log, in python-can's formats.
 
-The log reads with ``rideblend dump LOG``, ``cantools decode dbc/rideblend.dbc < LOG`` and
-python-can's ``can.LogReader``. SIGTERM and Ctrl-C stop it cleanly: frames already received are
-written and the file is flushed and closed, so a stopped recorder never leaves a truncated log.
+The format follows LOG's suffix exactly as ``python -m can.logger`` picks it (``can.Logger``):
+``.log`` candump ``-L`` (the default, read by ``rideblend dump LOG``, ``cantools decode
+dbc/rideblend.dbc < LOG`` and ``can.LogReader``), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ... and
+their ``.gz`` forms. Every frame kind (data, error, remote, CAN FD, 29-bit) is written; a frame the
+chosen writer cannot represent is counted as ``unwritable``, never fatal. SIGTERM and Ctrl-C stop it
+cleanly: the frames already received are written and the file is flushed and closed, so a stopped
+recorder never leaves a truncated log.
+
+On exit the recorder prints one JSON summary line on stdout (:func:`record` returns it): frames
+written, per kind, ``out_of_order`` (a frame stamped earlier than the one before it: a log that is
+not time-ordered says so), ``unwritable``, and on SocketCAN the receive buffer it got and the
+kernel's drop counter (``SO_RXQ_OVFL``): frames the kernel dropped because the recorder was slow.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import select
 import signal
+import socket
+import struct
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -22,6 +37,19 @@ log = logging.getLogger(__name__)
 
 #: Flush the log at least this often, so a reader (or a crash) sees at most this much missing.
 FLUSH_INTERVAL_S = 0.2
+#: How long one receive call blocks [s]: bounds the reaction to a stop request (no spinning).
+RECV_TIMEOUT_S = 0.05
+#: Receive buffer asked of the kernel on SocketCAN [bytes]: ~1 s of the full HIL traffic at the
+#: kernel's per-frame accounting (a skb of ~1 KiB per CAN frame) on a 2800 frames/s bus, with a
+#: factor of ~3: the recorder runs niced and may be off the CPU for a while.
+SOCKETCAN_RCVBUF_BYTES = 8 << 20
+
+# Linux socket options (not all exposed by the socket module).
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+_TIMESPEC = struct.Struct("@ll")
+_U32 = struct.Struct("@I")
 
 
 class _StopFlag:
@@ -32,64 +60,189 @@ class _StopFlag:
         self.stop = True
 
 
-def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFlag, channel_name: str = "can0") -> int:
-    """Write every received frame to ``path`` until ``stop`` or ``duration_s``; returns the frame count."""
-    n = 0
+def parse_ancillary(ancillary: list[tuple[int, int, bytes]]) -> tuple[float | None, int | None]:
+    """(kernel receive time [s], kernel drop counter) from one SocketCAN ``recvmsg`` ancillary list.
+
+    The drop counter (``SO_RXQ_OVFL``) is the socket's running total of frames the kernel dropped
+    because its receive queue was full; either value is None when its message is absent.
+    """
+    stamp = drops = None
+    for level, kind, data in ancillary:
+        if level != socket.SOL_SOCKET:
+            continue
+        if kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            stamp = sec + nsec * 1e-9
+        elif kind == _SO_RXQ_OVFL and len(data) >= _U32.size:
+            drops = _U32.unpack_from(data)[0]
+    return stamp, drops
+
+
+class SocketcanDropReader:
+    """Receives from a python-can SocketCAN bus's socket itself, to read the kernel's drop counter.
+
+    python-can's own receive path accepts only the timestamp as ancillary data, so with
+    ``SO_RXQ_OVFL`` on, the frames are read here (same frame parsing: python-can's
+    ``dissect_can_frame``). Also asks for :data:`SOCKETCAN_RCVBUF_BYTES` of receive buffer.
+    """
+
+    def __init__(self, bus: can.BusABC, rcvbuf_bytes: int = SOCKETCAN_RCVBUF_BYTES) -> None:
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import dissect_can_frame
+
+        self._dissect = dissect_can_frame
+        self._c = constants
+        self._bus = bus
+        self.sock: socket.socket = bus.socket  # type: ignore[attr-defined]
+        for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE needs CAP_NET_ADMIN; else capped by rmem_max
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf_bytes)
+                break
+            except OSError:
+                continue
+        self.rcvbuf_bytes = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self.sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        self.kernel_drops = 0
+        self._anc_size = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
+        self._channel = getattr(bus, "channel", None)
+
+    def recv(self, timeout: float) -> can.Message | None:
+        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
+        if not ready:
+            return None
+        cf, anc, flags, _addr = self.sock.recvmsg(self._c.CANFD_MTU, self._anc_size)
+        stamp, drops = parse_ancillary(anc)
+        if drops is not None:
+            self.kernel_drops = drops
+        can_id, dlc, fd_flags, data = self._dissect(cf)
+        ext = bool(can_id & self._c.CAN_EFF_FLAG)
+        msg = can.Message(
+            timestamp=stamp if stamp is not None else time.time(),
+            channel=self._channel,
+            arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+            is_extended_id=ext,
+            is_remote_frame=bool(can_id & self._c.CAN_RTR_FLAG),
+            is_error_frame=bool(can_id & self._c.CAN_ERR_FLAG),
+            is_fd=len(cf) == self._c.CANFD_MTU,
+            bitrate_switch=bool(fd_flags & self._c.CANFD_BRS),
+            error_state_indicator=bool(fd_flags & self._c.CANFD_ESI),
+            is_rx=not bool(flags & socket.MSG_DONTROUTE),
+            dlc=dlc,
+            data=data,
+            check=False,
+        )
+        return msg if self._bus._matches_filters(msg) else None  # type: ignore[attr-defined]
+
+
+def new_summary() -> dict[str, Any]:
+    """The recorder's counters, all zero (the keys of its JSON summary)."""
+    return {"frames": 0, "error": 0, "remote": 0, "fd": 0, "extended": 0, "out_of_order": 0, "unwritable": 0,
+            "kernel_drops": None, "rcvbuf_bytes": None}
+
+
+def count_frame(summary: dict[str, Any], msg: can.Message, last_t: float | None) -> None:
+    """Count *msg* by kind in *summary*; an earlier timestamp than *last_t* counts as out of order."""
+    summary["error"] += bool(msg.is_error_frame)
+    summary["remote"] += bool(msg.is_remote_frame)
+    summary["fd"] += bool(msg.is_fd)
+    summary["extended"] += bool(msg.is_extended_id)
+    if last_t is not None and msg.timestamp < last_t:
+        summary["out_of_order"] += 1
+
+
+def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFlag, channel_name: str = "can0",
+           recv: Callable[[float], can.Message | None] | None = None) -> dict[str, Any]:
+    """Write every received frame to *path* with python-can's writer for its suffix until *stop* or
+    *duration_s*; returns the summary (:func:`new_summary`'s keys). *recv* replaces ``bus.recv``."""
+    recv = recv or bus.recv
+    summary = new_summary()
     t_end = None if duration_s is None else time.monotonic() + duration_s
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", buffering=1 << 16) as fh:
+    writer = can.Logger(path)
+    last_t: float | None = None
+    last_warn = -1e9
+
+    def write(msg: can.Message) -> None:
+        nonlocal last_t, last_warn
+        msg.channel = channel_name  # a candump interface name, not the bus's HOST:PORT
+        try:
+            writer.on_message_received(msg)
+        except Exception as exc:  # a frame this format cannot hold: counted, never fatal
+            summary["unwritable"] += 1
+            now = time.monotonic()
+            if now - last_warn > 1.0:
+                last_warn = now
+                log.warning("%s: cannot write %s: %s (%d so far)", path, msg, exc, summary["unwritable"])
+            return
+        summary["frames"] += 1
+        count_frame(summary, msg, last_t)
+        last_t = msg.timestamp if last_t is None else max(last_t, msg.timestamp)
+
+    try:
         last_flush = time.monotonic()
         while not stop.stop and (t_end is None or time.monotonic() < t_end):
-            msg = bus.recv(0.05)
-            now = time.monotonic()
+            msg = recv(RECV_TIMEOUT_S)
             if msg is not None:
-                fh.write(format_candump_line(msg, channel_name))
-                n += 1
-                # drain whatever else is queued without waiting
-                while (msg := bus.recv(0)) is not None:
-                    fh.write(format_candump_line(msg, channel_name))
-                    n += 1
+                write(msg)
+                while (msg := recv(0)) is not None:  # drain whatever else is queued without waiting
+                    write(msg)
+            now = time.monotonic()
             if now - last_flush >= FLUSH_INTERVAL_S:
-                fh.flush()
+                _flush(writer)
                 last_flush = now
         # stop requested: take what is still queued, then close (flushes)
-        while (msg := bus.recv(0)) is not None:
-            fh.write(format_candump_line(msg, channel_name))
-            n += 1
-    return n
+        while (msg := recv(0)) is not None:
+            write(msg)
+    finally:
+        writer.stop()
+    return summary
 
 
-def format_candump_line(msg: can.Message, channel: str) -> str:
-    """One candump ``-L`` line: ``(1700000000.123456) can0 0A0#0102...`` (classic CAN, 11/29-bit)."""
-    if msg.is_error_frame:
-        ident = f"{can.CAN_ERR_FLAG | can.CAN_ERR_BUSERROR:08X}"
-    elif msg.is_extended_id:
-        ident = f"{msg.arbitration_id:08X}"
-    else:
-        ident = f"{msg.arbitration_id:03X}"
-    data = "R" if msg.is_remote_frame else bytes(msg.data).hex().upper()
-    return f"({msg.timestamp:.6f}) {channel} {ident}#{data}\n"
+def _flush(writer: Any) -> None:
+    fh = getattr(writer, "file", None)
+    if fh is not None and not fh.closed:
+        fh.flush()
 
 
 def _run(args: argparse.Namespace) -> int:
+    suffix = Path(args.log).suffix.lower()
+    known = set(can.io.logger.MESSAGE_WRITERS) | {".gz"}
+    if suffix not in known:
+        raise ValueError(f"LOG: unknown log format {suffix or '(no suffix)'!r} of {args.log}; "
+                         f"expected one of {', '.join(sorted(known))}")
     bus = open_bus(args.interface, args.channel, receive_own_messages=False)
     stop = _StopFlag()
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    drop_reader = None
     try:
+        if getattr(bus, "socket", None) is not None and type(bus).__name__ == "SocketcanBus":
+            try:
+                drop_reader = SocketcanDropReader(bus)
+            except OSError as exc:  # kernel without SO_RXQ_OVFL: record anyway, say drops are unknown
+                log.warning("SocketCAN drop counter unavailable (%s): kernel drops not reported", exc)
         if args.ready_file:
             Path(args.ready_file).write_text("ready\n")
-        n = record(bus, Path(args.log), args.duration, stop, args.log_channel)
+        summary = record(bus, Path(args.log), args.duration, stop, args.log_channel,
+                         recv=drop_reader.recv if drop_reader else None)
     finally:
         bus.shutdown()
-    print(f"rideblend record: {n} frames -> {args.log}", file=sys.stderr)
+    if drop_reader is not None:
+        summary["kernel_drops"] = drop_reader.kernel_drops
+        summary["rcvbuf_bytes"] = drop_reader.rcvbuf_bytes
+    print(json.dumps({"record": summary, "log": str(args.log)}), flush=True)
+    extra = ", ".join(f"{k} {summary[k]}" for k in ("error", "remote", "fd", "extended", "out_of_order", "unwritable",
+                                                     "kernel_drops") if summary[k])
+    print(f"rideblend record: {summary['frames']} frames{f' ({extra})' if extra else ''} -> {args.log}", file=sys.stderr)
+    if summary["kernel_drops"]:
+        log.warning("the kernel dropped %d frames: %s is incomplete", summary["kernel_drops"], args.log)
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("record", help="record the bus to a candump -L log (complete after SIGTERM)", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("log", metavar="LOG", help="output file (candump -L format)")
+    p = sub.add_parser("record", help="record the bus to a log (candump -L .log, .asc, .blf, .csv ...; complete after SIGTERM)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("log", metavar="LOG", help="output file; its suffix picks the format as can.logger does (.log = candump -L)")
     add_bus_args(p)
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--log-channel", default="can0", help="channel name written in each log line (default can0)")

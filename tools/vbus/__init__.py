@@ -3,11 +3,13 @@
 There is no SocketCAN in this kernel, so the team's HIL runs on a ZeroMQ broker instead:
 
 * the **broker** (``rideblend bus`` or :func:`start_broker`, :mod:`rideblend_vbus.broker`) is a
-  ZeroMQ XSUB/XPUB proxy (``zmq.proxy_steerable``, the forwarding loop runs in C) bound to
-  127.0.0.1 by default and to loopback only unless ``allow_remote``;
+  ZeroMQ XSUB/XPUB forwarder bound to 127.0.0.1 by default and to loopback only unless
+  ``allow_remote``; it stamps every frame with its own clock as it forwards it (the broker is the
+  wire: every log is in time order) and sends a heartbeat, so buses notice a dead broker;
 * every **bus** (:class:`RideblendBus`, :mod:`rideblend_vbus.interface`, an ordinary python-can
   interface) publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame
-  any bus sends reaches every bus, in order per sender, like on a real CAN wire.
+  any bus sends reaches every bus, in the broker's one order, like on a real CAN wire; its
+  ``state`` is ERROR while the broker is silent (:data:`DEFAULT_SILENCE_TIMEOUT_S`).
 
 Channel string (:mod:`rideblend_vbus.channel`): ``"HOST:PORT"`` (e.g. ``"127.0.0.1:29536"``), or
 ``"HOST"`` for the default port. ``PORT`` is the broker's publish side (buses send there, XSUB);
@@ -26,10 +28,10 @@ and imports nothing of the rest of rideblend.
 """
 from __future__ import annotations
 
-from .broker import Broker, BrokerBindError, start_broker
+from .broker import HEARTBEAT_PERIOD_S, Broker, BrokerBindError, start_broker
 from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, NonLoopbackHostError, parse_channel
 from .framing import DecodedFrame, decode_frame, encode_frame
-from .interface import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_FLUSH_TIMEOUT_S, RideblendBus
+from .interface import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_FLUSH_TIMEOUT_S, DEFAULT_SILENCE_TIMEOUT_S, RideblendBus
 
 __all__ = [
     "DEFAULT_CHANNEL",
@@ -37,6 +39,8 @@ __all__ = [
     "DEFAULT_FLUSH_TIMEOUT_S",
     "DEFAULT_HOST",
     "DEFAULT_PORT",
+    "DEFAULT_SILENCE_TIMEOUT_S",
+    "HEARTBEAT_PERIOD_S",
     "HWM_MSGS",
     "Broker",
     "BrokerBindError",

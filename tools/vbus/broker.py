@@ -1,24 +1,43 @@
-"""The broker: the ZeroMQ XSUB/XPUB proxy that every bus on a channel talks through.
+"""The broker: the ZeroMQ XSUB/XPUB forwarder that every bus on a channel talks through.
 
 Buses publish to the broker's XSUB port (``PORT``) and subscribe at its XPUB port (``PORT + 1``);
-``zmq.proxy_steerable`` forwards every frame to every subscriber, in C and without the GIL, in a
-background thread of the process that owns the :class:`Broker`. Both ports bind loopback only
-unless ``allow_remote``. ``rideblend bus`` runs one in the foreground; :func:`start_broker` starts
-one in a thread of the calling process.
+a small forwarding loop (:meth:`Broker._forward`) in a background thread of the process that owns
+the :class:`Broker` passes every message from XSUB to XPUB and every subscription from XPUB to
+XSUB, as ``zmq.proxy`` would, and in addition
+
+* **stamps** every CAN frame with its own ``time.time()`` as it forwards it (never earlier than
+  the frame before: the stamps are non-decreasing). The broker is the wire: frames pass it one at
+  a time, so, as on a real bus that serialises frames, every log is in time order whatever the
+  senders' clocks or the order their frames arrived in;
+* sends a **heartbeat** every :data:`HEARTBEAT_PERIOD_S`, so a bus notices a dead or stopped
+  broker (:attr:`rideblend_vbus.RideblendBus.state`).
+
+Both ports bind loopback only unless ``allow_remote``. ``rideblend bus`` runs one in the
+foreground; :func:`start_broker` starts one in a thread of the calling process.
 """
 from __future__ import annotations
 
 import logging
 import os
 import threading
+import time
 
 import zmq
 
 from .channel import DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, check_port, endpoint, normalise_host
+from .framing import encode_heartbeat, is_kind_frame, restamp
 
-__all__ = ["Broker", "BrokerBindError", "start_broker"]
+__all__ = ["HEARTBEAT_PERIOD_S", "Broker", "BrokerBindError", "start_broker"]
 
 log = logging.getLogger(__name__)
+
+#: The broker's heartbeat period [s]; a bus that hears nothing for its ``silence_timeout``
+#: (default 1 s, five periods) reports the broker lost.
+HEARTBEAT_PERIOD_S = 0.2
+#: Messages forwarded per wake-up at most, so subscriptions and the heartbeat are never starved
+#: by a flood on the publish side.
+_BATCH = 256
+_TERMINATE = b"TERMINATE"
 
 
 class BrokerBindError(OSError):
@@ -26,7 +45,7 @@ class BrokerBindError(OSError):
 
 
 class Broker:
-    """The XSUB/XPUB proxy in a background thread (forwarding runs in C, without the GIL).
+    """The XSUB/XPUB forwarder in a background thread: stamps frames, sends heartbeats.
 
     ``port=0`` picks a free adjacent pair (publish N, subscribe N+1). Use :meth:`start` /
     :meth:`close`, or ``with Broker(...) as b:``. :attr:`channel` is the channel string.
@@ -39,6 +58,9 @@ class Broker:
         self._thread: threading.Thread | None = None
         self._control_ep = f"inproc://rideblend-broker-{os.urandom(6).hex()}"
         self._error: BaseException | None = None
+        self._id = os.urandom(8)
+        #: frames forwarded so far (CAN frames only, not probes or subscriptions)
+        self.frames_forwarded = 0
 
     @property
     def channel(self) -> str:
@@ -125,13 +147,50 @@ class Broker:
             return
         ready.set()
         try:
-            zmq.proxy_steerable(xsub, xpub, None, control)
+            self._forward(xsub, xpub, control)
         except zmq.ZMQError as exc:
             if exc.errno != zmq.ETERM:
                 log.error("rideblend bus broker on %s stopped: %s", self.channel, exc)
         finally:
             for sock in (xsub, xpub, control):
                 sock.close(linger=0)
+
+    def _forward(self, xsub: zmq.Socket, xpub: zmq.Socket, control: zmq.Socket) -> None:
+        """Forward until TERMINATE: frames XSUB -> XPUB (stamped), subscriptions XPUB -> XSUB,
+        a heartbeat on XPUB every HEARTBEAT_PERIOD_S (absolute deadlines on the monotonic clock)."""
+        poller = zmq.Poller()
+        for sock in (xsub, xpub, control):
+            poller.register(sock, zmq.POLLIN)
+        period_ns = round(HEARTBEAT_PERIOD_S * 1e9)
+        next_beat_ns = time.monotonic_ns()
+        last_stamp = 0.0
+        while True:
+            now_ns = time.monotonic_ns()
+            if now_ns >= next_beat_ns:
+                xpub.send(encode_heartbeat(self._id, max(time.time(), last_stamp)), zmq.NOBLOCK)
+                # a deadline already past (the process was stopped) is skipped, not caught up
+                next_beat_ns += period_ns * max(1, (now_ns - next_beat_ns) // period_ns + 1)
+            wait_ms = max(0, (next_beat_ns - now_ns + 999_999) // 1_000_000)
+            events = dict(poller.poll(wait_ms))
+            if control in events and control.recv() == _TERMINATE:
+                return
+            if xpub in events:  # subscriptions (and unsubscriptions) go upstream
+                for _ in range(_BATCH):
+                    try:
+                        xsub.send(xpub.recv(zmq.NOBLOCK))
+                    except zmq.Again:
+                        break
+            if xsub in events:
+                for _ in range(_BATCH):
+                    try:
+                        raw = xsub.recv(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    if is_kind_frame(raw):
+                        last_stamp = max(time.time(), last_stamp)
+                        raw = restamp(raw, last_stamp)
+                        self.frames_forwarded += 1
+                    xpub.send(raw, zmq.NOBLOCK)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop the proxy and release both ports."""
@@ -141,7 +200,7 @@ class Broker:
             ctl = self._ctx.socket(zmq.PAIR)
             ctl.setsockopt(zmq.LINGER, 0)
             ctl.connect(self._control_ep)
-            ctl.send(b"TERMINATE")
+            ctl.send(_TERMINATE)
             self._thread.join(timeout_s)
             ctl.close(linger=0)
         self._ctx.term()

@@ -1,10 +1,12 @@
 """The transport framing: how one CAN frame (or a probe) travels between a bus and the broker.
 
 A transport frame is a fixed little-endian header — magic, kind, sender id (8 bytes), flags,
-dlc, arbitration id, the sender's ``time.time()`` — followed by the CAN data bytes. Two kinds:
+dlc, arbitration id, a ``time.time()`` — followed by the CAN data bytes. Three kinds:
 :data:`KIND_FRAME` carries a CAN message; :data:`KIND_PROBE` (a hello or flush marker) carries an
-8-byte nonce and matters only to the bus that sent it. The header layout (``struct``) lives in
-this module only.
+8-byte nonce and matters only to the bus that sent it; :data:`KIND_HEARTBEAT` is the broker's
+"I am alive", sent to every bus. The time field is the sender's when a bus encodes a frame and
+the broker's once the broker has forwarded it (:func:`restamp`): the broker is the wire, so its
+time is when the frame was on the bus. The header layout (``struct``) lives in this module only.
 
 This is *not* a CAN payload: CAN payloads are still built from the DBC by signal name elsewhere.
 """
@@ -15,11 +17,16 @@ from dataclasses import dataclass
 
 from can import Message
 
-__all__ = ["KIND_FRAME", "KIND_PROBE", "DecodedFrame", "decode_frame", "encode_frame", "encode_probe", "is_frame_from"]
+__all__ = [
+    "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "DecodedFrame", "decode_frame", "encode_frame", "encode_heartbeat",
+    "encode_probe", "is_frame_from", "is_kind_frame", "restamp", "time_of",
+]
 
 # Transport header (little-endian): magic, kind, sender id (8 bytes), flags, dlc,
-# arbitration id, sender's time.time(); the CAN data bytes follow.
+# arbitration id, time.time() (sender's, then the broker's); the CAN data bytes follow.
 _HEADER = struct.Struct("<BB8sBBId")
+_TIME = struct.Struct("<d")
+_TIME_OFFSET = _HEADER.size - _TIME.size  # the time field ends the header
 _MAGIC = 0xB1  # version 1 of this framing
 #: where the sender id sits in a transport frame (after magic and kind)
 _SENDER = slice(2, 10)
@@ -27,6 +34,8 @@ _SENDER = slice(2, 10)
 KIND_FRAME = 0
 #: Kind of a hello / flush marker: data = 8-byte nonce, seen only by its sender.
 KIND_PROBE = 1
+#: Kind of the broker's heartbeat: no data; tells every bus the broker is alive.
+KIND_HEARTBEAT = 2
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
 _MAX_ID_EXT = 0x1FFFFFFF
 _MAX_ID_STD = 0x7FF
@@ -60,14 +69,35 @@ def encode_probe(sender_id: bytes, nonce: bytes, sent_time_s: float) -> bytes:
     return _HEADER.pack(_MAGIC, KIND_PROBE, sender_id, 0, 0, 0, sent_time_s) + nonce
 
 
+def encode_heartbeat(broker_id: bytes, sent_time_s: float) -> bytes:
+    """The broker's heartbeat, stamped with its ``time.time()``."""
+    return _HEADER.pack(_MAGIC, KIND_HEARTBEAT, broker_id, 0, 0, 0, sent_time_s)
+
+
+def is_kind_frame(raw: bytes) -> bool:
+    """True if *raw* looks like a CAN-message transport frame (header long enough, right magic and kind)."""
+    return len(raw) >= _HEADER.size and raw[0] == _MAGIC and raw[1] == KIND_FRAME
+
+
+def restamp(raw: bytes, time_s: float) -> bytes:
+    """*raw* with its time field replaced by *time_s* (the broker stamps each frame it forwards)."""
+    return raw[:_TIME_OFFSET] + _TIME.pack(time_s) + raw[_HEADER.size:]
+
+
+def time_of(raw: bytes) -> float:
+    """The time field of a transport frame (its header must be complete)."""
+    return _TIME.unpack_from(raw, _TIME_OFFSET)[0]
+
+
 def is_frame_from(raw: bytes, sender_id: bytes) -> bool:
     """True if *raw* is a CAN-message frame sent by *sender_id*, read off the header without decoding."""
-    return raw[_SENDER] == sender_id and raw[1] == KIND_FRAME
+    return len(raw) >= _HEADER.size and raw[_SENDER] == sender_id and raw[1] == KIND_FRAME
 
 
 @dataclass(frozen=True)
 class DecodedFrame:
-    """One transport frame: the CAN message, who sent it and when (sender's time.time() [s])."""
+    """One transport frame: the CAN message, who sent it, and its time field [s] (``time.time()``:
+    the broker's when it forwarded the frame, the sender's if it never passed a broker)."""
 
     kind: int
     sender_id: bytes
@@ -84,7 +114,7 @@ def decode_frame(raw: bytes, *, receive_time_s: float, channel: str, own_id: byt
     if magic != _MAGIC:
         raise ValueError(f"transport frame: bad magic 0x{magic:02X}")
     payload = raw[_HEADER.size:]
-    if kind == KIND_PROBE:
+    if kind in (KIND_PROBE, KIND_HEARTBEAT):
         return DecodedFrame(kind, sender, sent, None, payload)
     if kind != KIND_FRAME:
         raise ValueError(f"transport frame: unknown kind {kind}")

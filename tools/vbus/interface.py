@@ -1,15 +1,19 @@
 """The python-can interface ``rideblend``: :class:`RideblendBus`, one bus on the loopback broker.
 
 Every bus publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame any
-bus sends reaches every bus, in order per sender, like on a real CAN wire. python-can finds the
-class through the ``can.interface`` entry point ``rideblend``::
+bus sends reaches every bus, in the order the broker forwarded them (and stamped with the broker's
+time), like on a real CAN wire. python-can finds the class through the ``can.interface`` entry
+point ``rideblend``::
 
     can.Bus(interface="rideblend", channel="127.0.0.1:29536")
 
 A new bus sends probes until one of them comes back through the broker (the hello), so a bus that
 opened without error is attached in both directions; :meth:`RideblendBus.flush_tx_buffer` and
 :meth:`RideblendBus.shutdown` make the same round trip, so the frames sent before it have cleared
-the broker. The frames themselves are encoded by :mod:`rideblend_vbus.framing`.
+the broker. While the broker is silent (no heartbeat, no frame) for longer than the bus's
+``silence_timeout`` the bus logs one warning and its :attr:`RideblendBus.state` is ERROR; when a
+broker is heard again on the same channel (ZeroMQ reconnects by itself) it is ACTIVE again. The
+frames themselves are encoded by :mod:`rideblend_vbus.framing`.
 """
 from __future__ import annotations
 
@@ -28,9 +32,9 @@ from can import BusABC, BusState, CanInitializationError, CanOperationError, Mes
 from can.bus import CanProtocol
 
 from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, endpoint, parse_channel
-from .framing import KIND_FRAME, KIND_PROBE, DecodedFrame, decode_frame, encode_frame, encode_probe, is_frame_from
+from .framing import KIND_FRAME, KIND_PROBE, DecodedFrame, decode_frame, encode_frame, encode_probe, is_frame_from, time_of
 
-__all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "RideblendBus"]
+__all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_SILENCE_TIMEOUT_S", "RideblendBus"]
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +42,10 @@ log = logging.getLogger(__name__)
 DEFAULT_CONNECT_TIMEOUT_S = 2.0
 #: How long shutdown() waits for the frames already sent to clear the broker [s].
 DEFAULT_FLUSH_TIMEOUT_S = 0.5
+#: A broker silent this long (no heartbeat, no frame) is taken as lost [s]: five of its heartbeat
+#: periods (rideblend_vbus.broker.HEARTBEAT_PERIOD_S, 0.2 s), so a busy machine delaying one or two
+#: beats is not a lost broker, and a dead one is noticed within the issue's second.
+DEFAULT_SILENCE_TIMEOUT_S = 1.0
 #: Hello repeat period while connecting [s].
 _HELLO_PERIOD_S = 0.02
 
@@ -51,16 +59,19 @@ class RideblendBus(BusABC):
     :param connect_timeout: seconds to wait for the broker to answer the hello.
     :param allow_remote: allow a non-loopback broker host.
     :param fd: declare the bus CAN FD (frames up to 64 bytes pass either way).
+    :param silence_timeout: seconds without a heartbeat or frame from the broker after which
+        :attr:`state` is ERROR (and one warning is logged).
     :raises CanInitializationError: no broker answered within *connect_timeout*.
 
-    :param timestamps: ``"bus"`` (default): a received frame's timestamp is the time it was put on
-        the bus (the sender's ``time.time()``), so every receiver — a logger above all — sees the
-        same time for it, as hardware receive timestamps on a real bus would; a busy or low-priority
-        logger then cannot distort the latencies measured from its log. ``"receive"``: the
-        receiver's ``time.time()`` when the frame was taken off the socket.
+    :param timestamps: ``"bus"`` (default): a received frame's timestamp is the time it was on
+        the bus (the broker's ``time.time()`` as it forwarded it; non-decreasing), so every
+        receiver — a logger above all — sees the same time for it, in time order, as hardware
+        receive timestamps on a real bus would; a busy or low-priority logger then cannot distort
+        the latencies measured from its log. ``"receive"``: the receiver's ``time.time()`` when
+        the frame was taken off the socket.
 
-    The sender's ``time.time()`` at send is also kept in :attr:`last_sent_time_s` for the latest
-    received frame (one-way latency).
+    The bus time of the latest received frame is also kept in :attr:`last_sent_time_s`
+    (one-way latency: broker to this receiver).
     ``send`` is thread-safe (periodic tasks may send concurrently); receive from one thread.
     """
 
@@ -73,8 +84,14 @@ class RideblendBus(BusABC):
         allow_remote: bool = False,
         fd: bool = False,
         timestamps: str = "bus",
+        silence_timeout: float = DEFAULT_SILENCE_TIMEOUT_S,
         **kwargs: Any,
     ) -> None:
+        if not (isinstance(silence_timeout, (int, float)) and 0 < silence_timeout < float("inf")):
+            raise CanInitializationError(f"silence_timeout: must be a finite number of seconds > 0, got {silence_timeout!r}")
+        self._silence_ns = round(float(silence_timeout) * 1e9)
+        self._last_heard_ns = time.monotonic_ns()
+        self._broker_lost = False
         if timestamps not in ("bus", "receive"):
             raise CanInitializationError(f"timestamps: expected 'bus' or 'receive', got {timestamps!r}")
         self._bus_timestamps = timestamps == "bus"
@@ -147,16 +164,14 @@ class RideblendBus(BusABC):
                         raw = self._sub.recv(zmq.NOBLOCK)
                     except zmq.Again:
                         break
-                    frame = self._decode(raw)
+                    frame = self._heard(raw)
                     if frame is None:
                         continue
                     if frame.kind == KIND_PROBE:
                         if frame.sender_id == self._id and frame.nonce == nonce:
                             return True
-                    elif frame.message is not None and self._wanted(frame):
-                        if self._bus_timestamps:
-                            frame.message.timestamp = frame.sent_time_s
-                        self._pending.append(frame.message)
+                    elif (msg := self._message_of(frame)) is not None:
+                        self._pending.append(msg)
 
     def _decode(self, raw: bytes) -> DecodedFrame | None:
         try:
@@ -171,6 +186,57 @@ class RideblendBus(BusABC):
 
     def _wanted(self, frame: DecodedFrame) -> bool:
         return self._receive_own or frame.sender_id != self._id
+
+    def _note_heard(self, stamp_s: float | None) -> None:
+        """The broker spoke: it was alive when it stamped the message (*stamp_s*, its time.time()).
+
+        A message read from a backlog is old: its age (our time.time() minus the broker's stamp,
+        the same clock on loopback) is taken off, so a bus that reads seldom does not take a
+        stale heartbeat for a live broker. The silence itself is kept on the monotonic clock.
+        """
+        age_ns = 0 if stamp_s is None else max(0, round((time.time() - stamp_s) * 1e9))
+        self._last_heard_ns = max(self._last_heard_ns, time.monotonic_ns() - age_ns)
+        if self._broker_lost and time.monotonic_ns() - self._last_heard_ns <= self._silence_ns:
+            self._broker_lost = False
+            log.info("%s: broker heard again: bus ACTIVE", self.channel)
+
+    def _heard(self, raw: bytes) -> DecodedFrame | None:
+        """Decode *raw* (None if malformed), then :meth:`_note_heard` with its stamp."""
+        frame = self._decode(raw)
+        self._note_heard(None if frame is None else frame.sent_time_s)
+        return frame
+
+    def _message_of(self, frame: DecodedFrame) -> Message | None:
+        """The CAN message this bus's user gets from *frame*, or None (not a frame, or our own)."""
+        if frame.kind != KIND_FRAME or frame.message is None or not self._wanted(frame):
+            return None
+        self.last_sent_time_s = frame.sent_time_s
+        if self._bus_timestamps:
+            frame.message.timestamp = frame.sent_time_s
+        return frame.message
+
+    def _check_silence(self) -> bool:
+        """True (and one warning when it starts) if the broker has been silent too long."""
+        silent_ns = time.monotonic_ns() - self._last_heard_ns
+        if silent_ns > self._silence_ns and not self._broker_lost:
+            self._broker_lost = True
+            log.warning("%s: no heartbeat from the broker for %.1f s: bus ERROR (is `rideblend bus` running?)",
+                        self.channel, silent_ns * 1e-9)
+        return self._broker_lost
+
+    def _pump(self) -> None:
+        """Take whatever the broker has sent without waiting (frames kept for recv)."""
+        while True:
+            try:
+                raw = self._sub.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            if not self._receive_own and is_frame_from(raw, self._id):
+                self._note_heard(time_of(raw))  # our own frame back: the broker is alive; nothing to decode
+                continue
+            frame = self._heard(raw)
+            if frame is not None and (msg := self._message_of(frame)) is not None:
+                self._pending.append(msg)
 
     # -- python-can API
 
@@ -192,33 +258,35 @@ class RideblendBus(BusABC):
             if self._pending:
                 return self._pending.popleft(), False
             deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+            # poll no longer than the silence timeout at a time, so a silent broker is noticed
+            # even by a receiver that waits forever
+            silence_ms = self._silence_ns // 1_000_000 + 1
             while True:
                 try:
                     raw = self._sub.recv(zmq.NOBLOCK)
                 except zmq.Again:
+                    self._check_silence()
                     if deadline is None:
-                        wait_ms = -1
+                        wait_ms = silence_ms
                     else:
                         left = deadline - time.monotonic()
                         if left <= 0:
                             return None, False
-                        wait_ms = int(left * 1000) + 1  # round up: never return before the timeout
+                        wait_ms = min(silence_ms, int(left * 1000) + 1)  # round up: never return before the timeout
                     try:
                         events = dict(self._poller.poll(wait_ms))
                     except zmq.ZMQError as exc:
                         raise CanOperationError(f"{self.channel}: receive failed: {exc}") from exc
                     if self._sub not in events and deadline is not None and time.monotonic() >= deadline:
+                        self._check_silence()
                         return None, False
                     continue
                 if not self._receive_own and is_frame_from(raw, self._id):
-                    continue  # our own frame back from the broker: drop it before building a Message
-                frame = self._decode(raw)
-                if frame is None or frame.kind != KIND_FRAME or not self._wanted(frame):
+                    self._note_heard(time_of(raw))  # our own frame back: the broker is alive; drop it before building a Message
                     continue
-                self.last_sent_time_s = frame.sent_time_s
-                if self._bus_timestamps:
-                    frame.message.timestamp = frame.sent_time_s
-                return frame.message, False
+                frame = self._heard(raw)
+                if frame is not None and (msg := self._message_of(frame)) is not None:
+                    return msg, False
 
     def flush_tx_buffer(self, timeout: float = DEFAULT_FLUSH_TIMEOUT_S) -> None:
         """Wait until every frame sent so far has passed the broker (bounded by *timeout* [s])."""
@@ -247,8 +315,16 @@ class RideblendBus(BusABC):
 
     @property
     def state(self) -> BusState:
-        """ACTIVE while open (the broker answered the hello), ERROR after shutdown."""
-        return BusState.ERROR if self._is_shutdown else BusState.ACTIVE
+        """ACTIVE while the broker is heard; ERROR after shutdown or while the broker has been
+        silent longer than ``silence_timeout`` (it died, was stopped, or cannot be reached)."""
+        if self._is_shutdown:
+            return BusState.ERROR
+        if self._recv_lock.acquire(blocking=False):  # a receiving thread keeps the time itself
+            try:
+                self._pump()
+            finally:
+                self._recv_lock.release()
+        return BusState.ERROR if self._check_silence() else BusState.ACTIVE
 
     @state.setter
     def state(self, new_state: BusState) -> None:

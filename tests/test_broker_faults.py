@@ -1,0 +1,220 @@
+"""The broker as the wire, and as a peer that can die: bus-time stamps, SIGSTOP/SIGCONT, heartbeat.
+
+Unit tests drive the pieces with fakes (no clocks, no sleeps); the multi-process ones (marked
+``hil``) stop, kill and restart a real ``rideblend bus`` process. Their margins come from what was
+measured here with two CPU-bound processes beside them: a silent broker is reported 1.0-1.3 s
+after it stopped (silence timeout 1 s + one poll), a restarted one heard again within 0.5 s.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import can
+import pytest
+import zmq
+from can import BusState
+
+from rideblend.bus import wait_stop_signal
+from rideblend_vbus import HEARTBEAT_PERIOD_S, RideblendBus, start_broker
+from rideblend_vbus.channel import endpoint
+from rideblend_vbus.framing import encode_frame, restamp, decode_frame
+from vbus_support import BrokerProcess
+
+CHILD_ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+#: How long a test waits for something the bus should report within ~1 s (silence timeout 1 s,
+#: heartbeat 0.2 s): 4x, for a machine loaded by two CPU-bound processes beside the test.
+REPORT_WITHIN_S = 4.0
+
+
+def _wait_state(bus: RideblendBus, state: BusState, timeout_s: float) -> float:
+    """Seconds until ``bus.state`` is *state*; fails after *timeout_s*."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if bus.state == state:
+            return time.monotonic() - t0
+        bus.recv(0.05)  # also the way a real user keeps the bus read
+    raise AssertionError(f"bus state never became {state.name} within {timeout_s} s (is {bus.state.name})")
+
+
+# ------------------------------------------------------------------ unit
+
+
+def test_garbage_siginfo_after_sigcont_is_a_timeout_not_a_signal():
+    """sigtimedwait hands back an uninitialised siginfo after SIGSTOP/SIGCONT: it must not end the bus."""
+    answers = iter([SimpleNamespace(si_signo=978715968), None, SimpleNamespace(si_signo=signal.SIGTERM)])
+    assert wait_stop_signal(lambda: True, wait=lambda sigs, t: next(answers)) == signal.SIGTERM
+    # a dead broker thread ends the wait with None, whatever garbage came before
+    answers = iter([SimpleNamespace(si_signo=12345)])
+    assert wait_stop_signal(lambda: False, wait=lambda sigs, t: next(answers)) is None
+
+
+def test_restamp_replaces_only_the_time():
+    msg = can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False)
+    raw = encode_frame(msg, b"S" * 8, 1.0)
+    out = decode_frame(restamp(raw, 2.5), receive_time_s=0.0, channel="x", own_id=b"O" * 8)
+    assert out.sent_time_s == 2.5 and out.sender_id == b"S" * 8
+    assert out.message.arbitration_id == 0x123 and bytes(out.message.data) == b"\x01\x02\x03"
+
+
+def test_broker_stamps_frames_with_its_own_time_whatever_the_sender_clock():
+    """A sender whose clock is off by +-100 s: receivers see the broker's time, in order."""
+    with start_broker(port=0) as b, RideblendBus(b.channel) as rx:
+        ctx = zmq.Context.instance()
+        pub = ctx.socket(zmq.PUB)
+        pub.setsockopt(zmq.LINGER, 0)
+        pub.connect(endpoint(b.host, b.port))
+        try:
+            t_before = time.time()
+            got = []
+            deadline = time.monotonic() + REPORT_WITHIN_S
+            k = 0
+            while len(got) < 20 and time.monotonic() < deadline:  # PUB joins late: resend until heard
+                skew = 100.0 if k % 2 else -100.0
+                pub.send(encode_frame(can.Message(arbitration_id=0x100 + k % 2, data=bytes([k % 256]), is_extended_id=False),
+                                      b"F" * 8, time.time() + skew))
+                k += 1
+                m = rx.recv(0.01)
+                if m is not None:
+                    got.append(m)
+            t_after = time.time()
+        finally:
+            pub.close(0)
+        assert len(got) >= 20
+        stamps = [m.timestamp for m in got]
+        assert stamps == sorted(stamps)
+        # the broker's time.time() lies between the test's reads of it (±100 s would be far outside)
+        assert all(t_before <= t <= t_after for t in stamps)
+        assert b.frames_forwarded >= len(got)
+
+
+# ------------------------------------------------------------------ multi-process
+
+
+def _sender_proc(channel: str, n: int, arb: int) -> subprocess.Popen:
+    code = (
+        "import can, sys\n"
+        "from rideblend_vbus import RideblendBus\n"
+        f"b = RideblendBus({channel!r})\n"
+        "print('ready', flush=True); sys.stdin.readline()\n"
+        f"for i in range({n}):\n"
+        f"    b.send(can.Message(arbitration_id={arb}, data=i.to_bytes(4, 'little'), is_extended_id=False))\n"
+        "b.shutdown()\n"
+        "print('done', flush=True)\n"
+    )
+    return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
+
+
+@pytest.mark.hil
+def test_flood_from_two_senders_gives_a_monotonic_complete_log(tmp_path):
+    """Two processes flood 20 000 frames each at once; the recorder's log is complete and time-ordered
+    (before the broker stamped frames, up to 34 000 of such lines were out of order)."""
+    n = 20_000
+    log_path = tmp_path / "flood.log"
+    ready = tmp_path / "rec.ready"
+    with BrokerProcess(port=0) as b:
+        rec = subprocess.Popen([sys.executable, "-m", "rideblend.cli", "record", str(log_path), "-i", "rideblend",
+                                "-c", b.channel, "--ready-file", str(ready)], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
+        senders = [_sender_proc(b.channel, n, arb) for arb in (0x0A0, 0x0B0)]
+        try:
+            t_end = time.monotonic() + 30
+            while not ready.exists():
+                assert rec.poll() is None and time.monotonic() < t_end, rec.stderr.read() if rec.poll() is not None else "timeout"
+                time.sleep(0.02)
+            for s in senders:
+                assert s.stdout.readline().strip() == "ready"
+            for s in senders:  # both at once
+                s.stdin.write("go\n")
+                s.stdin.flush()
+            for s in senders:
+                assert s.stdout.readline().strip() == "done"  # shutdown() waited until its frames passed the broker
+                s.wait(30)
+            # the recorder may still be reading the queue: wait until the log holds every frame
+            deadline = time.monotonic() + 30
+            while sum(1 for _ in open(log_path)) < 2 * n and time.monotonic() < deadline:
+                time.sleep(0.1)
+            rec.send_signal(signal.SIGTERM)
+            out, err = rec.communicate(timeout=30)
+        finally:
+            for p in (rec, *senders):
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+    assert rec.returncode == 0, err
+    import json
+
+    summary = json.loads(out.strip().splitlines()[-1])["record"]
+    msgs = list(can.LogReader(str(log_path)))
+    assert len(msgs) == 2 * n and summary["frames"] == 2 * n
+    assert summary["out_of_order"] == 0  # counted before the writer (which would clamp a backward stamp)
+    stamps = [m.timestamp for m in msgs]
+    assert all(a <= b for a, b in zip(stamps, stamps[1:]))
+    for arb in (0x0A0, 0x0B0):  # each sender's frames complete and in its order
+        seq = [int.from_bytes(bytes(m.data), "little") for m in msgs if m.arbitration_id == arb]
+        assert seq == list(range(n))
+
+
+@pytest.mark.hil
+def test_broker_survives_sigstop_sigcont_and_buses_report_its_silence(caplog):
+    """SIGSTOP the `rideblend bus` process for 2 s: the bus reports ERROR within ~1 s (one warning);
+    after SIGCONT the broker still runs, forwards frames, and the bus is ACTIVE again."""
+    caplog.set_level(logging.WARNING, logger="rideblend_vbus.interface")
+    with BrokerProcess(port=0) as b, RideblendBus(b.channel) as x, RideblendBus(b.channel) as y:
+        assert y.state == BusState.ACTIVE
+        os.kill(b._proc.pid, signal.SIGSTOP)
+        try:
+            t_stop = time.monotonic()
+            _wait_state(y, BusState.ERROR, REPORT_WITHIN_S)
+            noticed_s = time.monotonic() - t_stop
+            time.sleep(max(0.0, 2.0 - (time.monotonic() - t_stop)))  # the issue's 2 s stop
+        finally:
+            os.kill(b._proc.pid, signal.SIGCONT)
+        assert 0.9 <= noticed_s <= 1.0 + REPORT_WITHIN_S / 2, noticed_s  # not before the timeout, soon after
+        _wait_state(y, BusState.ACTIVE, REPORT_WITHIN_S)
+        time.sleep(1.5)  # the old bug: the broker exited a moment after SIGCONT (sigtimedwait's next timeout)
+        assert b.alive, b._proc.stderr.read()
+        x.send(can.Message(arbitration_id=0x0C0, data=b"\x05", is_extended_id=False))
+        m = y.recv(REPORT_WITHIN_S)
+        assert m is not None and bytes(m.data) == b"\x05"
+        lost = [r for r in caplog.records if "no heartbeat" in r.getMessage()]
+        assert len(lost) == 1  # one warning for the whole silence, not one per receive call
+    assert b._proc.returncode == 0  # and it still stops cleanly on SIGTERM
+
+
+@pytest.mark.hil
+def test_bus_notices_a_killed_broker_and_a_restarted_one():
+    b = BrokerProcess(port=0)
+    port = b.port
+    with RideblendBus(b.channel) as x, RideblendBus(b.channel) as y:
+        try:
+            b._proc.kill()
+            b._proc.wait()
+            t_kill = time.monotonic()
+            _wait_state(y, BusState.ERROR, REPORT_WITHIN_S)
+            assert time.monotonic() - t_kill <= 1.0 + REPORT_WITHIN_S / 2
+            assert x.state == BusState.ERROR  # a bus that is not even reading notices too
+        finally:
+            b.close()
+        with BrokerProcess(port=port) as b2:  # same port: ZeroMQ reconnects by itself
+            _wait_state(y, BusState.ACTIVE, 2 * REPORT_WITHIN_S)
+            _wait_state(x, BusState.ACTIVE, 2 * REPORT_WITHIN_S)
+            deadline = time.monotonic() + REPORT_WITHIN_S
+            got = None
+            while got is None and time.monotonic() < deadline:  # x's reconnect may lag y's: resend
+                x.send(can.Message(arbitration_id=0x0C1, data=b"\x06", is_extended_id=False))
+                got = y.recv(0.1)
+            assert got is not None and bytes(got.data) == b"\x06"
+            assert b2.alive
+
+
+def test_heartbeat_period_leaves_margin_in_the_silence_timeout():
+    from rideblend_vbus import DEFAULT_SILENCE_TIMEOUT_S
+
+    assert DEFAULT_SILENCE_TIMEOUT_S >= 4 * HEARTBEAT_PERIOD_S
