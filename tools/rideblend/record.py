@@ -4,7 +4,8 @@ The format follows LOG's suffix exactly as ``python -m can.logger`` picks it (``
 ``.log`` candump ``-L`` (the default, read by ``rideblend dump LOG``, ``cantools decode
 dbc/rideblend.dbc < LOG`` and ``can.LogReader``), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ... and
 their ``.gz`` forms. Every frame kind (data, error, remote, CAN FD, 29-bit) is written; a frame the
-chosen writer cannot represent is counted as ``unwritable``, never fatal. SIGTERM and Ctrl-C stop it
+chosen writer cannot represent is counted as ``unwritable``, never fatal (python-can's ``.csv`` has no CAN FD
+columns: it keeps an FD frame's bytes, not its FD and BRS flags; ``.log``, ``.asc`` and ``.blf`` keep both). SIGTERM and Ctrl-C stop it
 cleanly: the frames already received are written and the file is flushed and closed, so a stopped
 recorder never leaves a truncated log.
 
@@ -32,6 +33,7 @@ import can
 
 from rideblend.options import add_bus_args
 from rideblend_dbc.busconfig import open_bus
+from rideblend_vbus import RideblendBus
 
 log = logging.getLogger(__name__)
 
@@ -190,7 +192,10 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
             if now - last_flush >= FLUSH_INTERVAL_S:
                 _flush(writer)
                 last_flush = now
-        # stop requested: take what is still queued, then close (flushes)
+        # stop requested: take what is still queued, then close (flushes). On the embedded bus a
+        # round trip through the broker first: every frame it forwarded before is then queued here
+        if isinstance(bus, RideblendBus):
+            bus.flush_tx_buffer()
         while (msg := recv(0)) is not None:
             write(msg)
     finally:

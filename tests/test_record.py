@@ -1,0 +1,207 @@
+"""`rideblend record`: python-can's writers by suffix, every frame kind recorded, a complete log after SIGTERM.
+
+The first tests run the recorder in a thread on an in-process broker (its loop stops on a flag:
+no signals, no sleeps); the SIGTERM test (marked ``hil``) runs ``rideblend record`` as a process.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+from rideblend import dump, record
+from rideblend_dbc.codec import Codec
+from rideblend_vbus import RideblendBus, start_broker
+
+CHILD_ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def _kinds() -> list[can.Message]:
+    """One frame of every kind the recorder must keep: data, error, remote, 29-bit, CAN FD (BRS)."""
+    codec = Codec()
+    imu = codec.encode("RB_IMU", {"RB_IMU_Status": "OK", "RB_IMU_ZbDdot": -1.5, "RB_IMU_PitchRate": 0.0})
+    return [
+        can.Message(arbitration_id=codec.frame_ids["RB_IMU"], data=imu, is_extended_id=False),
+        can.Message(is_error_frame=True, arbitration_id=0, dlc=0, is_extended_id=False),
+        can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=0, is_extended_id=False),
+        can.Message(arbitration_id=0x18DAF110, data=b"\x02\x10\x03", is_extended_id=True),
+        can.Message(arbitration_id=0x321, data=bytes(range(12)), is_fd=True, bitrate_switch=True, dlc=12,
+                    is_extended_id=False),
+    ]
+
+
+def _record_in_thread(channel: str, path, sent: list[can.Message]) -> dict:
+    with RideblendBus(channel, fd=True) as rx:
+        stop = record._StopFlag()
+        out: dict = {}
+        th = threading.Thread(target=lambda: out.update(record.record(rx, path, None, stop, "can0")))
+        with RideblendBus(channel, fd=True) as tx:
+            th.start()
+            for m in sent:
+                tx.send(m)
+            tx.flush_tx_buffer()  # every frame past the broker (and queued at rx) before the stop
+        stop.stop = True
+        th.join(10)
+        assert not th.is_alive()
+    return out
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".csv", ".blf"])
+def test_every_frame_kind_is_recorded_in_every_format(tmp_path, suffix):
+    """The error frame that crashed the recorder (python-can 4.6 has no can.CAN_ERR_FLAG), a remote,
+    a 29-bit and an FD frame: all written by python-can's own writer for the suffix, all read back."""
+    sent = _kinds()
+    path = tmp_path / f"kinds{suffix}"
+    with start_broker(port=0) as b:
+        summary = _record_in_thread(b.channel, path, sent)
+    assert summary["frames"] == len(sent) and summary["unwritable"] == 0
+    assert (summary["error"], summary["remote"], summary["extended"], summary["fd"]) == (1, 1, 1, 1)
+    got = list(can.LogReader(path))
+    assert len(got) == len(sent)
+    # an error frame has no identifier of its own (readers differ on its 11/29-bit flag)
+    by_kind = sorted("error" if m.is_error_frame else "remote" if m.is_remote_frame else "ext" if m.is_extended_id
+                     else "fd" if m.is_fd else "data" for m in got)
+    if suffix == ".csv":  # python-can's CSV has no FD columns: the FD frame's 12 bytes stay, its flags do not
+        assert by_kind == ["data", "data", "error", "ext", "remote"]
+    else:
+        assert by_kind == ["data", "error", "ext", "fd", "remote"]
+        fd = next(m for m in got if m.is_fd)
+        assert fd.bitrate_switch
+    assert any(bytes(m.data) == bytes(range(12)) for m in got)
+    ext = next(m for m in got if m.is_extended_id and not m.is_error_frame)
+    assert ext.arbitration_id == 0x18DAF110
+    stamps = [m.timestamp for m in got]
+    assert stamps == sorted(stamps)
+
+
+def test_candump_log_default_and_dump_reads_every_kind(tmp_path, capsys):
+    path = tmp_path / "kinds.log"
+    with start_broker(port=0) as b:
+        _record_in_thread(b.channel, path, _kinds())
+    lines = path.read_text().splitlines()
+    assert all(ln.startswith("(") and " can0 " in ln for ln in lines)  # candump -L, our channel name
+    assert any("#R" in ln for ln in lines) and any("##" in ln for ln in lines)  # remote, FD
+    assert any(ln.split()[2].startswith("200000") for ln in lines)  # error frame: CAN_ERR_FLAG id
+    parser = __import__("argparse").ArgumentParser()
+    dump.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["dump", "--json", str(path)])
+    assert args.func(args) == 0
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
+    assert len(recs) == 5
+    errors = sorted(r["error"] or "" for r in recs)
+    assert "error frame" in errors and "remote frame" in errors
+    assert any(r["name"] == "RB_IMU" and r["e2e"] == "first" for r in recs)
+
+
+def test_unwritable_frame_is_counted_not_fatal(tmp_path):
+    class _Bad:
+        calls = 0
+
+        def __call__(self, timeout):
+            self.calls += 1
+            if self.calls == 1:
+                return can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False)
+            if self.calls == 2:
+                m = can.Message(arbitration_id=0x11, data=b"\x02", is_extended_id=False)
+                m.data = None  # no writer can format this: counted, the recording goes on
+                return m
+            if self.calls == 3:
+                return can.Message(arbitration_id=0x12, data=b"\x03", is_extended_id=False)
+            stop.stop = True
+            return None
+
+    stop = record._StopFlag()
+    path = tmp_path / "x.log"
+    summary = record.record(None, path, None, stop, recv=_Bad())  # type: ignore[arg-type]
+    assert summary["frames"] == 2 and summary["unwritable"] == 1
+    assert [m.arbitration_id for m in can.LogReader(path)] == [0x10, 0x12]
+
+
+def test_out_of_order_frames_are_counted():
+    s = record.new_summary()
+    for t, last in ((1.0, None), (2.0, 1.0), (1.5, 2.0)):
+        record.count_frame(s, can.Message(timestamp=t), last)
+    assert s["out_of_order"] == 1
+
+
+def test_unknown_suffix_is_one_clear_error(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "rideblend.cli", "record", str(tmp_path / "x.foo"), "-i", "rideblend",
+                           "-c", "127.0.0.1:1"], capture_output=True, text=True, timeout=60, env=CHILD_ENV)
+    assert proc.returncode != 0
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert proc.stderr.startswith("error: LOG: unknown log format '.foo'") and ".log" in proc.stderr
+
+
+def test_socketcan_ancillary_parsing():
+    """SO_TIMESTAMPNS and the SO_RXQ_OVFL drop counter, as the kernel delivers them (the part of the
+    SocketCAN drop reader that runs without AF_CAN)."""
+    ts = struct.pack("@ll", 1700000000, 250_000_000)
+    anc = [(socket.SOL_SOCKET, record._SO_TIMESTAMPNS, ts), (socket.SOL_SOCKET, record._SO_RXQ_OVFL, struct.pack("@I", 73))]
+    assert record.parse_ancillary(anc) == (pytest.approx(1700000000.25), 73)
+    assert record.parse_ancillary(anc[:1]) == (pytest.approx(1700000000.25), None)
+    assert record.parse_ancillary([(socket.SOL_IP, record._SO_RXQ_OVFL, struct.pack("@I", 5))]) == (None, None)
+    assert record.parse_ancillary([(socket.SOL_SOCKET, record._SO_RXQ_OVFL, b"\x01")]) == (None, None)  # truncated
+
+
+def test_socketcan_drop_reader_on_vcan0():
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.close()
+    except (OSError, AttributeError) as exc:
+        pytest.skip(f"SocketCAN unavailable: kernel has no AF_CAN ({exc}); the drop reader needs vcan0")
+    try:
+        bus = can.Bus(interface="socketcan", channel="vcan0")
+    except Exception as exc:
+        pytest.skip(f"vcan0 unavailable ({exc})")
+    with bus, can.Bus(interface="socketcan", channel="vcan0") as tx:
+        reader = record.SocketcanDropReader(bus)
+        assert reader.rcvbuf_bytes > 0
+        tx.send(can.Message(arbitration_id=0x42, data=b"\x01", is_extended_id=False))
+        m = reader.recv(1.0)
+        assert m is not None and m.arbitration_id == 0x42 and reader.kernel_drops == 0
+
+
+@pytest.mark.hil
+def test_sigterm_leaves_a_complete_flushed_log(tmp_path):
+    n = 5000
+    path = tmp_path / "run.log"
+    ready = tmp_path / "ready"
+    with start_broker(port=0) as b:
+        rec = subprocess.Popen([sys.executable, "-m", "rideblend.cli", "record", str(path), "-i", "rideblend", "-c",
+                                b.channel, "--ready-file", str(ready)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=CHILD_ENV)
+        try:
+            deadline = time.monotonic() + 30
+            while not ready.exists():
+                assert rec.poll() is None and time.monotonic() < deadline, "recorder did not come up"
+                time.sleep(0.02)
+            with RideblendBus(b.channel) as tx:
+                tx.send(can.Message(is_error_frame=True, dlc=0))  # the frame that killed the old recorder
+                for i in range(n):
+                    tx.send(can.Message(arbitration_id=0x0A0, data=i.to_bytes(4, "little"), is_extended_id=False))
+            # every frame has passed the broker (shutdown's round trip); SIGTERM at once: what the
+            # recorder's queue still holds must be written before it exits
+            rec.send_signal(signal.SIGTERM)
+            out, err = rec.communicate(timeout=30)
+        finally:
+            if rec.poll() is None:
+                rec.kill()
+                rec.wait()
+    assert rec.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])["record"]
+    assert summary["frames"] == n + 1 and summary["error"] == 1
+    text = path.read_text()
+    assert text.endswith("\n")  # no half line
+    got = list(can.LogReader(path))
+    assert got[0].is_error_frame
+    assert [int.from_bytes(bytes(m.data), "little") for m in got[1:]] == list(range(n))
+    assert f"{n + 1} frames" in err
