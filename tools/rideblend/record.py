@@ -4,9 +4,10 @@ The format follows LOG's suffix exactly as ``python -m can.logger`` picks it (``
 ``.log`` candump ``-L`` (the default, read by ``rideblend dump LOG``, ``cantools decode
 dbc/rideblend.dbc < LOG`` and ``can.LogReader``), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ... and
 their ``.gz`` forms. Every frame kind (data, error, remote, CAN FD, 29-bit) is written; a frame the
-chosen writer cannot represent is counted as ``unwritable``, never fatal (python-can's ``.csv`` has no CAN FD
-columns: it keeps an FD frame's bytes, not its FD and BRS flags; ``.log``, ``.asc`` and ``.blf`` keep both). SIGTERM and Ctrl-C stop it
-cleanly: the frames already received are written and the file is flushed and closed, so a stopped
+chosen writer cannot represent is counted as ``unwritable``, never fatal (python-can's ``.csv``
+has no CAN FD columns: it keeps an FD frame's bytes, not its FD and BRS flags; ``.log``,
+``.asc`` and ``.blf`` keep both). SIGTERM and Ctrl-C stop it cleanly: the frames already
+received are written and the file is flushed and closed, so a stopped
 recorder never leaves a truncated log.
 
 On exit the recorder prints one JSON summary line on stdout (:func:`record` returns it): frames

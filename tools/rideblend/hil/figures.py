@@ -1,4 +1,8 @@
-"""The HIL report's figures, drawn from the data :func:`rideblend.hil.report.build_report` returns."""
+"""The HIL report's figures, drawn from the data :func:`rideblend.hil.report.build_report` returns.
+
+A figure drawn from the bus log (the latency histogram) carries "INCOMPLETE LOG" in its title when
+the log lost frames (``report["log_loss"]``); the others come from the plant's own record.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -40,6 +44,10 @@ def write_figures(out: Path, cfg: HilConfig, report: dict, data: dict) -> list[s
         fig, ax = plt.subplots(figsize=(7, 4))
         if lat:
             ax.hist(lat, bins=100, log=True)
-        ax.set(xlabel="IMU frame -> torque request on the bus (µs)", ylabel="count", title=f"HIL latency ({cfg.mode})")
+        loss = report.get("log_loss", {}).get("closed", {})
+        title = f"HIL latency ({cfg.mode})"
+        if loss and not loss["complete"]:  # a figure from fragments says so
+            title += f"\nINCOMPLETE LOG: {loss['frames_lost']} frames lost"
+        ax.set(xlabel="IMU frame -> torque request on the bus (µs)", ylabel="count", title=title)
         names.append(save(fig, out, "hil_latency_hist.png"))
     return names

@@ -2,6 +2,12 @@
 
 Compute apart from plot: :func:`build_report` returns the numbers and the arrays the figures need
 (:mod:`rideblend.hil.figures` draws them); :func:`report_markdown` formats the numbers.
+
+A log that lost frames is never reported as if it were whole: ``report["log_loss"]`` holds each
+phase's :func:`loss_summary` (frames lost per E2E source, frames a sender sent that the log lacks),
+``report["log_complete"]`` is False, the Markdown says so above every number taken from the log
+and the figures' titles carry it; :func:`require_complete_log` makes a lockstep run with any loss
+fail (:class:`IncompleteLogError`).
 """
 from __future__ import annotations
 
@@ -14,13 +20,55 @@ from plant_sim import iso2631
 from plant_sim.config import load_plant_config
 from plant_sim.vehicle import load_vehicle_params
 from rideblend.hil.config import SETTLE_S, HilConfig
-from rideblend.hil.logstats import LogStats, analyze_log
+from rideblend.hil.logstats import LogStats, analyze_log, frames_missing
 from rideblend.hil.phases import PhaseResult
 from rideblend_analysis.limits import axle_force_limits_n
 from rideblend_analysis.prediction import predicted_hil_decrease
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.hardware import motor
 from rideblend_dbc.timing import percentiles
+
+
+class IncompleteLogError(RuntimeError):
+    """A lockstep run's log lost frames: the numbers taken from it would describe a different run."""
+
+
+def loss_summary(stats: LogStats, sent: dict[str, int | None]) -> dict:
+    """What a log lost: per E2E source (counters and gaps), per sender against its own count of
+    frames sent (*sent*: ``{"plant": n}``), and whether it is complete."""
+    missing = frames_missing(stats, sent)
+    return {
+        "complete": not stats.frames_lost and not missing,
+        # the two views overlap (a lost plant frame is in both): the larger is the better lower bound
+        "frames_lost": max(stats.frames_lost, sum(missing.values())),
+        "lost_by_source": stats.lost_by_source,
+        "missing_by_sender": missing,
+        "error_frames": stats.error_frames,
+        "remote_frames": stats.remote_frames,
+        "out_of_order": stats.out_of_order,
+    }
+
+
+def _loss_text(loss: dict) -> str:
+    parts = [f"{name} {n}" for name, n in {**loss["lost_by_source"], **loss["missing_by_sender"]}.items()]
+    return f"{loss['frames_lost']} frames lost ({', '.join(parts)})"
+
+
+def require_complete_log(report: dict) -> None:
+    """Raise :class:`IncompleteLogError` if a lockstep run's log (any phase) lost a frame.
+
+    A lockstep run is deterministic and must be recorded whole; in real time a loss is reported
+    and marked (``report["log_complete"]``), not fatal. For :func:`rideblend.hil.run.run_hil`.
+    """
+    if report.get("mode") != "lockstep":
+        return
+    bad = {phase: loss for phase, loss in report.get("log_loss", {}).items() if not loss["complete"]}
+    if bad:
+        raise IncompleteLogError(
+            "lockstep log incomplete, its numbers would lie: "
+            + "; ".join(f"phase {phase}: {_loss_text(loss)}" for phase, loss in bad.items())
+            + " (a slow recorder or a bus that dropped frames)"
+        )
 
 
 def aw_of_record(record: dict, settle_s: float = SETTLE_S) -> tuple[float, float]:
@@ -63,9 +111,12 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         "road_k": cfg.road_k, "speed_mps": cfg.speed_mps, "seconds": cfg.seconds, "mode": cfg.mode, "bus": bus_desc,
         "gain_mode": cfg.gain_mode, "seed": cfg.seed, "model": cfg.model,
     }
+    report["log_loss"] = {}
     for name, res in results.items():
         rec = dict(np.load(res.record_path))
-        stats = analyze_log(res.log_path, latency_match_s)
+        # in lockstep the log's clock runs faster than the cycle times: counters and counts only
+        stats = analyze_log(res.log_path, latency_match_s, time_scale=1.0 if cfg.mode == "realtime" else None)
+        report["log_loss"][name] = loss_summary(stats, {"plant": res.plant_summary.get("frames_sent")})
         aw, rms = aw_of_record(rec)
         entry = {"aw_mps2": aw, "rms_mps2": rms, "wall_s": res.wall_s, "loop_wall_s": res.plant_summary.get("loop_wall_s"),
                  "log": str(res.log_path)}
@@ -85,6 +136,7 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
                 "states_seen": sorted(set(stats.states)),
             })
         report[key] = entry
+    report["log_complete"] = all(loss["complete"] for loss in report["log_loss"].values())
     closed = data.get("closed")
     if "open_loop" in report and "closed_loop" in report:
         report["aw_decrease_pct"] = 100.0 * (1.0 - report["closed_loop"]["aw_mps2"] / report["open_loop"]["aw_mps2"])
@@ -115,7 +167,9 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         }
         report["frames"] = {"tx": st.tx_controller, "rx": st.rx_controller, "rejected": rejected_ctrl + rejected_plant,
                             "rejected_by_controller": st.rejects, "rejected_by_inverters": plant_sum.get("rejected", {}),
-                            "e2e_bad_in_log": st.e2e_bad}
+                            "e2e_bad_in_log": st.e2e_bad, "lost": report["log_loss"]["closed"]["frames_lost"],
+                            "lost_by_source": st.lost_by_source,
+                            "complete": report["log_loss"]["closed"]["complete"]}
         bitrate = default_codec().bitrate_bps  # the DBC's Baudrate
         # Worst-case bits of the logged frames per second: of simulated time in lockstep (the wall
         # clock runs faster there), of the span between the first and last IMU frame in real time.
@@ -139,8 +193,14 @@ def report_markdown(report: dict, figures: list[str]) -> str:
     m = motor()
     t = report.get("timing", {})
     fr = report.get("frames", {})
-    lines = [
-        "# rideblend HIL report", "",
+    incomplete = {p: loss for p, loss in report.get("log_loss", {}).items() if not loss["complete"]}
+    mark = " *(from an incomplete log)*" if "closed" in incomplete else ""
+    lines = ["# rideblend HIL report", ""]
+    if incomplete:
+        lines += ["**INCOMPLETE LOG.** " + "; ".join(f"Phase {p}: {_loss_text(loss)}" for p, loss in incomplete.items())
+                  + ". Frame counts, bus load and latencies below come from the frames that were recorded "
+                  "and are marked *(from an incomplete log)*.", ""]
+    lines += [
         f"Road k = {report['road_k']:g}, {report['speed_mps']:g} m/s, {report['seconds']:g} s, seed {report['seed']}, "
         f"mode **{report['mode']}**, bus `{report['bus']}`, gain mode {report['gain_mode']}, model {report['model']}.", "",
         "| | open loop (passive) | closed loop |", "|---|---|---|",
@@ -153,11 +213,14 @@ def report_markdown(report: dict, figures: list[str]) -> str:
         f"torque requests max {cl.get('torque_cmd_max_nm', 0):.1f} Nm, actual max {cl.get('torque_actual_max_nm', 0):.1f} Nm "
         f"({m.name}: {m.continuous_torque_nm:g} Nm continuous, {m.peak_torque_nm:g} Nm peak).", "",
         f"Timing: period {t.get('period_ms')} ms, {t.get('cycles')} cycles, {t.get('deadline_misses')} controller deadline "
-        f"misses; IMU frame -> torque request on the bus {pct_text(t.get('latency_us'))} µs; controller step "
+        f"misses; IMU frame -> torque request on the bus {pct_text(t.get('latency_us'))} µs{mark}; controller step "
         f"{pct_text(t.get('step_us'))} µs.", "",
-        f"Frames: {fr.get('tx')} sent by the controller, {fr.get('rx')} received, {fr.get('rejected')} rejected "
+        f"Frames{mark}: {fr.get('tx')} sent by the controller, {fr.get('rx')} received, {fr.get('rejected')} rejected "
         f"(controller {fr.get('rejected_by_controller')}, inverters {fr.get('rejected_by_inverters')}); bus load "
-        f"{report.get('bus_load_pct', float('nan')):.1f} % at {default_codec().bitrate_bps / 1000:g} kbit/s (worst-case bit stuffing, per simulated second).", "",
+        f"{report.get('bus_load_pct', float('nan')):.1f} % at {default_codec().bitrate_bps / 1000:g} kbit/s (worst-case bit stuffing, per simulated second){mark}.", "",
+        "Frames lost in the logs (E2E counters and gaps per source, senders' counts): "
+        + ("; ".join(f"{p} {_loss_text(loss) if not loss['complete'] else 'none'}"
+                     for p, loss in report.get("log_loss", {}).items()) or "n/a") + ".", "",
         f"Log: `{report.get('log')}` (decode with `rideblend dump`, `cantools decode`).", "",
     ]
     lines += [f"![{n}]({n})" for n in figures]
