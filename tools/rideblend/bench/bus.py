@@ -8,6 +8,10 @@ as the controller answers the IMU; a **logger** counts every frame per id. The s
 echo's round trip (``time.perf_counter``); percentiles follow the contract's nearest-rank rule
 (:func:`rideblend_dbc.timing.percentiles`), reported in µs. The same run on python-can-remote, if
 installed, is reported beside it under ``bus_alternatives``.
+
+``bus_flood`` measures the most the bus carries: two sender processes put their frames on the bus
+back to back, a logger process counts them; the rate is the logger's (frames over the time from
+its first to its last frame), loss and out-of-order bus stamps are counted.
 """
 from __future__ import annotations
 
@@ -176,6 +180,79 @@ def _bench_run(interface: str, channel: str, duration_s: float) -> dict[str, Any
     }
 
 
+_FLOOD_A, _FLOOD_B = 0x0A1, 0x0B1
+
+
+def _flood_sender(interface: str, channel: str, arb: int, n: int, ready: Any, go: Any) -> None:
+    """Send *n* frames back to back (sequence number in the data) once *go* is set."""
+    bus = _bench_open(interface, channel)
+    ready.put("send")
+    go.wait(30)
+    try:
+        for i in range(n):
+            bus.send(Message(arbitration_id=arb, is_extended_id=False, data=i.to_bytes(4, "little")))
+    finally:
+        bus.shutdown()  # on the embedded bus: returns once every frame has passed the broker
+
+
+def _flood_logger(interface: str, channel: str, n_total: int, ready: Any, results: Any) -> None:
+    """Count the flood's frames; rate from the first to the last one, out-of-order stamps counted."""
+    bus = _bench_open(interface, channel)
+    ready.put("log")
+    got = backwards = 0
+    t_first = t_last = None
+    last_stamp = None
+    try:
+        while got < n_total:
+            msg = bus.recv(2.0)
+            if msg is None:
+                break  # 2 s of silence after the senders: the rest is lost
+            if msg.arbitration_id not in (_FLOOD_A, _FLOOD_B):
+                continue
+            now = time.perf_counter()
+            t_first = now if t_first is None else t_first
+            t_last = now
+            if last_stamp is not None and msg.timestamp < last_stamp:
+                backwards += 1
+            last_stamp = msg.timestamp if last_stamp is None else max(last_stamp, msg.timestamp)
+            got += 1
+    finally:
+        bus.shutdown()
+    span = (t_last - t_first) if got > 1 else 0.0
+    results.put(("flood", {"received": got, "span_s": span, "out_of_order": backwards}))
+
+
+def _bench_flood(interface: str, channel: str, n_per_sender: int) -> dict[str, Any]:
+    """Two senders flood *n_per_sender* frames each at once; one logger counts (spawned processes)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    n_total = 2 * n_per_sender
+    procs = [ctx.Process(target=_flood_logger, args=(interface, channel, n_total, ready, results), daemon=True)]
+    procs += [ctx.Process(target=_flood_sender, args=(interface, channel, arb, n_per_sender, ready, go), daemon=True)
+              for arb in (_FLOOD_A, _FLOOD_B)]
+    for p in procs:
+        p.start()
+    try:
+        for _ in procs:
+            ready.get(timeout=30)
+        go.set()
+        _, res = results.get(timeout=120)
+        for p in procs:
+            p.join(10)
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.kill()
+    return {
+        "frames": n_total,
+        "frames_lost": n_total - res["received"],
+        "frames_per_s": round(res["received"] / res["span_s"], 0) if res["span_s"] > 0 else None,
+        "out_of_order_stamps": res["out_of_order"],
+    }
+
+
 def _free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind((DEFAULT_HOST, 0))
@@ -219,5 +296,8 @@ def bus_bench(quick: bool) -> dict[str, Any]:
     duration_s = 3.0 if quick else 20.0
     with Broker(port=0) as broker:
         result = _bench_run("rideblend", broker.channel, duration_s)
-    result["transport"] = "rideblend vbus: ZeroMQ XSUB/XPUB proxy on 127.0.0.1 (zmq.proxy in C)"
-    return {"bus": result, "bus_alternatives": {"python_can_remote": _bench_can_remote(duration_s)}}
+    with Broker(port=0) as broker:
+        flood = _bench_flood("rideblend", broker.channel, 20_000 if quick else 100_000)
+    result["transport"] = ("rideblend vbus: ZeroMQ XSUB/XPUB on 127.0.0.1, a Python forwarding loop that stamps each "
+                           "frame with the broker's time")
+    return {"bus": result, "bus_flood": flood, "bus_alternatives": {"python_can_remote": _bench_can_remote(duration_s)}}
