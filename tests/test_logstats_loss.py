@@ -96,6 +96,7 @@ def test_gap_longer_than_a_counter_wrap_is_counted_from_time(tmp_path):
     assert st.lost_by_source == lost_expected
     (t0, gap_s, n), = st.tracks["RB_IMU"].gaps
     assert n == 1400 and gap_s == pytest.approx(2.802, abs=1e-6)
+    assert st.tracks["RB_IMU"].lost_in_gaps == 1400 - 1400 % 16
     # without the time (lockstep: the log's clock is not the frames' pace) only the counter speaks...
     st_ls = analyze_log(tmp_path / "c.log", MATCH_S, time_scale=None)
     assert st_ls.lost_by_source["RB_IMU"] == 1400 % 16
@@ -111,7 +112,7 @@ def test_counter_track_wrap_rule():
     tr.add(0.002, 4)      # ok
     tr.add(0.002 * 18, 4 + 1)  # 17 cycles later, counter +1: 16 lost (one wrap), not 0
     tr.add(0.002 * 18, 5)  # repeated
-    assert (tr.frames, tr.lost, tr.repeated) == (4, 16, 1)
+    assert (tr.frames, tr.lost, tr.lost_in_gaps, tr.repeated) == (4, 16, 16, 1)
     no_time = CounterTrack(cycle_s=None)
     for t, c in ((0.0, 3), (1.0, 4)):
         no_time.add(t, c)
@@ -151,7 +152,8 @@ def test_loss_summary_and_the_lockstep_guard():
                              frames_by_sender={"controller": 5, "plant": 5})
     summary = report.loss_summary(good, {"plant": 5})
     assert summary == {"complete": True, "frames_lost": 0, "lost_by_source": {}, "missing_by_sender": {},
-                       "error_frames": 0, "remote_frames": 0, "out_of_order": 0}
+                       "error_frames": 0, "remote_frames": 0, "fd_frames": 0,
+                       "out_of_order": 0}
     report.require_complete_log({"mode": "lockstep", "log_loss": {"closed": summary, "open": summary}})
     bad = report.loss_summary(good, {"plant": 9})
     assert bad["complete"] is False and bad["missing_by_sender"] == {"plant": 4}

@@ -102,6 +102,18 @@ def test_candump_log_default_and_dump_reads_every_kind(tmp_path, capsys):
     assert any(r["name"] == "RB_IMU" and r["e2e"] == "first" for r in recs)
 
 
+def test_hil_log_analysis_reads_every_kind_the_recorder_writes(tmp_path):
+    from rideblend.hil.logstats import analyze_log
+
+    path = tmp_path / "kinds.log"
+    with start_broker(port=0) as b:
+        _record_in_thread(b.channel, path, _kinds())
+    st = analyze_log(path, 0.01)
+    assert st.frames == 5 and (st.error_frames, st.remote_frames, st.fd_frames) == (1, 1, 1)
+    assert st.tracks["RB_IMU"].frames == 1 and st.frames_lost == 0
+    assert st.rx_controller == 2 and st.frames_by_sender["plant"] == 1  # IMU and the (foreign) 29-bit frame
+
+
 def test_unwritable_frame_is_counted_not_fatal(tmp_path):
     class _Bad:
         calls = 0

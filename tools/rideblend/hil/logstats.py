@@ -37,12 +37,17 @@ class CounterTrack:
     than a counter wrap (16 cycles), the time says how many wraps went by as well: the missing count
     is the one ≡ d - 1 (mod 16) nearest to the gap's length in cycles. ``cycle_s`` is the frame's
     DBC cycle time in log seconds (None: counters only, for a log whose clock is not the frames'
-    pace, as in lockstep).
+    pace, as in lockstep). The wraps inferred from time are also kept apart (``lost_in_gaps``):
+    time cannot tell a sender that stalled for more than 16 cycles without losing a frame from one
+    whose 16 frames were lost; the senders' own counts (:func:`frames_missing`) can.
     """
 
     cycle_s: float | None
     frames: int = 0
+    #: frames missing in total (counter steps, and wraps inferred from time)
     lost: int = 0
+    #: the part of ``lost`` inferred from time (whole counter wraps in gaps longer than a wrap)
+    lost_in_gaps: int = 0
     repeated: int = 0
     #: (log time of the last frame before the gap [s], gap [s], frames missing) for every gap
     gaps: list[tuple[float, float, int]] = field(default_factory=list)
@@ -64,8 +69,9 @@ class CounterTrack:
         if self.cycle_s is not None:
             cycles = (t - t0) / self.cycle_s
             if cycles >= e2e.COUNTER_MODULO - 0.5:  # longer than a wrap: the counter alone cannot tell
-                wraps = round((cycles - d) / e2e.COUNTER_MODULO)
-                missing += e2e.COUNTER_MODULO * max(0, wraps)
+                wraps = max(0, round((cycles - d) / e2e.COUNTER_MODULO))
+                missing += e2e.COUNTER_MODULO * wraps
+                self.lost_in_gaps += e2e.COUNTER_MODULO * wraps
         if missing:
             self.lost += missing
             self.gaps.append((t0, t - t0, missing))
@@ -133,6 +139,8 @@ class LogStats:
     frames_by_sender: dict[str, int] = field(default_factory=dict)
     error_frames: int = 0
     remote_frames: int = 0
+    #: CAN FD frames (foreign on this classic CAN bus: counted, not decoded, not in the bus load)
+    fd_frames: int = 0
     #: frames written out of time order (a log of the embedded bus has none: the broker stamps)
     out_of_order: int = 0
 
@@ -164,7 +172,7 @@ def analyze_log(path: Path, latency_match_max_s: float, *, time_scale: float | N
     overrun_wrap = codec.signal("RB_DiagTiming_Overruns").raw_max
     imu_id, status_id, timing_id = ids["RB_IMU"], ids["RB_Status"], ids["RB_DiagTiming"]
     rej_ids = {ids["RB_DiagRejects"], ids["RB_DiagRejects2"]}
-    frames = bits = tx = rx = e2e_bad = n_err = n_rtr = out_of_order = 0
+    frames = bits = tx = rx = e2e_bad = n_err = n_rtr = n_fd = out_of_order = 0
     t_first = t_last = None
     tq_max = act_max = 0.0
     imu_times: list[float] = []
@@ -188,12 +196,18 @@ def analyze_log(path: Path, latency_match_max_s: float, *, time_scale: float | N
             out_of_order += 1
         t_first = t if t_first is None else min(t_first, t)
         t_last = t if t_last is None else max(t_last, t)
-        fbits = frame_bits_worst(msg.dlc)
+        if msg.is_error_frame or msg.is_fd:
+            # counted, not in the bus load: an error frame is no data frame, and an FD frame's data
+            # phase runs at another bitrate than the DBC's classic CAN
+            n_err += msg.is_error_frame
+            n_fd += msg.is_fd and not msg.is_error_frame
+            continue
+        # a remote frame carries no data field, whatever its DLC says
+        fbits = frame_bits_worst(0 if msg.is_remote_frame else min(msg.dlc, 8), msg.is_extended_id)
         bits += fbits
         frame_bits.append((t, fbits))
-        if msg.is_error_frame or msg.is_remote_frame:  # on the wire (bits counted), from no one we know
-            n_err += msg.is_error_frame
-            n_rtr += msg.is_remote_frame
+        if msg.is_remote_frame:  # on the wire, from no sender the DBC knows
+            n_rtr += 1
             continue
         fid = msg.arbitration_id
         if fid in controller_ids and not msg.is_extended_id:
@@ -251,5 +265,5 @@ def analyze_log(path: Path, latency_match_max_s: float, *, time_scale: float | N
     imu_span = (imu_last - imu_first) if imu_first is not None else 0.0
     return LogStats(frames, (t_last - t_first) if frames else 0.0, bits, imu_bits, imu_span, tx, rx, tq_max, act_max, latency,
                     step_us, step_max, overruns, late_max, rejects, kp_values, states, e2e_bad,
-                    tracks=tracks, frames_by_sender=by_sender, error_frames=n_err, remote_frames=n_rtr,
+                    tracks=tracks, frames_by_sender=by_sender, error_frames=n_err, remote_frames=n_rtr, fd_frames=n_fd,
                     out_of_order=out_of_order)

@@ -45,6 +45,7 @@ def loss_summary(stats: LogStats, sent: dict[str, int | None]) -> dict:
         "missing_by_sender": missing,
         "error_frames": stats.error_frames,
         "remote_frames": stats.remote_frames,
+        "fd_frames": stats.fd_frames,
         "out_of_order": stats.out_of_order,
     }
 
