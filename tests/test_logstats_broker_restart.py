@@ -4,8 +4,10 @@ Multi-process (marked ``hil``): ``rideblend bus`` and ``rideblend record`` as pr
 IMU-like sender in the test paced on absolute monotonic deadlines every 2 ms (the DBC cycle
 time). The broker is down for ~1 s, far longer than a counter wrap (32 ms), so the 4-bit counter
 alone would say almost nothing; the analysis must find every frame the sender sent and the log
-lacks. The count is exact as long as the sender's wake-up jitter stays below 8 cycles (16 ms)
-either side of the gap; measured here it stays below 2 ms with two CPU-bound processes beside it.
+lacks. The outage's count is exact as long as the frame before it is not more than 2 cycles late
+(logstats.GAP_EARLY_TOLERANCE_CYCLES) and the one after not more than 13; the sender's wake-up
+lateness measured here stays below 2 ms (1 cycle) outside stalls. Stalls of the test's own sender
+(40-50 ms seen under load) read as whole wraps: tolerated, as the analysis documents.
 """
 from __future__ import annotations
 
@@ -87,9 +89,14 @@ def test_broker_restart_gap_is_counted_in_the_log(tmp_path):
     track = st.tracks["RB_IMU"]
     assert track.frames == logged
     missing = sent - logged
-    assert missing > 0.9 / period_s  # about a second of frames really went missing
-    (_, gap_s, n), = track.gaps
-    assert gap_s > 0.9
-    assert track.lost == n == missing  # the log alone tells how many: counter + time
-    assert track.lost_in_gaps > 0
+    assert missing > 0.9 / period_s, (sent, logged)  # about a second of frames really went missing
+    outage = [g for g in track.gaps if g[1] > 0.9]
+    stalls = [g for g in track.gaps if g[1] <= 0.9]
+    assert len(outage) == 1, track.gaps
+    (_, gap_s, n, inferred), = outage
+    assert n == missing and inferred > 0  # the log alone tells how many: counter + time
+    # a sender stalled by the loaded machine for more than 14 cycles reads as a whole wrap lost
+    # (time cannot tell, the logstats docs say so); the counter said none: all inferred
+    assert all(g[2] == g[3] and g[2] % 16 == 0 for g in stalls), stalls
+    assert track.lost == missing + sum(g[2] for g in stalls)
     assert frames_missing(st, {"plant": sent}) == {"plant": missing}

@@ -74,7 +74,7 @@ def test_a_few_frames_lost_are_counted_per_source(tmp_path):
     st = analyze_log(tmp_path / "b.log", MATCH_S)
     assert st.lost_by_source == {"RB_IMU": 4, "INV_RR_Status": 2}
     assert st.frames_lost == 6
-    assert [g[2] for g in st.tracks["RB_IMU"].gaps] == [3, 1]
+    assert [g[2:] for g in st.tracks["RB_IMU"].gaps] == [(3, 0), (1, 0)]
     assert len(st.latency_us) == 496  # the torque replies to the lost IMU frames pair with nothing
 
 
@@ -94,9 +94,9 @@ def test_gap_longer_than_a_counter_wrap_is_counted_from_time(tmp_path):
     _write(tmp_path / "c.log", kept)
     st = analyze_log(tmp_path / "c.log", MATCH_S)
     assert st.lost_by_source == lost_expected
-    (t0, gap_s, n), = st.tracks["RB_IMU"].gaps
+    (t0, gap_s, n, inferred), = st.tracks["RB_IMU"].gaps
     assert n == 1400 and gap_s == pytest.approx(2.802, abs=1e-6)
-    assert st.tracks["RB_IMU"].lost_in_gaps == 1400 - 1400 % 16
+    assert st.tracks["RB_IMU"].lost_in_gaps == inferred == 1400 - 1400 % 16
     # without the time (lockstep: the log's clock is not the frames' pace) only the counter speaks...
     st_ls = analyze_log(tmp_path / "c.log", MATCH_S, time_scale=None)
     assert st_ls.lost_by_source["RB_IMU"] == 1400 % 16
@@ -113,6 +113,15 @@ def test_counter_track_wrap_rule():
     tr.add(0.002 * 18, 4 + 1)  # 17 cycles later, counter +1: 16 lost (one wrap), not 0
     tr.add(0.002 * 18, 5)  # repeated
     assert (tr.frames, tr.lost, tr.lost_in_gaps, tr.repeated) == (4, 16, 16, 1)
+    # a frame 2 cycles early still closes a wrap; one 13 cycles late does not add one
+    early = CounterTrack(cycle_s=1.0)
+    early.add(0.0, 0)
+    early.add(16 + 1 - 2, 1)  # 17 cycles expected for 16 lost + 1, came 2 early
+    assert early.lost == 16
+    late = CounterTrack(cycle_s=1.0)
+    late.add(0.0, 0)
+    late.add(1 + 13, 1)  # counter +1, 13 cycles late: a stall, not a wrap
+    assert late.lost == 0
     no_time = CounterTrack(cycle_s=None)
     for t, c in ((0.0, 3), (1.0, 4)):
         no_time.add(t, c)
@@ -151,13 +160,14 @@ def test_loss_summary_and_the_lockstep_guard():
     good = logstats.LogStats(10, 1.0, 0, 0, 0.0, 0, 0, 0.0, 0.0, [], [], 0.0, 0, 0.0, {}, [], [], 0,
                              frames_by_sender={"controller": 5, "plant": 5})
     summary = report.loss_summary(good, {"plant": 5})
-    assert summary == {"complete": True, "frames_lost": 0, "lost_by_source": {}, "missing_by_sender": {},
+    assert summary == {"complete": True, "frames_lost": 0, "lost_by_source": {}, "lost_in_gaps_by_source": {},
+                       "missing_by_sender": {},
                        "error_frames": 0, "remote_frames": 0, "fd_frames": 0,
                        "out_of_order": 0}
     report.require_complete_log({"mode": "lockstep", "log_loss": {"closed": summary, "open": summary}})
     bad = report.loss_summary(good, {"plant": 9})
     assert bad["complete"] is False and bad["missing_by_sender"] == {"plant": 4}
-    with pytest.raises(report.IncompleteLogError, match=r"closed.*4 frames.*plant 4"):
+    with pytest.raises(report.IncompleteLogError, match=r"closed.*4 frames.*plant sent 4 more than logged"):
         report.require_complete_log({"mode": "lockstep", "log_loss": {"open": summary, "closed": bad}})
     # in real time a loss is reported (and marked), not fatal
     report.require_complete_log({"mode": "realtime", "log_loss": {"closed": bad}})

@@ -24,6 +24,11 @@ from rideblend_dbc import e2e
 from rideblend_dbc.codec import Codec
 from rideblend_dbc.enums import WHEELS
 
+#: How early (in cycles) a frame after a gap may come and still count a whole counter wrap: the
+#: log's stamps and a paced sender's wake-ups jitter by a cycle or two; senders are otherwise only
+#: ever late. A sender that stalls more than 16 - 2 = 14 cycles without losing a frame reads as 16
+#: lost (time cannot tell the two apart): such losses are kept apart as ``lost_in_gaps``.
+GAP_EARLY_TOLERANCE_CYCLES = 2.0
 #: The plant's frames (every sender but the controller), for :func:`frames_missing`.
 PLANT_NODES = ("IMU", "ESC", *(f"INV_{w}" for w in WHEELS))
 
@@ -35,7 +40,8 @@ class CounterTrack:
     Between two consecutive good frames the counter step d (1..15) says d - 1 frames are
     missing, modulo :data:`rideblend_dbc.e2e.COUNTER_MODULO`. When the time between them is longer
     than a counter wrap (16 cycles), the time says how many wraps went by as well: the missing count
-    is the one ≡ d - 1 (mod 16) nearest to the gap's length in cycles. ``cycle_s`` is the frame's
+    is the one ≡ d - 1 (mod 16) that fits the gap's length in cycles, taking frames as late, never
+    early (a paced sender wakes late), beyond :data:`GAP_EARLY_TOLERANCE_CYCLES`. ``cycle_s`` is the frame's
     DBC cycle time in log seconds (None: counters only, for a log whose clock is not the frames'
     pace, as in lockstep). The wraps inferred from time are also kept apart (``lost_in_gaps``):
     time cannot tell a sender that stalled for more than 16 cycles without losing a frame from one
@@ -49,8 +55,9 @@ class CounterTrack:
     #: the part of ``lost`` inferred from time (whole counter wraps in gaps longer than a wrap)
     lost_in_gaps: int = 0
     repeated: int = 0
-    #: (log time of the last frame before the gap [s], gap [s], frames missing) for every gap
-    gaps: list[tuple[float, float, int]] = field(default_factory=list)
+    #: (log time of the last frame before the gap [s], gap [s], frames missing, of which inferred
+    #: from time) for every gap
+    gaps: list[tuple[float, float, int, int]] = field(default_factory=list)
     _prev: tuple[float, int] | None = None
 
     def add(self, t: float, counter: int) -> None:
@@ -65,16 +72,18 @@ class CounterTrack:
         if d == 0:
             self.repeated += 1
             return
-        missing = d - 1
+        missing = inferred = 0
         if self.cycle_s is not None:
-            cycles = (t - t0) / self.cycle_s
-            if cycles >= e2e.COUNTER_MODULO - 0.5:  # longer than a wrap: the counter alone cannot tell
-                wraps = max(0, round((cycles - d) / e2e.COUNTER_MODULO))
-                missing += e2e.COUNTER_MODULO * wraps
-                self.lost_in_gaps += e2e.COUNTER_MODULO * wraps
+            # cycles the gap spans beyond what the counter step explains; longer than a wrap: the
+            # counter alone cannot tell
+            beyond = (t - t0) / self.cycle_s - d
+            wraps = max(0, math.floor((beyond + GAP_EARLY_TOLERANCE_CYCLES) / e2e.COUNTER_MODULO))
+            inferred = e2e.COUNTER_MODULO * wraps
+        missing = d - 1 + inferred
         if missing:
             self.lost += missing
-            self.gaps.append((t0, t - t0, missing))
+            self.lost_in_gaps += inferred
+            self.gaps.append((t0, t - t0, missing, inferred))
 
 
 def pair_latencies(imu_t: Iterable[float], reply_t: Iterable[float], match_max_s: float) -> list[float]:

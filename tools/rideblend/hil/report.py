@@ -42,6 +42,9 @@ def loss_summary(stats: LogStats, sent: dict[str, int | None]) -> dict:
         # the two views overlap (a lost plant frame is in both): the larger is the better lower bound
         "frames_lost": max(stats.frames_lost, sum(missing.values())),
         "lost_by_source": stats.lost_by_source,
+        # the part of lost_by_source inferred from silences longer than a counter wrap (a sender
+        # that stalled that long without losing a frame reads the same)
+        "lost_in_gaps_by_source": {n: tr.lost_in_gaps for n, tr in stats.tracks.items() if tr.lost_in_gaps},
         "missing_by_sender": missing,
         "error_frames": stats.error_frames,
         "remote_frames": stats.remote_frames,
@@ -51,8 +54,12 @@ def loss_summary(stats: LogStats, sent: dict[str, int | None]) -> dict:
 
 
 def _loss_text(loss: dict) -> str:
-    parts = [f"{name} {n}" for name, n in {**loss["lost_by_source"], **loss["missing_by_sender"]}.items()]
-    return f"{loss['frames_lost']} frames lost ({', '.join(parts)})"
+    parts = [f"{name} {n}" for name, n in loss["lost_by_source"].items()]
+    parts += [f"{name} sent {n} more than logged" for name, n in loss["missing_by_sender"].items()]
+    inferred = sum(loss.get("lost_in_gaps_by_source", {}).values())
+    note = (f"; {inferred} of them inferred from silences longer than a counter wrap, which a sender stalled "
+            "as long would also leave" if inferred else "")
+    return f"{loss['frames_lost']} frames lost ({', '.join(parts)}{note})"
 
 
 def require_complete_log(report: dict) -> None:
