@@ -59,7 +59,7 @@ def test_complete_log_has_no_loss(tmp_path):
     assert st.frames_lost == 0 and st.lost_by_source == {}
     assert st.tracks["RB_IMU"].frames == 500 and st.tracks["INV_FL_Status"].frames == 50
     assert len(st.latency_us) == 500 and all(abs(x - 300.0) < 1e-3 for x in st.latency_us)
-    assert st.frames_by_sender == {"controller": 1000, "plant": 500 + 100 + 200}
+    assert st.frames_by_sender == {"controller": 1000, "plant": 500 + 100 + 200, "torque_requests": 1000}
     assert st.out_of_order == 0
 
 
@@ -169,5 +169,9 @@ def test_loss_summary_and_the_lockstep_guard():
     assert bad["complete"] is False and bad["missing_by_sender"] == {"plant": 4}
     with pytest.raises(report.IncompleteLogError, match=r"closed.*4 frames.*plant sent 4 more than logged"):
         report.require_complete_log({"mode": "lockstep", "log_loss": {"open": summary, "closed": bad}})
+    # lockstep: the plant waited for both torque requests of every step it did not time out on
+    assert report.expected_frames("lockstep", {"frames_sent": 7, "steps": 10, "lockstep_timeouts": 1}) == {
+        "plant": 7, "torque_requests": 18}
+    assert report.expected_frames("realtime", {"frames_sent": 7, "steps": 10, "lockstep_timeouts": 0}) == {"plant": 7}
     # in real time a loss is reported (and marked), not fatal
     report.require_complete_log({"mode": "realtime", "log_loss": {"closed": bad}})

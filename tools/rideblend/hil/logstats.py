@@ -108,7 +108,8 @@ def pair_latencies(imu_t: Iterable[float], reply_t: Iterable[float], match_max_s
 
 def frames_missing(stats: "LogStats", sent: Mapping[str, int]) -> dict[str, int]:
     """Frames a sender counted as sent minus the frames of that sender in the log, per sender name
-    (only where positive); *sent* maps a sender (``"plant"`` for :data:`PLANT_NODES`) to its count."""
+    (only where positive); *sent* maps a key of :attr:`LogStats.frames_by_sender` (``"plant"`` for
+    :data:`PLANT_NODES`, ``"torque_requests"``) to how many at least passed the bus."""
     out = {}
     for name, n_sent in sent.items():
         logged = stats.frames_by_sender.get(name, 0)
@@ -144,7 +145,7 @@ class LogStats:
     e2e_bad: int
     #: every E2E source's counter track, by frame name
     tracks: dict[str, CounterTrack] = field(default_factory=dict)
-    #: frames in the log per sender: "controller", "plant"
+    #: frames in the log per sender: "controller", "plant"; and "torque_requests" (both axles)
     frames_by_sender: dict[str, int] = field(default_factory=dict)
     error_frames: int = 0
     remote_frames: int = 0
@@ -191,7 +192,7 @@ def analyze_log(path: Path, latency_match_max_s: float, *, time_scale: float | N
         for name, fid in ids.items() if codec.spec(name).counter_signal is not None
     }
     plant_ids = {fid for node in PLANT_NODES for fid in codec.sent_by(node)}
-    by_sender = {"controller": 0, "plant": 0}
+    by_sender = {"controller": 0, "plant": 0, "torque_requests": 0}
     frame_bits: list[tuple[float, int]] = []
     imu_first = imu_last = None
     latency, step_us, kp_values, states = [], [], [], []
@@ -240,6 +241,7 @@ def analyze_log(path: Path, latency_match_max_s: float, *, time_scale: float | N
             imu_first = t if imu_first is None else min(imu_first, t)
             imu_last = t if imu_last is None else max(imu_last, t)
         elif fid in tq_ids:
+            by_sender["torque_requests"] += 1
             for name, v in sig.items():
                 if name.endswith(("_Left", "_Right")) and not math.isnan(v):
                     tq_max = max(tq_max, abs(v))

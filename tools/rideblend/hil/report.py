@@ -53,6 +53,16 @@ def loss_summary(stats: LogStats, sent: dict[str, int | None]) -> dict:
     }
 
 
+def expected_frames(mode: str, plant_summary: dict) -> dict[str, int | None]:
+    """The frames that at least passed the bus, from the plant's summary: every frame it sent, and
+    in lockstep both torque requests of every step it did not time out on (it waits for them)."""
+    out: dict[str, int | None] = {"plant": plant_summary.get("frames_sent")}
+    steps, timeouts = plant_summary.get("steps"), plant_summary.get("lockstep_timeouts")
+    if mode == "lockstep" and isinstance(steps, int) and isinstance(timeouts, int):
+        out["torque_requests"] = 2 * max(0, steps - timeouts)
+    return out
+
+
 def _loss_text(loss: dict) -> str:
     parts = [f"{name} {n}" for name, n in loss["lost_by_source"].items()]
     parts += [f"{name} sent {n} more than logged" for name, n in loss["missing_by_sender"].items()]
@@ -124,7 +134,7 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         rec = dict(np.load(res.record_path))
         # in lockstep the log's clock runs faster than the cycle times: counters and counts only
         stats = analyze_log(res.log_path, latency_match_s, time_scale=1.0 if cfg.mode == "realtime" else None)
-        report["log_loss"][name] = loss_summary(stats, {"plant": res.plant_summary.get("frames_sent")})
+        report["log_loss"][name] = loss_summary(stats, expected_frames(cfg.mode, res.plant_summary))
         aw, rms = aw_of_record(rec)
         entry = {"aw_mps2": aw, "rms_mps2": rms, "wall_s": res.wall_s, "loop_wall_s": res.plant_summary.get("loop_wall_s"),
                  "log": str(res.log_path)}
