@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import contextlib
 import os
+import signal
 import sys
 
 #: Subcommand modules inside the ``rideblend`` package, in help order.
@@ -25,6 +27,29 @@ COMMANDS = (
     "hil",
     "plant",
 )
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stop signal other than Ctrl-C (SIGTERM, SIGHUP) turned into an exception, so that every
+    ``finally`` and context manager on the way out runs as it does for Ctrl-C."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def interrupt_on(*signums: int):
+    """Raise :class:`Interrupted` in the main thread on these signals inside the block (then restore)."""
+    def handler(signum, _frame):
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,9 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or Interrupted (possibly from a second copy of this module)
+        signum = getattr(exc, "signum", signal.SIGINT)
+        name = "" if signum == signal.SIGINT else f" ({signal.Signals(signum).name})"
+        print(f"error: interrupted{name}", file=sys.stderr)
+        return 128 + signum
     except BrokenPipeError:
         # the reader went away (`rideblend dump LOG | head`): stop quietly, as cat and candump do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -51,27 +51,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def load_for_args(args: argparse.Namespace):
-    """Calibration with the CLI overrides applied (CalibrationError names the bad value)."""
+def load_controller_calibration(path: str | None, *, period_ms: float | None = None, gain_mode: str | None = None,
+                                kp: float | None = None):
+    """The calibration the controller runs with: ``path`` (default the packaged one) loaded and
+    validated by :func:`firmware_py.calibration.load_calibration`, the command-line overrides checked
+    and applied. OptionError / CalibrationError (both ValueError) name the bad value.
+
+    ``rideblend hil`` calls it too, before any child starts, with what it will pass each controller.
+    """
     from firmware_py.calibration import load_calibration
     from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
     from rideblend.options import OptionError, check_range
 
-    if args.period_ms is not None:
-        check_range("--period-ms", args.period_ms, CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX, unit="ms")
-    if args.kp is not None:
-        check_range("--kp", args.kp, 0.0)
-    if args.gain_mode == "fixed" and args.kp is None:
+    if period_ms is not None:
+        check_range("--period-ms", period_ms, CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX, unit="ms")
+    if kp is not None:
+        check_range("--kp", kp, 0.0)
+    if gain_mode == "fixed" and kp is None:
         raise OptionError("--gain-mode fixed needs --kp")
-    cal = load_calibration(args.calibration)
-    return cal.with_overrides(period_ms=args.period_ms, gain_mode=args.gain_mode, kp_initial=args.kp)
+    cal = load_calibration(path)
+    return cal.with_overrides(period_ms=period_ms, gain_mode=gain_mode, kp_initial=kp)
+
+
+def load_for_args(args: argparse.Namespace):
+    """Calibration with the CLI overrides applied (CalibrationError names the bad value)."""
+    return load_controller_calibration(args.calibration, period_ms=args.period_ms, gain_mode=args.gain_mode, kp=args.kp)
 
 
 def run(args: argparse.Namespace) -> int:
     from firmware_py.runner import Runner
     from rideblend_dbc.busconfig import open_bus
 
-    cal = load_for_args(args)
+    cal = load_for_args(args)  # a bad calibration or override is an error before the bus opens
     bus = open_bus(args.interface, args.channel)
     try:
         with Runner(bus, cal, lockstep=args.lockstep, trigger=args.trigger) as runner:

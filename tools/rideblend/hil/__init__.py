@@ -5,13 +5,17 @@ processes; runs the road twice on the same seed -- controller passive (Kp = 0: o
 active -- records all traffic of each run to a candump ``-L`` log, stops everything cleanly (no
 orphan process, even on Ctrl-C or when a child dies) and reports JSON, Markdown and PNG figures.
 
+A run fails before any child starts on anything it can know in advance (options, bus, calibration,
+plant configuration, output locations), locks its outputs against a second run, writes into
+staging places and moves them into place only on success (:mod:`rideblend.hil.outputs`).
+
 Default mode: **lockstep** -- the plant advances one step per controller reply, so a run is
 deterministic (same seed, same log) and faster than real time; ``--mode realtime`` paces the plant
 on the wall clock, as a real vehicle would, to measure timing.
 
 The package, one concept per module: config (the options), processes (children that are always
-stopped), phases (one phase), run (the whole run), logstats (what the log says), report (JSON and
-Markdown), figures.
+stopped), phases (one phase), run (the whole run), outputs (atomic, locked output locations and
+the scratch directory), logstats (what the log says), report (JSON and Markdown), figures.
 """
 from __future__ import annotations
 
@@ -19,13 +23,15 @@ import argparse
 from pathlib import Path
 
 from rideblend.hil.config import MODES, HilConfig
-from rideblend.hil.run import run_hil
+from rideblend.hil.outputs import OutputError, OutputLockedError
+from rideblend.hil.run import check_before_start, run_hil
 from rideblend.hil.processes import Child, HilError, ProcessGroup, rideblend_argv, wait_for
 from rideblend.hil.report import pct_text
 from plant_sim.config import MODELS
 from rideblend_dbc.enums import GAIN_MODES
 
-__all__ = ["Child", "HilConfig", "HilError", "ProcessGroup", "register", "rideblend_argv", "run_hil", "wait_for"]
+__all__ = ["Child", "HilConfig", "HilError", "OutputError", "OutputLockedError", "ProcessGroup", "check_before_start",
+           "register", "rideblend_argv", "run_hil", "wait_for"]
 
 
 def config_from_args(args: argparse.Namespace) -> HilConfig:
@@ -39,10 +45,15 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import signal
+
+    from rideblend.cli import interrupt_on
+
     cfg = config_from_args(args)
     if args.out is None and args.json is None:
         cfg.out = Path("hil_out")
-    report = run_hil(cfg)
+    with interrupt_on(signal.SIGTERM, signal.SIGHUP):  # stopped like Ctrl-C: children, temp dirs, outputs
+        report = run_hil(cfg)
     cl = report.get("closed_loop", {})
     print(f"a_w open {report['open_loop']['aw_mps2']:.4f} -> closed {cl.get('aw_mps2', float('nan')):.4f} m/s^2: "
           f"decrease {report.get('aw_decrease_pct', float('nan')):.2f} % (predicted {report.get('predicted_aw_decrease_pct', float('nan')):.2f} %)")
@@ -71,9 +82,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-c", "--channel", help="python-can channel")
     p.add_argument("--calibration", metavar="FILE", help="controller calibration TOML")
     p.add_argument("--plant-config", metavar="FILE", help="plant TOML")
-    p.add_argument("--out", metavar="DIR", help="report.md, figures and logs (default ./hil_out when no --json)")
-    p.add_argument("--json", metavar="FILE", help="write the report JSON here")
-    p.add_argument("--log-dir", metavar="DIR", help="where the candump logs go (default --out)")
+    p.add_argument("--out", metavar="DIR", help="report.md, figures and logs (default ./hil_out when no --json); replaced whole, "
+                                                    "and only on success")
+    p.add_argument("--json", metavar="FILE", help="write the report JSON here (replaced only on success)")
+    p.add_argument("--log-dir", metavar="DIR", help="where the candump logs go (default --out, else beside --json)")
     p.add_argument("--cpus", default=d.cpus, help=f"CPUs for the child processes: one (all on one core, fastest for a "
                                                   f"loop that hands over from process to process), all, or a list like "
                                                   f"0,1 (default {d.cpus})")

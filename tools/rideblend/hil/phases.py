@@ -1,7 +1,11 @@
 """One phase of a HIL run: a recorder, the controller and the plant as processes on the bus.
 
 :func:`run_phase` runs one (the controller passive or active) from start to a clean stop and
-returns its :class:`PhaseResult`; :func:`rideblend.hil.run.run_hil` runs them all.
+returns its :class:`PhaseResult`; :func:`rideblend.hil.run.run_hil` runs them all. While it runs,
+:class:`PeerWatch` (pure: times are passed in) decides from the plant's progress lines and the
+recorder's log whether the processes reach each other: a bus that does not cross processes, a
+controller that never answers or a loop that stalls ends the phase with a HilError within
+seconds instead of a run that crawls forever.
 """
 from __future__ import annotations
 
@@ -14,9 +18,20 @@ from pathlib import Path
 
 from rideblend.hil.config import HilConfig
 from rideblend.hil.processes import STARTUP_TIMEOUT_S, Child, HilError, ProcessGroup, rideblend_argv, wait_for
+from rideblend_dbc.codec import default_codec
 
 #: scheduling niceness of the recorder process (see run_phase)
 RECORDER_NICE = 10
+#: From the plant's first step, the recorder's log must hold a plant frame (RB_IMU) and the
+#: controller's answer (RB_TorqueReq_F) within this time (s). Measured here from the first
+#: progress line to both frames in the log: see tests/test_hil_runs_live.py (well under 1 s with two
+#: CPU-bound processes beside the run; the recorder flushes every 0.2 s). 5 s is a few seconds
+#: for a user and a 5x margin on the worst seen.
+PEER_TIMEOUT_S = 5.0
+#: The plant prints a progress line every 0.5 s of simulated time; none for this long (s, wall)
+#: means the loop is stuck: in lockstep a plant stepping on its 200 ms lockstep timeout alone
+#: advances 0.5 s in 50 s, while a working loop takes 0.1 s (lockstep) to 0.5 s (realtime).
+STALL_TIMEOUT_S = 10.0
 
 
 @dataclass
@@ -31,7 +46,88 @@ class PhaseResult:
     controller_summary: dict = field(default_factory=dict)
 
 
-def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[str], workdir: Path, log_dir: Path) -> PhaseResult:
+@dataclass
+class PeerWatch:
+    """Whether a phase's processes reach each other, decided from what the parent sees (pure).
+
+    Feed it the plant's progress (:meth:`progress`) and which frames the recorder's log holds
+    (:meth:`frames`); :meth:`problem` says what is wrong at ``now_s`` (monotonic seconds), or None.
+    """
+
+    started_s: float  # when the plant process was started
+    bus: str = ""
+    startup_timeout_s: float = STARTUP_TIMEOUT_S
+    peer_timeout_s: float = PEER_TIMEOUT_S
+    stall_timeout_s: float = STALL_TIMEOUT_S
+    loop_started_s: float | None = None
+    last_progress_s: float | None = None
+    sim_t_s: float | None = None
+    seen_plant: bool = False
+    seen_controller: bool = False
+    done: bool = False
+
+    def progress(self, sim_t_s: float | None, done: bool, now_s: float) -> None:
+        if done:
+            self.done = True
+        if sim_t_s is None or sim_t_s == self.sim_t_s:
+            return
+        if self.loop_started_s is None:
+            self.loop_started_s = now_s
+        self.sim_t_s, self.last_progress_s = sim_t_s, now_s
+
+    def frames(self, plant: bool, controller: bool) -> None:
+        self.seen_plant |= plant
+        self.seen_controller |= controller
+
+    @property
+    def answered(self) -> bool:
+        return self.seen_plant and self.seen_controller
+
+    def problem(self, now_s: float) -> str | None:
+        if self.done:
+            return None
+        if self.loop_started_s is None:
+            if now_s - self.started_s > self.startup_timeout_s:
+                return f"the plant did not start its loop within {self.startup_timeout_s:g} s"
+            return None
+        if not self.answered and now_s - self.loop_started_s > self.peer_timeout_s:
+            if not self.seen_plant:
+                return (f"no frame of the plant reached the recorder within {self.peer_timeout_s:g} s of its first step: "
+                        f"the bus {self.bus} does not carry frames between processes")
+            return (f"the controller did not answer the plant within {self.peer_timeout_s:g} s of its first step "
+                    f"(no RB_TorqueReq_F on the bus {self.bus})")
+        if now_s - self.last_progress_s > self.stall_timeout_s:
+            return (f"the plant's loop made no progress for {self.stall_timeout_s:g} s (simulated time stuck at "
+                    f"{self.sim_t_s:.3f} s): a peer stalled")
+        return None
+
+
+class LogTail:
+    """Reads what the recorder appended to its log since the last call and tells which frames came."""
+
+    def __init__(self, path: Path) -> None:
+        ids = dict(default_codec().frame_ids)
+        self.path = path
+        self.offset = 0
+        self.plant_id = f" {ids['RB_IMU']:03X}#"
+        self.controller_id = f" {ids['RB_TorqueReq_F']:03X}#"
+
+    def read(self) -> tuple[bool, bool]:
+        """(a plant frame came, a controller frame came) in the complete lines appended since last time."""
+        try:
+            with open(self.path, "rb") as fh:
+                fh.seek(self.offset)
+                chunk = fh.read()
+        except OSError:
+            return False, False
+        end = chunk.rfind(b"\n") + 1  # a line the recorder is still writing waits for the next call
+        self.offset += end
+        text = chunk[:end].decode(errors="replace")
+        return self.plant_id in text, self.controller_id in text
+
+
+def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[str], workdir: Path, log_dir: Path,
+              bus_desc: str = "") -> PhaseResult:
     log_path = log_dir / f"hil_{phase}.log"
     record_path = workdir / f"plant_{phase}.npz"
     ready = workdir / f"record_{phase}.ready"
@@ -64,11 +160,20 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     t0 = time.monotonic()
     plant = group.start(f"plant_{phase}", rideblend_argv(*plant_args, *cfg.extra_plant_args), cpus=cfg.cpu_set)
     plant.expected_exit = True  # it ends by itself after --seconds
+    watch = PeerWatch(started_s=t0, bus=bus_desc or " ".join(bus_args))
+    tail = LogTail(log_path)
     last_shown = -1.0
     ctrl_stopped = False
     while plant.proc.poll() is None:
         group.check()
         sim_t, done = _last_progress(plant)
+        now = time.monotonic()
+        watch.progress(sim_t, done, now)
+        if not watch.answered:
+            watch.frames(*tail.read())
+        problem = watch.problem(now)
+        if problem is not None:
+            raise HilError(f"{phase} phase: {problem}")
         if done and not ctrl_stopped:
             # The plant's loop is over (it is writing its record): stop the controller now, before
             # its lockstep guard starts stepping on its own — the log's tail stays reproducible.

@@ -105,10 +105,11 @@ class ProcessGroup(contextlib.AbstractContextManager):
         out = self.workdir / f"{name}.stdout"
         err = self.workdir / f"{name}.stderr"
         log.info("starting %s: %s", name, " ".join(argv))
-        proc = subprocess.Popen(
-            argv, stdout=open(out, "wb"), stderr=open(err, "wb"), stdin=subprocess.DEVNULL,
-            preexec_fn=lambda: _child_setup(nice, cpus), env=env,
-        )
+        with open(out, "wb") as fout, open(err, "wb") as ferr:  # the child keeps its own copies
+            proc = subprocess.Popen(
+                argv, stdout=fout, stderr=ferr, stdin=subprocess.DEVNULL,
+                preexec_fn=lambda: _child_setup(nice, cpus), env=env,
+            )
         child = Child(name, proc, out, err)
         self.children.append(child)
         return child
@@ -147,6 +148,7 @@ def rideblend_argv(*args: str) -> list[str]:
 
 
 def wait_for(predicate, timeout_s: float, group: ProcessGroup, what: str, poll_s: float = 0.02) -> None:
+    """Poll ``predicate`` until true; HilError if a child dies first or ``timeout_s`` passes."""
     t_end = time.monotonic() + timeout_s
     while not predicate():
         group.check()

@@ -1,33 +1,135 @@
-"""A whole HIL run: the bus (unless one is configured), then the phases, then the report.
+"""A whole HIL run: checks first, then the bus (unless one is configured), the phases, the report.
 
-:func:`run_hil` starts the embedded bus when python-can's configuration names none, runs the phases
-(controller passive, then active, on the same road: :func:`rideblend.hil.phases.run_phase`) with
-every child stopped on the way out, and writes the JSON, Markdown and figures it was asked for.
+:func:`run_hil` fails before any child starts on whatever it can know in advance
+(:func:`check_before_start`: every option, the bus, the calibration and the plant configuration
+loaded with the children's own loaders, every output location checked, locked and staged by
+:class:`rideblend.hil.outputs.RunOutputs`), then starts the embedded bus when python-can's
+configuration names none, runs the phases (controller passive, then active, on the same road:
+:func:`rideblend.hil.phases.run_phase`) with every child stopped on the way out, writes the JSON,
+Markdown and figures into the staging places and moves them into place only on success. On every
+exit (success, error, Ctrl-C, SIGTERM via the CLI) the children are stopped and the scratch and
+staging directories removed.
 """
 from __future__ import annotations
 
+import contextlib
 import json
-import tempfile
+import signal
+import threading
 from pathlib import Path
 
+import can
+
+from firmware_py.calibration import Calibration
+from plant_sim.config import PlantConfig, load_plant_config
+from rideblend.controller import load_controller_calibration
 from rideblend.hil.config import HilConfig
 from rideblend.hil.figures import write_figures
+from rideblend.hil.outputs import RunOutputs, Workdir
 from rideblend.hil.phases import run_phase
 from rideblend.hil.processes import STARTUP_TIMEOUT_S, ProcessGroup, rideblend_argv, wait_for
 from rideblend.hil.report import build_report, json_default, report_markdown
-from rideblend_dbc.busconfig import configured_bus
+from rideblend.options import OptionError
+from rideblend_dbc.busconfig import NO_INTERFACE_HINT, configured_bus
+
+#: python-can interfaces that cannot join separate processes on one bus, and what to use instead.
+IN_PROCESS_INTERFACES = {
+    "virtual": "python-can's virtual bus lives inside one process, and the plant, the controller and the recorder "
+               "are separate processes: leave out -i/-c to use the embedded bus, or start `rideblend bus` and pass "
+               "-i rideblend -c 127.0.0.1:29536",
+}
+#: Signals deferred while the run commits its outputs or cleans up (a second Ctrl-C must not cut either short).
+DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def resolve_bus(cfg: HilConfig) -> tuple[str | None, str | None]:
+    """(interface, channel) of the run: the flags, else python-can's configuration; (None, None) for the
+    embedded bus. OptionError for an interface python-can does not know or that cannot cross processes."""
+    interface, channel = cfg.interface, cfg.channel
+    source = "--interface"
+    if interface is None:
+        configured, configured_channel = configured_bus()  # ValueError for an unknown configured one
+        if configured is None and channel is not None:
+            raise OptionError(f"--channel {channel!r}: given without an interface: {NO_INTERFACE_HINT}")
+        interface, channel, source = configured, channel or configured_channel, "python-can's configuration: interface"
+    if interface is None:
+        return None, None
+    hint = IN_PROCESS_INTERFACES.get(interface)
+    if hint is not None:
+        raise OptionError(f"{source} {interface!r}: cannot work here: {hint}")
+    try:
+        can.util.load_config(config={"interface": interface, "channel": channel})
+    except can.CanInterfaceNotImplementedError as exc:
+        raise OptionError(f"{source} {interface!r}: {exc}") from None
+    return interface, channel
+
+
+def check_before_start(cfg: HilConfig) -> tuple[str | None, str | None, list[Calibration], PlantConfig]:
+    """Everything that can be checked before a child starts: the options, the bus, the controller's
+    calibration for each phase and the plant's configuration, loaded by the loaders the children use
+    with the overrides the children will get. Returns (interface, channel, calibrations, plant config)."""
+    cfg.validate()
+    interface, channel = resolve_bus(cfg)
+    cals = []
+    for phase in cfg.phases:
+        gain_mode, kp = ("fixed", 0.0) if phase == "open" else (cfg.gain_mode, cfg.kp)
+        cals.append(load_controller_calibration(cfg.calibration, period_ms=cfg.period_ms, gain_mode=gain_mode, kp=kp))
+    pcfg = load_plant_config(cfg.plant_config, sim__model=cfg.model, sim__period_ms=cfg.period_ms,
+                             sim__speed_mps=cfg.speed_mps)
+    return interface, channel, cals, pcfg
+
+
+def log_home(cfg: HilConfig) -> Path | None:
+    """Where the logs are kept: --log-dir, else --out, else beside --json; None: nowhere (API runs)."""
+    if cfg.log_dir is not None:
+        return cfg.log_dir
+    if cfg.out is not None:
+        return cfg.out
+    return cfg.json_path.parent if cfg.json_path is not None else None
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """Hold SIGINT/SIGTERM/SIGHUP until the block is done (main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, DEFERRED_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _final_paths(report: dict, outputs: RunOutputs) -> dict:
+    """The report's log paths made final (where the logs are once committed; None: kept nowhere)."""
+    def final(p):
+        f = outputs.final(Path(p)) if p is not None else None
+        return str(f) if f is not None else None
+
+    for key in ("open_loop", "closed_loop"):
+        if "log" in report.get(key, {}):
+            report[key]["log"] = final(report[key]["log"])
+    if "log" in report:
+        report["log"] = final(report["log"])
+    if "logs" in report:
+        report["logs"] = {k: final(v) for k, v in report["logs"].items()}
+    return report
 
 
 def run_hil(cfg: HilConfig) -> dict:
-    """Run the phases and return the report dict (also writes JSON/Markdown/figures if asked)."""
-    cfg.validate()
-    workdir = Path(tempfile.mkdtemp(prefix="rideblend-hil-"))
-    log_dir = cfg.log_dir or (cfg.out if cfg.out else workdir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    interface, channel = cfg.interface, cfg.channel
-    if interface is None and channel is None:
-        interface, channel = configured_bus()
-    with ProcessGroup(workdir) as group:
+    """Run the phases and return the report dict (also writes JSON/Markdown/figures if asked).
+
+    Raises OptionError (a ValueError) before any child starts for anything that can be known in
+    advance, HilError when a child fails; nothing of a failed or interrupted run is moved into place.
+    """
+    interface, channel, _, _ = check_before_start(cfg)
+    stack = contextlib.ExitStack()
+    try:
+        outputs = stack.enter_context(RunOutputs.plan(cfg.out, log_home(cfg), cfg.json_path))
+        workdir = stack.enter_context(Workdir())
+        log_dir = outputs.log_dir or workdir
+        group = stack.enter_context(ProcessGroup(workdir))
         if interface is None:
             bus = group.start("bus", rideblend_argv("bus", "--port", "0"), cpus=cfg.cpu_set)
             wait_for(lambda: "channel" in bus.text("stdout"), STARTUP_TIMEOUT_S, group, "the bus broker")
@@ -37,13 +139,20 @@ def run_hil(cfg: HilConfig) -> dict:
         bus_desc = f"{interface}:{channel}" if channel else interface
         results = {}
         for phase in cfg.phases:
-            results[phase] = run_phase(cfg, phase, group, bus_args, workdir, log_dir)
-    report, data = build_report(cfg, bus_desc, results)
-    if cfg.json_path:
-        cfg.json_path.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json_path.write_text(json.dumps(report, indent=2, default=json_default) + "\n")
-    if cfg.out:
-        figures = write_figures(cfg.out, cfg, report, data)
-        (cfg.out / "report.md").write_text(report_markdown(report, figures))
-        (cfg.out / "hil.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
-    return report
+            results[phase] = run_phase(cfg, phase, group, bus_args, workdir, log_dir, bus_desc)
+        with signals_deferred():
+            group.stop_all()
+        report, data = build_report(cfg, bus_desc, results)
+        report = _final_paths(report, outputs)
+        text = json.dumps(report, indent=2, default=json_default) + "\n"
+        outputs.write_json(text)
+        if outputs.out_dir is not None:
+            figures = write_figures(outputs.out_dir, cfg, report, data)
+            (outputs.out_dir / "report.md").write_text(report_markdown(report, figures))
+            (outputs.out_dir / "hil.json").write_text(text)
+        with signals_deferred():
+            outputs.commit()
+        return report
+    finally:
+        with signals_deferred():  # children first (they write into the scratch dir), then the directories
+            stack.close()
