@@ -243,34 +243,39 @@ class RunOutputs:
     committed: bool = False
 
     @classmethod
-    def plan(cls, out: Path | None, log_dir: Path | None, json_path: Path | None) -> "RunOutputs":
-        """Check, lock and stage every location; OutputError (naming flag and path) if one cannot be used."""
+    def plan(cls, out: Path | None, log_dir: Path | None, json_path: Path | None,
+             log_flag: str = "--log-dir") -> "RunOutputs":
+        """Check, lock and stage every location; OutputError (naming flag and path) if one cannot be used.
+
+        ``log_flag`` names where ``log_dir`` came from in errors (it may default to --json's directory).
+        """
         self = cls()
         try:
             if out is not None:
                 self._plan_out(Path(os.path.realpath(out)))
-            if log_dir is not None:
-                self._plan_logs(Path(os.path.realpath(log_dir)))
-            if json_path is not None:
+            if json_path is not None:  # before the logs: their directory may be --json's, created by nobody
                 self._plan_json(Path(os.path.realpath(json_path)))
+            if log_dir is not None:
+                self._plan_logs(Path(os.path.realpath(log_dir)), log_flag)
         except BaseException:
             self.close()
             raise
         return self
 
-    def _mkdir(self, flag: str, path: Path) -> None:
+    def _mkdir(self, flag: str, target: Path, path: Path) -> None:
         missing = _first_missing(path)
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise OutputError(f"{flag} {path}: cannot create directory: {exc.strerror or exc}") from None
+            where = "" if path == target else f" {path}"
+            raise OutputError(f"{flag} {target}: cannot create directory{where}: {exc.strerror or exc}") from None
         if missing is not None:
             self.created.append(missing)
 
     def _plan_out(self, out: Path) -> None:
         if out.exists() and not out.is_dir():
             raise OutputError(f"--out {out}: is not a directory")
-        self._mkdir("--out", out.parent)
+        self._mkdir("--out", out, out.parent)
         self.locks.append(acquire_lock(out.parent / f".{out.name}.rideblend-lock", "--out", out, self.info))
         _sweep(out.parent, f".{out.name}.{PARTIAL}*")
         if out.exists():
@@ -286,20 +291,20 @@ class RunOutputs:
             raise OutputError(f"--out {out}: cannot write in {out.parent}: {exc.strerror or exc}") from None
         self.out = out
 
-    def _plan_logs(self, logs: Path) -> None:
+    def _plan_logs(self, logs: Path, flag: str) -> None:
         self.logs = logs
         if _is_under(logs, self.out):
             (self.out_stage / logs.relative_to(self.out)).mkdir(parents=True, exist_ok=True)
             return
         if logs.exists() and not logs.is_dir():
-            raise OutputError(f"--log-dir {logs}: is not a directory")
-        self._mkdir("--log-dir", logs)
-        self.locks.append(acquire_lock(logs / ".rideblend-hil.lock", "--log-dir", logs, self.info))
+            raise OutputError(f"{flag} {logs}: is not a directory")
+        self._mkdir(flag, logs, logs)
+        self.locks.append(acquire_lock(logs / ".rideblend-hil.lock", flag, logs, self.info))
         _sweep(logs, f".{PARTIAL}*")
         try:
             self.logs_stage = Path(tempfile.mkdtemp(prefix=f".{PARTIAL}", dir=logs))
         except OSError as exc:
-            raise OutputError(f"--log-dir {logs}: cannot write in it: {exc.strerror or exc}") from None
+            raise OutputError(f"{flag} {logs}: cannot write in it: {exc.strerror or exc}") from None
 
     def _plan_json(self, js: Path) -> None:
         self.json_path = js

@@ -44,6 +44,8 @@ class PhaseResult:
     plant_summary: dict
     wall_s: float
     controller_summary: dict = field(default_factory=dict)
+    #: from the plant's first step to its first frame and the controller's answer in the log (s)
+    answer_delay_s: float | None = None
 
 
 @dataclass
@@ -64,6 +66,7 @@ class PeerWatch:
     sim_t_s: float | None = None
     seen_plant: bool = False
     seen_controller: bool = False
+    answered_s: float | None = None  # when both were first seen
     done: bool = False
 
     def progress(self, sim_t_s: float | None, done: bool, now_s: float) -> None:
@@ -75,9 +78,18 @@ class PeerWatch:
             self.loop_started_s = now_s
         self.sim_t_s, self.last_progress_s = sim_t_s, now_s
 
-    def frames(self, plant: bool, controller: bool) -> None:
+    def frames(self, plant: bool, controller: bool, now_s: float) -> None:
         self.seen_plant |= plant
         self.seen_controller |= controller
+        if self.answered and self.answered_s is None:
+            self.answered_s = now_s
+
+    @property
+    def answer_delay_s(self) -> float | None:
+        """From the plant's first step to both frames in the log (s), once seen: the margin's measure."""
+        if self.answered_s is None or self.loop_started_s is None:
+            return None
+        return max(0.0, self.answered_s - self.loop_started_s)  # frames may be read before the progress line
 
     @property
     def answered(self) -> bool:
@@ -170,7 +182,7 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
         now = time.monotonic()
         watch.progress(sim_t, done, now)
         if not watch.answered:
-            watch.frames(*tail.read())
+            watch.frames(*tail.read(), now)
         problem = watch.problem(now)
         if problem is not None:
             raise HilError(f"{phase} phase: {problem}")
@@ -198,7 +210,8 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     time.sleep(0.05)  # let the recorder take the controller's last frames
     group.stop(rec)
     summary = _last_json_line(plant.text("stdout"))
-    return PhaseResult(phase, log_path, record_path, summary, wall_s, _last_json_line(ctrl.text("stdout")))
+    return PhaseResult(phase, log_path, record_path, summary, wall_s, _last_json_line(ctrl.text("stdout")),
+                       watch.answer_delay_s)
 
 
 def _last_progress(child: Child) -> tuple[float | None, bool]:

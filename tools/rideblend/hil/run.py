@@ -79,13 +79,16 @@ def check_before_start(cfg: HilConfig) -> tuple[str | None, str | None, list[Cal
     return interface, channel, cals, pcfg
 
 
-def log_home(cfg: HilConfig) -> Path | None:
-    """Where the logs are kept: --log-dir, else --out, else beside --json; None: nowhere (API runs)."""
+def log_home(cfg: HilConfig) -> tuple[Path | None, str]:
+    """Where the logs are kept -- --log-dir, else --out, else beside --json; None: nowhere (a run
+    through the API that asked for no output) -- and how to name that place in an error."""
     if cfg.log_dir is not None:
-        return cfg.log_dir
+        return cfg.log_dir, "--log-dir"
     if cfg.out is not None:
-        return cfg.out
-    return cfg.json_path.parent if cfg.json_path is not None else None
+        return cfg.out, "--out"
+    if cfg.json_path is not None:
+        return cfg.json_path.parent, "--log-dir (default: beside --json)"
+    return None, "--log-dir"
 
 
 @contextlib.contextmanager
@@ -126,7 +129,8 @@ def run_hil(cfg: HilConfig) -> dict:
     interface, channel, _, _ = check_before_start(cfg)
     stack = contextlib.ExitStack()
     try:
-        outputs = stack.enter_context(RunOutputs.plan(cfg.out, log_home(cfg), cfg.json_path))
+        logs, log_flag = log_home(cfg)
+        outputs = stack.enter_context(RunOutputs.plan(cfg.out, logs, cfg.json_path, log_flag))
         workdir = stack.enter_context(Workdir())
         log_dir = outputs.log_dir or workdir
         group = stack.enter_context(ProcessGroup(workdir))
@@ -144,6 +148,7 @@ def run_hil(cfg: HilConfig) -> dict:
             group.stop_all()
         report, data = build_report(cfg, bus_desc, results)
         report = _final_paths(report, outputs)
+        report["peer_answer_s"] = {name: res.answer_delay_s for name, res in results.items()}
         text = json.dumps(report, indent=2, default=json_default) + "\n"
         outputs.write_json(text)
         if outputs.out_dir is not None:
