@@ -17,6 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
+from hil_runs_support import none_left, start_hil_and_wait_for_children
 from rideblend_dbc.codec import Codec
 from rideblend import hil
 from rideblend_vbus import Broker
@@ -171,61 +172,32 @@ def test_the_same_hil_runs_unchanged_on_socketcan_vcan0(tmp_path):
     assert report["timing"]["cycles"] >= 4 / 0.002 * 0.99
 
 
-def _children_of(pid: int) -> dict[int, str]:
-    """pid -> cmdline of the direct children of ``pid`` (from /proc)."""
-    out = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[1]) == pid:
-                cpid = int(stat.parent.name)
-                out[cpid] = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except (OSError, IndexError, ValueError):
-            continue
-    return out
+def _env_with_tmpdir(tmpdir: Path) -> dict:
+    """The environment with a private system temp dir: what a run leaves there is its own (other runs share /tmp)."""
+    tmpdir.mkdir(exist_ok=True)
+    return {**os.environ, "TMPDIR": str(tmpdir)}
 
 
-def _alive(pid: int) -> bool:
-    try:
-        st = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return st != "Z"
+def _start_hil_and_wait_for_children(tmp_path):
+    env = _env_with_tmpdir(tmp_path / "systmp")
+    return start_hil_and_wait_for_children(["--seconds", "120", "--mode", "realtime", "--log-dir", str(tmp_path / "logs"),
+                                            "--json", str(tmp_path / "x.json"), "-q"], env)
 
 
-def _start_hil_and_wait_for_children(tmp_path, names=("bus", "record", "controller", "plant")):
-    proc = subprocess.Popen(hil.rideblend_argv("hil", "--seconds", "120", "--mode", "realtime", "--log-dir", str(tmp_path),
-                                               "--json", str(tmp_path / "x.json"), "-q"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    t_end = time.monotonic() + 60
-    kids: dict[int, str] = {}
-    while time.monotonic() < t_end:
-        kids = _children_of(proc.pid)
-        if all(any(f" {n} " in c for c in kids.values()) for n in names):
-            return proc, kids
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.1)
-    proc.kill()
-    raise AssertionError(f"children never all started: {kids}")
-
-
-def _none_left(kids: dict[int, str], grace_s: float = 10.0) -> list[str]:
-    """Children still alive after a grace period (SIGTERM handlers and PR_SET_PDEATHSIG need a moment)."""
-    t_end = time.monotonic() + grace_s
-    while time.monotonic() < t_end:
-        left = [c for p, c in kids.items() if _alive(p)]
-        if not left:
-            return []
-        time.sleep(0.1)
-    return left
+def _left_in(tmp_path: Path) -> list[str]:
+    """What a stopped run left: anything in its temp dir, its JSON, its logs or their staging."""
+    left = [str(p) for p in (tmp_path / "systmp").iterdir()]
+    left += [str(p) for p in (tmp_path / "logs").iterdir()]
+    return left + [str(p) for p in tmp_path.iterdir() if p.name not in ("systmp", "logs")]
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
     proc, kids = _start_hil_and_wait_for_children(tmp_path)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode != 0 and "interrupted" in err
-    assert _none_left(kids) == []
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "error: interrupted"
+    assert none_left(kids) == []
+    assert _left_in(tmp_path) == []  # no temp dir, no cut-off log, no JSON, no lock file
 
 
 def test_a_dying_child_stops_the_run_and_the_others(tmp_path):
@@ -234,4 +206,5 @@ def test_a_dying_child_stops_the_run_and_the_others(tmp_path):
     os.kill(plant, signal.SIGKILL)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 2 and err.strip().splitlines()[-1].startswith("error: plant")
-    assert _none_left(kids) == []
+    assert none_left(kids) == []
+    assert _left_in(tmp_path) == []

@@ -22,6 +22,11 @@ from rideblend_dbc.codec import default_codec
 
 #: scheduling niceness of the recorder process (see run_phase)
 RECORDER_NICE = 10
+#: How long the recorder may take to write what the bus still queues for it after SIGTERM (s). A
+#: niced recorder beside two busy processes lags by seconds of traffic (it needed over 5 s here,
+#: the group's default grace, and was killed mid-log); past this the phase fails rather than keep
+#: a cut log.
+RECORDER_DRAIN_S = 60.0
 #: From the plant's first step, the recorder's log must hold a plant frame (RB_IMU) and the
 #: controller's answer (RB_TorqueReq_F) within this time (s). Measured here from the first
 #: progress line to both frames in the log: see tests/test_hil_runs_live.py (well under 1 s with two
@@ -143,11 +148,13 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     log_path = log_dir / f"hil_{phase}.log"
     record_path = workdir / f"plant_{phase}.npz"
     ready = workdir / f"record_{phase}.ready"
-    # The recorder only has to keep up on average (the bus queues 2^20 frames for it): a lower
-    # priority keeps it off the loop's critical path on a 2-core machine.
     rec = group.start(f"record_{phase}", rideblend_argv("record", str(log_path), *bus_args, "--ready-file", str(ready)),
-                      nice=RECORDER_NICE, cpus=cfg.cpu_set)
+                      cpus=cfg.cpu_set)
     wait_for(ready.exists, STARTUP_TIMEOUT_S, group, "the recorder to join the bus")
+    # The recorder only has to keep up on average (the bus queues 2^20 frames for it): a lower
+    # priority keeps it off the loop's critical path on a 2-core machine. Only once it is on the
+    # bus: niced from the start, its Python start-up beside two busy processes took over 30 s.
+    _renice(rec, RECORDER_NICE)
 
     ctrl_ready = workdir / f"controller_{phase}.ready"
     ctrl_args = ["controller", *bus_args, "--period-ms", f"{cfg.period_ms:g}", "--ready-file", str(ctrl_ready)]
@@ -208,10 +215,23 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     if not ctrl_stopped:
         group.stop(ctrl)  # SIGTERM: the controller sends zero torque on its way out
     time.sleep(0.05)  # let the recorder take the controller's last frames
-    group.stop(rec)
+    # It writes what the bus still queues for it before it exits: back at full priority where the
+    # OS lets us (root or RLIMIT_NICE), and given the time; killed, its log would be cut short.
+    _renice(rec, 0)
+    rc = group.stop(rec, timeout_s=RECORDER_DRAIN_S)
+    if rc != 0:
+        raise HilError(f"{phase} phase: the recorder did not finish its log (exit code {rc} after SIGTERM, "
+                       f"{RECORDER_DRAIN_S:g} s allowed): the log would be incomplete")
     summary = _last_json_line(plant.text("stdout"))
     return PhaseResult(phase, log_path, record_path, summary, wall_s, _last_json_line(ctrl.text("stdout")),
                        watch.answer_delay_s)
+
+
+def _renice(child: Child, nice: int) -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, child.proc.pid, nice)
+    except OSError:  # it just exited: group.check reports that
+        pass
 
 
 def _last_progress(child: Child) -> tuple[float | None, bool]:
