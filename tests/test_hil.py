@@ -185,10 +185,9 @@ def _start_hil_and_wait_for_children(tmp_path):
 
 
 def _left_in(tmp_path: Path) -> list[str]:
-    """What a stopped run left: anything in its temp dir, its JSON, its logs or their staging."""
-    left = [str(p) for p in (tmp_path / "systmp").iterdir()]
-    left += [str(p) for p in (tmp_path / "logs").iterdir()]
-    return left + [str(p) for p in tmp_path.iterdir() if p.name not in ("systmp", "logs")]
+    """What a stopped run left: anything in its temp dir, its JSON, its log dir (created for the run,
+    so removed again when it ends with nothing kept), staging or lock files."""
+    return [str(p) for p in (tmp_path / "systmp").iterdir()] + [str(p) for p in tmp_path.iterdir() if p.name != "systmp"]
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
