@@ -21,6 +21,7 @@ from __future__ import annotations
 import ctypes
 import errno
 import fcntl
+import glob
 import json
 import os
 import shutil
@@ -179,7 +180,7 @@ def _remove(path: Path) -> None:
 
 def _sweep(directory: Path, pattern: str) -> None:
     """Remove what a dead run left (only called while holding the lock of what it belongs to)."""
-    for p in directory.glob(pattern):
+    for p in directory.glob(pattern):  # pattern: a glob.escape'd name and a wildcard
         _remove(p)
 
 
@@ -277,7 +278,7 @@ class RunOutputs:
             raise OutputError(f"--out {out}: is not a directory")
         self._mkdir("--out", out, out.parent)
         self.locks.append(acquire_lock(out.parent / f".{out.name}.rideblend-lock", "--out", out, self.info))
-        _sweep(out.parent, f".{out.name}.{PARTIAL}*")
+        _sweep(out.parent, f".{glob.escape(out.name)}.{PARTIAL}*")
         if out.exists():
             bad = _replaceable(out)
             if bad is not None:
@@ -308,14 +309,14 @@ class RunOutputs:
 
     def _plan_json(self, js: Path) -> None:
         self.json_path = js
-        if js.is_dir():
+        if js.is_dir() or js == self.out:
             raise OutputError(f"--json {js}: is a directory, expected a file name")
         if _is_under(js, self.out):
             return  # written inside the staged --out
         if not js.parent.is_dir():
             raise OutputError(f"--json {js}: directory {js.parent} does not exist")
         self.locks.append(acquire_lock(js.parent / f".{js.name}.rideblend-lock", "--json", js, self.info))
-        _sweep(js.parent, f".{js.name}.{PARTIAL}*")
+        _sweep(js.parent, f".{glob.escape(js.name)}.{PARTIAL}*")
         try:
             fd, name = tempfile.mkstemp(prefix=f".{js.name}.{PARTIAL}", dir=js.parent)
         except OSError as exc:

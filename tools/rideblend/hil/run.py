@@ -130,8 +130,9 @@ def run_hil(cfg: HilConfig) -> dict:
     stack = contextlib.ExitStack()
     try:
         logs, log_flag = log_home(cfg)
-        outputs = stack.enter_context(RunOutputs.plan(cfg.out, logs, cfg.json_path, log_flag))
-        workdir = stack.enter_context(Workdir())
+        with signals_deferred():  # created and registered for removal as one step
+            outputs = stack.enter_context(RunOutputs.plan(cfg.out, logs, cfg.json_path, log_flag))
+            workdir = stack.enter_context(Workdir())
         log_dir = outputs.log_dir or workdir
         group = stack.enter_context(ProcessGroup(workdir))
         if interface is None:
