@@ -29,9 +29,10 @@ RECORDER_NICE = 10
 RECORDER_DRAIN_S = 60.0
 #: From the plant's first step, the recorder's log must hold a plant frame (RB_IMU) and the
 #: controller's answer (RB_TorqueReq_F) within this time (s). Measured here from the first
-#: progress line to both frames in the log: see tests/test_hil_runs_live.py (well under 1 s with two
-#: CPU-bound processes beside the run; the recorder flushes every 0.2 s). 5 s is a few seconds
-#: for a user and a 5x margin on the worst seen.
+#: progress line to both frames in the log (PhaseResult.answer_delay_s, the report's
+#: peer_answer_s): 0.04-0.2 s with two CPU-bound processes beside the run at load average 5 (the
+#: recorder flushes every 0.2 s); tests/test_hil_runs_live.py requires less than half of it. 5 s
+#: is a few seconds for a user and over 10x the worst seen.
 PEER_TIMEOUT_S = 5.0
 #: The plant prints a progress line every 0.5 s of simulated time; none for this long (s, wall)
 #: means the loop is stuck: in lockstep a plant stepping on its 200 ms lockstep timeout alone
