@@ -514,3 +514,12 @@ def test_log_tail_reads_complete_lines_only(tmp_path):
         fh.write(f"{imu}0102\n(1.2) can0 {tq}00\n")
     assert tail.read() == (True, True)
     assert tail.read() == (False, False)  # already consumed
+
+
+def test_a_plant_that_ran_short_is_not_a_result():
+    from rideblend.hil.phases import plant_fell_short
+
+    assert plant_fell_short({"steps": 2000, "sim_time_s": 4.0}, 4.0, 2.0) is None
+    assert plant_fell_short({"steps": 617, "sim_time_s": 1.234}, 4.0, 2.0) == (
+        "the plant stopped after 617 of 2000 steps (1.234 of 4 s simulated): it was stopped from outside")
+    assert plant_fell_short({}, 4.0, 2.0) == "the plant exited without its summary line"

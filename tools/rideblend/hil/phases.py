@@ -224,8 +224,24 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
         raise HilError(f"{phase} phase: the recorder did not finish its log (exit code {rc} after SIGTERM, "
                        f"{RECORDER_DRAIN_S:g} s allowed): the log would be incomplete")
     summary = _last_json_line(plant.text("stdout"))
+    short = plant_fell_short(summary, cfg.seconds, cfg.period_ms)
+    if short is not None:
+        raise HilError(f"{phase} phase: {short}")
     return PhaseResult(phase, log_path, record_path, summary, wall_s, _last_json_line(ctrl.text("stdout")),
                        watch.answer_delay_s)
+
+
+def plant_fell_short(summary: dict, seconds: float, period_ms: float) -> str | None:
+    """What is wrong with a plant that exited 0 without its whole road (stopped from outside: a
+    SIGTERM or SIGINT to it alone ends its loop early, cleanly), or None if it ran every step."""
+    steps = summary.get("steps")
+    expected = int(round(seconds * 1e3 / period_ms))
+    if not isinstance(steps, int):
+        return "the plant exited without its summary line"
+    if steps < expected:
+        return (f"the plant stopped after {steps} of {expected} steps ({summary.get('sim_time_s', float('nan')):.3f} of "
+                f"{seconds:g} s simulated): it was stopped from outside")
+    return None
 
 
 def _renice(child: Child, nice: int) -> None:
