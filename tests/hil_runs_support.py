@@ -47,10 +47,14 @@ def none_left(kids: dict[int, str], grace_s: float = 10.0) -> list[str]:
 
 
 def start_hil_and_wait_for_children(args: list[str], env: dict | None = None,
-                                    names=("bus", "record", "controller", "plant")) -> tuple[subprocess.Popen, dict[int, str]]:
-    """Start ``rideblend hil ARGS`` and return once every named child runs: (process, its children)."""
+                                    names=("bus", "record", "controller", "plant"),
+                                    new_session: bool = False) -> tuple[subprocess.Popen, dict[int, str]]:
+    """Start ``rideblend hil ARGS`` and return once every named child runs: (process, its children).
+
+    ``new_session``: in a process group of its own (its pid is the group's id), as a terminal's job.
+    """
     proc = subprocess.Popen(hil.rideblend_argv("hil", *args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+                            text=True, env=env, start_new_session=new_session)
     t_end = time.monotonic() + CHILDREN_START_S
     kids: dict[int, str] = {}
     while time.monotonic() < t_end:

@@ -24,7 +24,7 @@ import pytest
 from hil_runs_support import none_left, start_hil_and_wait_for_children
 from rideblend import hil
 from rideblend.hil.outputs import MANIFEST
-from rideblend.hil.phases import PEER_TIMEOUT_S, run_phase
+from rideblend.hil.phases import PEER_TIMEOUT_S, LogTail, run_phase
 
 pytestmark = pytest.mark.hil
 
@@ -60,6 +60,19 @@ def _wait_for_lock_holder(lock: Path, timeout_s: float = 60.0) -> dict:
         except (OSError, ValueError):
             time.sleep(0.05)
     raise AssertionError(f"no run took {lock}")
+
+
+def _wait_for_staged_log(base: Path, timeout_s: float = 30.0) -> Path:
+    """The staged open-loop log of the run writing ``base/out``, once it holds a plant frame (the
+    plant's loop runs: before, it is still starting up, and the controller alone may have sent)."""
+    t_end = time.monotonic() + timeout_s
+    tails: dict[Path, LogTail] = {}
+    while time.monotonic() < t_end:
+        for p in base.glob(".out.rideblend-partial-*/hil_open.log"):
+            if tails.setdefault(p, LogTail(p)).read()[0]:
+                return p
+        time.sleep(0.1)
+    raise AssertionError(f"no plant frame in a staged log under {base} after {timeout_s:g} s")
 
 
 @pytest.fixture(scope="module")
@@ -119,24 +132,23 @@ def test_the_peer_answered_well_within_its_timeout(two_runs):
     assert max(delays.values()) < PEER_TIMEOUT_S / 2, delays
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
-def test_a_stopped_run_leaves_the_previous_one_byte_for_byte(signum, two_runs, tmp_path):
+@pytest.mark.parametrize("signum, to_group", [(signal.SIGINT, False), (signal.SIGINT, True), (signal.SIGTERM, False)],
+                         ids=["ctrl-c", "ctrl-c-to-the-terminal-group", "sigterm"])
+def test_a_stopped_run_leaves_the_previous_one_byte_for_byte(signum, to_group, two_runs, tmp_path):
     out, js = tmp_path / "out", tmp_path / "h.json"
     shutil.copytree(two_runs["out"], out)
     shutil.copy(two_runs["out"] / "hil.json", js)
     before = _snapshot(out, js)
     systmp = tmp_path / "systmp"
     proc, kids = start_hil_and_wait_for_children(
-        ["--seconds", "60", "--mode", "realtime", "--out", str(out), "--json", str(js), "-q"], _env(systmp))
+        ["--seconds", "60", "--mode", "realtime", "--out", str(out), "--json", str(js), "-q"], _env(systmp),
+        new_session=to_group)
     try:
-        # wait until the new run's log has frames: a cut-off log exists in its staging
-        staged = []
-        t_end = time.monotonic() + 30
-        while time.monotonic() < t_end and not any(p.stat().st_size > 0 for p in staged):
-            staged = list(tmp_path.glob(".out.rideblend-partial-*/hil_open.log"))
-            time.sleep(0.1)
-        assert staged and staged[0].stat().st_size > 0
-        proc.send_signal(signum)
+        _wait_for_staged_log(tmp_path)  # a cut-off log exists in the new run's staging
+        if to_group:  # as a terminal's Ctrl-C: every process of the foreground group at once
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -146,6 +158,27 @@ def test_a_stopped_run_leaves_the_previous_one_byte_for_byte(signum, two_runs, t
     assert none_left(kids) == []
     assert _snapshot(out, js) == before
     assert _staging_left(tmp_path) == [] and list(systmp.iterdir()) == []
+
+
+def test_a_plant_stopped_from_outside_is_not_taken_for_a_result(tmp_path):
+    # SIGTERM to the plant alone ends its loop early and cleanly (exit 0, record written): the
+    # run must say so, not report a shorter road as the asked one.
+    systmp = tmp_path / "systmp"
+    proc, kids = start_hil_and_wait_for_children(
+        ["--seconds", "60", "--mode", "realtime", "--out", str(tmp_path / "out"), "-q"], _env(systmp))
+    try:
+        plant = next(p for p, c in kids.items() if " plant " in c)
+        _wait_for_staged_log(tmp_path)  # its loop runs (a signal during its start-up would simply kill it)
+        os.kill(plant, signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    last = err.strip().splitlines()[-1]
+    assert proc.returncode == 2 and last.startswith("error: open phase: the plant stopped after ") \
+        and last.endswith("it was stopped from outside"), err
+    assert none_left(kids) == []
+    assert not (tmp_path / "out").exists() and _staging_left(tmp_path) == [] and list(systmp.iterdir()) == []
 
 
 def test_a_bus_that_does_not_cross_processes_fails_the_phase_within_seconds(tmp_path):
