@@ -7,9 +7,9 @@ parser and sets ``func`` (``args -> int`` exit code). Errors print one line
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
-import contextlib
 import os
 import signal
 import sys
