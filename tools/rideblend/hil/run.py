@@ -28,7 +28,7 @@ from rideblend.hil.figures import write_figures
 from rideblend.hil.outputs import RunOutputs, Workdir
 from rideblend.hil.phases import run_phase
 from rideblend.hil.processes import STARTUP_TIMEOUT_S, ProcessGroup, rideblend_argv, wait_for
-from rideblend.hil.report import build_report, json_default, report_markdown
+from rideblend.hil.report import build_report, json_default, report_markdown, require_complete_log
 from rideblend.options import OptionError
 from rideblend_dbc.busconfig import NO_INTERFACE_HINT, configured_bus
 
@@ -125,6 +125,8 @@ def run_hil(cfg: HilConfig) -> dict:
 
     Raises OptionError (a ValueError) before any child starts for anything that can be known in
     advance, HilError when a child fails; nothing of a failed or interrupted run is moved into place.
+    A lockstep run whose log lost frames raises IncompleteLogError once its outputs, marked as
+    incomplete, are in place.
     """
     interface, channel, _, _ = check_before_start(cfg)
     stack = contextlib.ExitStack()
@@ -158,6 +160,9 @@ def run_hil(cfg: HilConfig) -> dict:
             (outputs.out_dir / "hil.json").write_text(text)
         with signals_deferred():
             outputs.commit()
+        # a lockstep run that lost a frame fails, after its outputs (marked INCOMPLETE LOG) are in place
+        # so the loss can be looked at
+        require_complete_log(report)
         return report
     finally:
         with signals_deferred():  # children first (they write into the scratch dir), then the directories
