@@ -352,6 +352,11 @@ class PlantProcess:
         ended as asked) and ``completed`` is False.
         """
         t0 = self.clock_ns()
+        if self.opts.progress:
+            # the loop begins: in lockstep the first step waits for the controller, so without this
+            # line an orchestrator could not tell a waiting loop from one that never started
+            print(f"progress t={self.plant.t_s:.3f}", file=sys.stderr, flush=True)
+            self._next_progress_s = self.plant.t_s + 0.5
         try:
             if self.opts.mode == "lockstep":
                 self.run_lockstep()

@@ -21,6 +21,8 @@ from pathlib import Path
 import can
 import pytest
 
+import plant_sim
+
 from firmware_py.calibration import DEFAULT_CALIBRATION_PATH
 from rideblend import cli, hil
 from rideblend.hil import outputs as outmod
@@ -339,7 +341,9 @@ def _case_argv(case: str, tmp_path: Path, monkeypatch) -> tuple[list[str], list[
         return ["--calibration", str(tmp_path / "nope.toml")], ["nope.toml", "not found"]
     if case == "bad_plant_config":
         p = tmp_path / "plant.toml"
-        p.write_text("[inverter]\nrequest_timeout_ms = -1\n")
+        shipped = (Path(plant_sim.__file__).with_name("plant.toml")).read_text()
+        assert "request_timeout_ms = 10.0" in shipped
+        p.write_text(shipped.replace("request_timeout_ms = 10.0", "request_timeout_ms = -1"))
         return ["--plant-config", str(p)], [str(p), "inverter.request_timeout_ms = -1"]
     if case == "json_unwritable":
         return ["--json", "/proc/rideblend-test.json"], ["--json /proc/rideblend-test.json"]

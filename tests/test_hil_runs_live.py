@@ -183,8 +183,8 @@ def test_a_plant_stopped_from_outside_is_not_taken_for_a_result(tmp_path):
 
 def test_a_bus_that_does_not_cross_processes_fails_the_phase_within_seconds(tmp_path):
     # `-i virtual` is refused up front (tests/test_hil_runs.py); here it is let through to the phase
-    # to show the watch that catches any such bus. The plant in lockstep would step on its 200 ms
-    # lockstep timeout alone: 30 s of road in 50 min.
+    # to show the watch that catches any such bus (before the plant's own lockstep timeout, which
+    # could only blame the controller).
     cfg = hil.HilConfig(seconds=30, mode="lockstep", progress=False)
     cfg.validate()
     with hil.ProcessGroup(tmp_path) as group:

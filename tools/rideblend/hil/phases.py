@@ -35,9 +35,11 @@ RECORDER_DRAIN_S = 60.0
 #: is a few seconds for a user and over 10x the worst seen.
 PEER_TIMEOUT_S = 5.0
 #: The plant prints a progress line every 0.5 s of simulated time; none for this long (s, wall)
-#: means the loop is stuck: in lockstep a plant stepping on its 200 ms lockstep timeout alone
-#: advances 0.5 s in 50 s, while a working loop takes 0.1 s (lockstep) to 0.5 s (realtime).
+#: means the loop is stuck (a working loop takes 0.1 s (lockstep) to 0.5 s (realtime)).
 STALL_TIMEOUT_S = 10.0
+#: The plant's lockstep timeout in a HIL run (s, wall): twice PEER_TIMEOUT_S, so a peer that never
+#: answers is diagnosed by the watch first; a controller that stalls mid-run ends the run after it.
+LOCKSTEP_PEER_TIMEOUT_S = 2 * PEER_TIMEOUT_S
 
 
 @dataclass
@@ -175,6 +177,10 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     plant_args = ["plant", *bus_args, "--road-k", f"{cfg.road_k:g}", "--speed", f"{cfg.speed_mps:g}",
                   "--seed", str(cfg.seed), "--seconds", f"{cfg.seconds:g}", "--mode", cfg.mode,
                   "--period-ms", f"{cfg.period_ms:g}", "--model", cfg.model, "--record", str(record_path), "--progress"]
+    if cfg.mode == "lockstep":
+        # the plant's own peer timeout after the parent's watch, which can tell a bus that carries
+        # nothing between processes from a dead controller (the plant would blame the controller)
+        plant_args += ["--lockstep-timeout-ms", f"{LOCKSTEP_PEER_TIMEOUT_S * 1e3:g}"]
     if cfg.plant_config:
         plant_args += ["--config", cfg.plant_config]
     t0 = time.monotonic()
