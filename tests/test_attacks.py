@@ -18,7 +18,7 @@ import pytest
 from rideblend_dbc.codec import Codec
 from rideblend_dbc.enums import ControllerFault, InverterFault
 from rideblend_vbus import Broker
-from test_hil_faults import (ACTIVE, CAL, FAULT, IDS, INV_NAMES, PERIOD_S, PLANT, SCHED_SLACK_S, START_TIMEOUT_S, System,
+from test_hil_faults import (ACTIVE, CAL, FAULT, IDS, INV_NAMES, PERIOD_S, PLANT, SCHED_SLACK_S, System,
                              torque_requests)
 
 pytestmark = pytest.mark.hil
@@ -26,15 +26,6 @@ pytestmark = pytest.mark.hil
 RECOVERY_S = CAL.monitor.recovery_ms * 1e-3
 LATCH_S = CAL.monitor.fault_latch_ms * 1e-3
 STATUS_PERIOD_S = 0.020  # RB_Status cycle (DBC)
-
-
-@pytest.fixture
-def system(tmp_path):
-    with System(tmp_path) as s:
-        s.start_controller()
-        s.start_plant()
-        s.wait_active(START_TIMEOUT_S)
-        yield s
 
 
 def _wait_torque(s: System) -> None:

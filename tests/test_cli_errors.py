@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 
 import can
 import pytest
+
+from can_config_support import clear_can_config
 
 from rideblend_analysis import study
 from rideblend.cli import main
@@ -23,16 +24,7 @@ BUS_COMMANDS = [
 @pytest.fixture
 def no_can_config(tmp_path, monkeypatch):
     """No python-can configuration anywhere: no env, no can.rc, no config file under HOME or cwd."""
-    if os.path.exists("/etc/can.conf"):
-        pytest.skip("/etc/can.conf exists on this machine: python-can always finds a configuration")
-    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(name, raising=False)
-    home = tmp_path / "home"
-    home.mkdir()
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.setenv("XDG_CONFIG_HOME", str(home / ".config"))
-    monkeypatch.setattr(can, "rc", {})
-    monkeypatch.chdir(tmp_path)
+    clear_can_config(monkeypatch, tmp_path / "home", tmp_path)
     # `record` installs SIGINT/SIGTERM handlers before it opens the bus: give pytest its own back
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     yield tmp_path

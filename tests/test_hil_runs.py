@@ -18,10 +18,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-import can
 import pytest
 
 import plant_sim
+from can_config_support import clear_can_config
 
 from firmware_py.calibration import DEFAULT_CALIBRATION_PATH
 from rideblend import cli, hil
@@ -296,18 +296,8 @@ def no_children(monkeypatch):
 @pytest.fixture
 def clean_can_env(tmp_path, monkeypatch):
     """No python-can configuration anywhere (env, can.rc, config files under HOME or cwd)."""
-    if os.path.exists("/etc/can.conf"):
-        pytest.skip("/etc/can.conf exists on this machine: python-can always finds a configuration")
-    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(name, raising=False)
-    home = tmp_path / "home"
-    home.mkdir()
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.setenv("XDG_CONFIG_HOME", str(home / ".config"))
-    monkeypatch.setattr(can, "rc", {})
     work = tmp_path / "work"
-    work.mkdir()
-    monkeypatch.chdir(work)
+    clear_can_config(monkeypatch, tmp_path / "home", work)
     return work
 
 

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 
-from firmware_py.calibration import Calibration, MonitorCal
+from firmware_py.calibration import Calibration
 from firmware_py.safety.rx import ACCEPT, BAD, STALE, Diagnostics, RxState, rx_checks
 from firmware_py.safety.torque_check import TorqueHistory
 from rideblend_dbc import e2e
