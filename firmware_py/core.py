@@ -36,7 +36,8 @@ class Inputs:
     """One cycle of decoded inputs, filled by the shell from codec output (never bytes).
 
     ``*_new`` says a frame of that source arrived this cycle (the latest one if several);
-    its value fields are then valid for this cycle. ``*_e2e_ok`` is the codec's CRC verdict (a bad
+    its value fields are then valid for this cycle. ``*_data`` is the frame's payload (a repeated
+    counter must repeat it, or two senders share the ID; None: not compared). ``*_e2e_ok`` is the codec's CRC verdict (a bad
     CRC reaches the receive checks, which count it). ``inv_age_ns`` is how long before this cycle the
     frame was on the bus (by its bus timestamp; 0 when unknown, and in lockstep): the torque check
     compares an inverter's TqActual with what was requested before its frame was sent. ``rej_*`` are frames
@@ -47,9 +48,9 @@ class Inputs:
     Only what a check or the law reads is here (inverter arrays in :data:`WHEELS` order).
     """
 
-    __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2",
-                 "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps",
-                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm", "inv_tq_actual_nm",
+    __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2", "imu_data",
+                 "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps", "speed_data",
+                 "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm", "inv_tq_actual_nm", "inv_data",
                  "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun")
 
     def __init__(self) -> None:
@@ -58,10 +59,12 @@ class Inputs:
         self.imu_counter = 0
         self.imu_status = ImuStatus.OK.value
         self.imu_zb_ddot_mps2 = 0.0
+        self.imu_data: object = None
         self.speed_new = False
         self.speed_e2e_ok = True
         self.speed_counter = 0
         self.speed_mps = 0.0
+        self.speed_data: object = None
         self.inv_new = [False] * N_INVERTERS
         self.inv_e2e_ok = [True] * N_INVERTERS
         self.inv_counter = [0] * N_INVERTERS
@@ -69,6 +72,7 @@ class Inputs:
         self.inv_tq_avail_nm = [0.0] * N_INVERTERS
         self.inv_tq_actual_nm = [0.0] * N_INVERTERS
         self.inv_age_ns = [0] * N_INVERTERS
+        self.inv_data: list[object] = [None] * N_INVERTERS
         self.rej_dlc = 0
         self.rej_unknown_id = 0
         self.rej_frame_kind = 0

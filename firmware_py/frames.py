@@ -83,6 +83,7 @@ class FrameReader:
             inp.imu_new = True
             inp.imu_e2e_ok = e2e_ok
             inp.imu_counter = d.counter
+            inp.imu_data = msg.data
             st = sig.get("RB_IMU_Status", ImuStatus.FAULT)  # (the codec fills every signal)
             inp.imu_status = int(st) if st == st else _IMU_STATUS_SNA
             zb = sig.get("RB_IMU_ZbDdot", math.nan)
@@ -93,6 +94,7 @@ class FrameReader:
             inp.speed_new = True
             inp.speed_e2e_ok = e2e_ok
             inp.speed_counter = d.counter
+            inp.speed_data = msg.data
             v = sig.get("ESC_VehSpeed_Speed", math.nan)
             inp.speed_mps = math.inf if fault is DecodeFault.RANGE else v
             return False
@@ -101,6 +103,7 @@ class FrameReader:
             inp.inv_new[i] = True
             inp.inv_e2e_ok[i] = e2e_ok
             inp.inv_counter[i] = d.counter
+            inp.inv_data[i] = msg.data
             stv = sig.get(f"{name}_State", math.nan)
             # out-of-range content from an inverter is treated like an inverter fault
             inp.inv_state[i] = int(stv) if stv == stv and fault is None else _INV_STATE_BAD

@@ -364,3 +364,50 @@ def test_command_invariants_for_any_timing_and_content(events):
         times.append(t)
         torques.append(front)
         prev = front
+
+
+def test_a_second_imu_sender_one_counter_ahead_is_caught_on_the_real_senders_next_frame():
+    # An intruder that answers each real RB_IMU frame with counter + 1 would make every real frame
+    # look like a stale repeat and take the sensor over. A repeat that carries another payload than
+    # the frame it repeats is two senders: an E2E error (and it latches if it goes on).
+    codec = default_codec()
+    reader = FrameReader(codec)
+    state = core.make_state(fixed())
+    inp = core.Inputs()
+    real, fake = Codec(), Codec()
+    speed, invs = Codec(), Codec()
+    t = 0
+    out = None
+
+    def imu(c: Codec, zb: float, counter: int) -> can.Message:
+        data = c.encode("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": zb, "RB_IMU_PitchRate": 0.0}, counter=counter)
+        return can.Message(arbitration_id=codec.frame_ids["RB_IMU"], data=data, is_extended_id=False)
+
+    def background(n: int) -> None:
+        if n % 5 == 0:
+            reader.ingest(can.Message(arbitration_id=codec.frame_ids["ESC_VehSpeed"], is_extended_id=False,
+                                      data=speed.encode("ESC_VehSpeed", {"ESC_VehSpeed_Speed": 30.0})), inp)
+        if n % 10 == 0:
+            for w in ("FL", "FR", "RL", "RR"):
+                m = f"INV_{w}_Status"
+                act = state.limiter.torque_nm * (1 if w[0] == "F" else -1)
+                reader.ingest(can.Message(arbitration_id=codec.frame_ids[m], is_extended_id=False, data=invs.encode(
+                    m, {f"{m}_State": 2, f"{m}_TqActual": act, f"{m}_TqAvail": 1500.0, f"{m}_Temp": 40.0,
+                        f"{m}_Faults": 0})), inp)
+
+    for n in range(300):  # clean: ACTIVE
+        inp.clear()
+        background(n)
+        reader.ingest(imu(real, math.sin(n / 5.0), n & 15), inp)
+        t += PERIOD_NS
+        _, out = core.step(state, inp, t)
+    assert out.state == ACTIVE, hex(out.faults)
+    for n in range(300, 303):  # the intruder joins: its frame right after each real one
+        for msg in (imu(real, math.sin(n / 5.0), n & 15), imu(fake, 39.0, (n + 1) & 15)):
+            inp.clear()
+            background(n)
+            reader.ingest(msg, inp)
+            t += PERIOD_NS // 2
+            _, out = core.step(state, inp, t)
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_E2E
+    assert abs(out.torque_front_nm) < abs(-300.0 * 39.0 * CAL.control.wheel_radius_m / 2)

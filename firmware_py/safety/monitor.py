@@ -164,7 +164,7 @@ class Monitor:
         """Checks a new IMU frame; returns 0 for a good sample, -1 for no usable sample, else the
         content bits it violates."""
         rx = self.rx_imu
-        verdict = rx.receive(inp.imu_e2e_ok, inp.imu_counter, now_ns)
+        verdict = rx.receive(inp.imu_e2e_ok, inp.imu_counter, now_ns, inp.imu_data)
         if verdict != ACCEPT:
             # an E2E-bad frame is live bad data (the receive check set the E2E bit); a repeat is stale
             return rx.e2e_bit if verdict == BAD else -1
@@ -216,7 +216,7 @@ class Monitor:
     def _speed(self, inp, now_ns: int) -> int:
         """Takes a new ESC_VehSpeed frame; returns the latching bits it raises (an E2E-bad frame)."""
         rx = self.rx_speed
-        verdict = rx.receive(inp.speed_e2e_ok, inp.speed_counter, now_ns)
+        verdict = rx.receive(inp.speed_e2e_ok, inp.speed_counter, now_ns, inp.speed_data)
         if verdict != ACCEPT:
             return rx.e2e_bit if verdict == BAD else 0
         v = inp.speed_mps
@@ -244,7 +244,8 @@ class Monitor:
         inv_state = self.inv_state
         hist = self.history
         for i, rx in enumerate(self.rx_inv):
-            verdict = rx.receive(inp.inv_e2e_ok[i], inp.inv_counter[i], now_ns) if inp.inv_new[i] else STALE
+            verdict = (rx.receive(inp.inv_e2e_ok[i], inp.inv_counter[i], now_ns, inp.inv_data[i]) if inp.inv_new[i]
+                       else STALE)
             if verdict == BAD:
                 bits |= rx.e2e_bit  # an E2E-bad frame is live bad data
             elif verdict == ACCEPT:

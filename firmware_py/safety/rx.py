@@ -2,7 +2,8 @@
 
 Every source the controller reads -- RB_IMU, ESC_VehSpeed and the four INV_xx_Status -- is checked
 the same way, by its row of :func:`rx_checks`: the E2E CRC verdict of the codec, the alive counter
-(a repeat is stale data: counted and ignored; a jump above ``max_counter_jump`` is an E2E error,
+(a repeat is stale data: counted and ignored, unless it carries another payload than the frame it
+repeats: two senders on one ID, an E2E error; a jump above ``max_counter_jump`` is an E2E error,
 unless the source had already timed out, which resynchronises it), the timeout (time since the last
 valid frame, on the monotonic clock) and which RB_Status_Faults bit each failure sets. An E2E error
 keeps the source's E2E bit set until the source has delivered only E2E-good frames for
@@ -79,7 +80,8 @@ class Diagnostics:
 class RxState:
     """What the controller knows of one source's frames: seen, last valid time, last counter, E2E health."""
 
-    __slots__ = ("check", "diag", "seen", "last_ns", "prev_counter", "good_since_ns", "bad", "timeout_counted",
+    __slots__ = ("check", "diag", "seen", "last_ns", "prev_counter", "prev_data", "good_since_ns", "bad",
+                 "timeout_counted",
                  "timeout_ns", "max_counter_jump", "recovery_ns", "timeout_bit", "e2e_bit")
 
     def __init__(self, check: RxCheck, diag: Diagnostics) -> None:
@@ -95,6 +97,8 @@ class RxState:
         #: monotonic time of the last valid frame (:meth:`start` sets it for a source not yet heard)
         self.last_ns = 0
         self.prev_counter: int | None = None
+        #: payload of the last frame whose counter was taken (a repeat must carry the same)
+        self.prev_data: object = None
         #: time of the first E2E-good frame since the last E2E error (None: none since)
         self.good_since_ns: int | None = None
         #: the E2E bit is set (until ``recovery_ns`` of good frames)
@@ -106,9 +110,12 @@ class RxState:
         times out ``timeout_ns`` after the controller started)."""
         self.last_ns = now_ns - period_ns
 
-    def receive(self, e2e_ok: bool, counter: object, now_ns: int) -> int:
+    def receive(self, e2e_ok: bool, counter: object, now_ns: int, data: object = None) -> int:
         """E2E checks of one frame: ACCEPT (use it), STALE (a repeat: ignore) or BAD (E2E error).
 
+        ``data``: the frame's payload (None: not compared). A repeated counter with another payload
+        than the frame it repeats is a second sender on the ID (the real sender's next frame after an
+        intruder's counter + 1): BAD, unless the source had timed out (a restarted sender).
         Counts the rejections in :attr:`diag`; a BAD frame sets the source's E2E bit.
         """
         diag = self.diag
@@ -123,8 +130,14 @@ class RxState:
         status = e2e.check_counter(self.prev_counter, counter, self.max_counter_jump)
         if status is _REPEATED:  # stale data even after a timeout: never a fresh sample
             diag.counter += 1
+            prev = self.prev_data
+            if (data is not None and prev is not None and data != prev
+                    and now_ns - self.last_ns <= self.timeout_ns):
+                self._bad()  # the same counter, another payload: two senders
+                return BAD
             return STALE
         self.prev_counter = counter  # a wrong sequence resynchronises to the sender's counter
+        self.prev_data = data
         if status is _WRONG_SEQUENCE and now_ns - self.last_ns <= self.timeout_ns:
             diag.counter += 1
             self._bad()
