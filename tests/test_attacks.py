@@ -217,3 +217,45 @@ def test_lockstep_is_bit_identical_with_two_cpu_bound_processes_beside_it(tmp_pa
             h.wait()
     assert len(quiet) > 1000
     assert loaded == quiet
+
+
+def test_frames_that_are_not_classic_data_frames_are_counted_and_never_obeyed(system):
+    # The issue: the plant's inverters took CAN-FD and error frames on the torque IDs as requests
+    # (1500 Nm applied); remote and extended frames on them still paced lockstep.
+    s, m = system, system.monitor
+    _wait_torque(s)
+    codec = Codec()
+    n_each = 50
+    kinds = {"fd": dict(is_fd=True), "error": dict(is_error_frame=True), "remote": dict(is_remote_frame=True),
+             "extended": dict(is_extended_id=True)}
+    before = m.rejects().get("FrameKind", 0)
+    mark = m.mark()
+    attacker = can.Bus(interface="rideblend", channel=s.channel)
+    try:
+        for _ in range(n_each):
+            for name in ("RB_TorqueReq_F", "RB_TorqueReq_R"):
+                axle = name[-1]
+                data = codec.encode(name, {f"RB_TorqueReq_{axle}_Enable": 1, f"RB_TorqueReq_{axle}_Left": 1500.0,
+                                           f"RB_TorqueReq_{axle}_Right": 1500.0})
+                for flags in kinds.values():
+                    attacker.send(can.Message(arbitration_id=IDS[name], data=b"" if flags.get("is_remote_frame")
+                                              else data, dlc=len(data), **flags))
+            time.sleep(0.002)
+    finally:
+        attacker.shutdown()
+    sent = n_each * 2 * len(kinds)
+    # the controller counts every one of them (RB_DiagRejects3_FrameKind) and carries on ACTIVE
+    m.wait_until(lambda: m.rejects().get("FrameKind", 0) - before >= sent, 2.0, s.group,
+                 f"RB_DiagRejects3_FrameKind to count the {sent} frames")
+    assert m.rejects()["FrameKind"] - before == sent
+    time.sleep(0.1)
+    assert m.state() == ACTIVE
+    # no inverter applied the 1500 Nm: TqActual stays at the road's level (the controller's own requests)
+    frames = m.frames(mark)
+    reqs = [v for _, v in torque_requests([f for f in frames if f.ok])]
+    acts = [abs(f.signals[f"{f.name}_TqActual"]) for f in frames if f.ok and f.name in INV_NAMES]
+    assert acts and max(acts) <= max(reqs) + 1.0, (max(acts), max(reqs))
+    summary = s.stop_plant_summary()
+    ignored = summary["ignored_frames"]
+    print(f"plant ignored {ignored}; controller counted {m.rejects()['FrameKind'] - before} of {sent}")
+    assert sum(ignored.values()) == sent
