@@ -112,7 +112,9 @@ class MonitorCal:
                                              why="> monitor.imu_timeout_ms and <= WINDOW_MS_MAX"))
     zb_ddot_max_mps2: float = field(metadata=number(0.0, _dbc_max("RB_IMU_ZbDdot"), lo_open=True,
                                                     why="the range of RB_IMU_ZbDdot"))
-    zb_ddot_jerk_max_mps3: float = field(metadata=number(0.0, 1e6, lo_open=True))
+    # above 3e4 the check could not tell a +-40 m/s^2 square wave at 500 Hz (4e4 m/s^3) from a body
+    zb_ddot_jerk_max_mps3: float = field(metadata=number(0.0, 3e4, lo_open=True,
+                                                         why="3e4 (a +-40 m/s^2 square wave at 500 Hz is 4e4)"))
     speed_min_mps: float = field(metadata=number(0.0, _dbc_max("ESC_VehSpeed_Speed")))
     speed_hysteresis_mps: float = field(metadata=number(0.0, 10.0))
     fault_latch_ms: float = field(metadata=number(lambda v: v["recovery_ms"], WINDOW_MS_MAX,

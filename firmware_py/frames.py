@@ -54,6 +54,9 @@ class FrameReader:
             inp.rej_frame_kind += 1
             return False
         fid = msg.arbitration_id
+        if msg.dlc != len(msg.data):  # a DLC field that is not the payload's length: malformed
+            inp.rej_dlc += 1
+            return False
         if fid in self._own_ids and msg.is_rx:
             inp.rej_foreign += 1
             return False

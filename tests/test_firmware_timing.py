@@ -411,3 +411,78 @@ def test_a_second_imu_sender_one_counter_ahead_is_caught_on_the_real_senders_nex
             _, out = core.step(state, inp, t)
     assert out.state == DEGRADED and out.faults & ControllerFault.IMU_E2E
     assert abs(out.torque_front_nm) < abs(-300.0 * 39.0 * CAL.control.wheel_radius_m / 2)
+
+
+@pytest.mark.parametrize("gap_ms", [10.5, 12.0, 15.0, 20.0])
+def test_a_stall_just_over_the_imu_timeout_is_a_timeout_even_if_a_fresh_frame_comes_with_it(gap_ms):
+    # review: with the frames of the cycle taken before the silence was judged, a 10.5-20 ms gap followed
+    # by one fresh IMU frame stayed ACTIVE and sent Enable = 1 at once
+    f = armed()
+    t = f.t_ns + int(gap_ms * MS)
+    out = f.at(t, wiggle(1, -2.0))
+    assert out.state == DEGRADED and out.faults & ControllerFault.IMU_TIMEOUT
+    assert out.torque_front_nm == 0.0 and not out.enable
+    for i in range(1, 100):
+        out = f.at(t + i * PERIOD_NS, wiggle(i, -2.0))
+        if out.enable:
+            break
+    assert out.enable and i * PERIOD_NS >= MON.recovery_ms * MS
+
+
+def _mismatching(f: TimedFeeder, seconds: float, actual) -> list:
+    """Cycles with status frames every 20 ms whose TqActual is ``actual(requested front torque, i)``."""
+    states = []
+    t = f.t_ns
+    for i in range(1, int(seconds * 1e3 / CAL.control.period_ms)):
+        f.tq_actual_nm = None
+        if i % 10 == 0:
+            f.tq_actual_nm = actual(f.state.limiter.torque_nm, i)
+        # 10 Hz, +-6 m/s^2: +-330 Nm per motor at Kp 300, well above the 100 Nm tolerance
+        out = f.at(t + i * PERIOD_NS, 6.0 * math.sin(2 * math.pi * 10.0 * i * 2e-3), inverters=(i % 10 == 0))
+        states.append(out.state)
+    return states
+
+
+def test_an_inverter_that_applies_the_wrong_sign_latches_fault_despite_short_recoveries():
+    # review: a wrong-sign inverter made the controller cycle DEGRADED <-> ACTIVE for 10 s (each recovery
+    # cleared the latch); and at 10 Hz a 40 ms window covered both signs, so b12 never set
+    f = armed()
+    states = _mismatching(f, 3.0, lambda front, i: -front)
+    assert FAULT in states
+    first_degraded = states.index(DEGRADED)
+    latched = states.index(FAULT)
+    assert (latched - first_degraded) * PERIOD_NS <= MON.fault_latch_ms * MS + 200 * MS
+    assert f.state.monitor.diag.mismatch > 0
+
+
+def test_intermittent_bad_data_latches_a_silent_pause_does_not():
+    f = armed()
+    t = f.t_ns
+    # one CRC-bad IMU frame every 120 ms (each followed by a recovery): FAULT within the latch window
+    latched_at = None
+    for i in range(1, 1000):
+        out = f.at(t + i * PERIOD_NS, wiggle(i), imu_e2e_ok=(i % 60 != 0))
+        if out.state == FAULT:
+            latched_at = i * PERIOD_NS
+            break
+    first_bad = 60 * PERIOD_NS
+    # latched at the first bad frame after fault_latch_ms (bad frames come every 120 ms)
+    assert latched_at is not None and latched_at - first_bad <= MON.fault_latch_ms * MS + 120 * MS
+    # the same bad frames with a pause longer than the latch window between two bursts: no FAULT
+    g = armed()
+    t = g.t_ns
+    for i in range(1, 1500):
+        bad = i % 60 == 0 and not (240 <= i < 1000)  # bad every 120 ms, but silent (good) for 1.5 s
+        out = g.at(t + i * PERIOD_NS, wiggle(i), imu_e2e_ok=not bad)
+        if i < 240 or i >= 1000 + 400:
+            continue
+        assert out.state != FAULT, i
+
+
+def test_a_dlc_field_that_is_not_the_payloads_length_is_malformed():
+    codec = Codec()
+    reader = FrameReader(default_codec())
+    inp = core.Inputs()
+    msg = _imu_frame(codec)
+    msg.dlc = 8  # six data bytes, DLC 8
+    assert reader.ingest(msg, inp) is False and not inp.imu_new and inp.rej_dlc == 1

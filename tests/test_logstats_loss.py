@@ -175,3 +175,20 @@ def test_loss_summary_and_the_lockstep_guard():
     assert report.expected_frames("realtime", {"frames_sent": 7, "steps": 10, "lockstep_timeouts": 0}) == {"plant": 7}
     # in real time a loss is reported (and marked), not fatal
     report.require_complete_log({"mode": "realtime", "log_loss": {"closed": bad}})
+
+
+def test_every_rejection_frame_of_the_controller_reaches_the_report(tmp_path):
+    # review: RB_DiagRejects3 (stale, foreign, frame kind, mismatch) was left out of the HIL report
+    codec = Codec()
+    ids = codec.frame_ids
+    frames = _session(0.2)
+    counts = {"RB_DiagRejects": dict(Crc=1, Counter=2, Timeout=3, Range=4),
+              "RB_DiagRejects2": dict(Dlc=5, Frozen=6, UnknownId=7, Sna=8),
+              "RB_DiagRejects3": dict(Stale=9, Foreign=10, FrameKind=11, Mismatch=12)}
+    for name, c in counts.items():
+        frames.append((1000.1, ids[name], codec.encode(name, {f"{name}_{k}": v for k, v in c.items()})))
+    frames.sort(key=lambda f: f[0])
+    _write(tmp_path / "r.log", frames)
+    st = analyze_log(tmp_path / "r.log", MATCH_S)
+    want = {k: v for c in counts.values() for k, v in c.items()}
+    assert st.rejects == want

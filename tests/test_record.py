@@ -217,3 +217,13 @@ def test_sigterm_leaves_a_complete_flushed_log(tmp_path):
     assert got[0].is_error_frame
     assert [int.from_bytes(bytes(m.data), "little") for m in got[1:]] == list(range(n))
     assert f"{n + 1} frames" in err
+
+
+def test_a_format_that_drops_frame_kinds_counts_them_unwritable(tmp_path):
+    # review: python-can's .trc writer drops error, remote and CAN FD frames with only a warning, while
+    # the recorder counted them as written
+    with start_broker(port=0) as broker:
+        summary = _record_in_thread(broker.channel, tmp_path / "k.trc", _kinds())
+    back = list(can.LogReader(tmp_path / "k.trc"))
+    assert summary["frames"] == len(back) == 2  # the data frame and the 29-bit one
+    assert summary["unwritable"] == 3  # error, remote, FD: counted, never silently lost

@@ -17,9 +17,10 @@ available torque; then the fault bits and the state machine (RB_Status_State)::
   ramps to zero at the torque rate limit, then Enable = 0 (a foreign sender on our IDs drops it to
   zero at once). Back to ACTIVE after ``recovery_ms`` of clean data; that also clears the sticky bits.
 * FAULT (latched until the controller restarts): entered from STANDBY/ACTIVE/DEGRADED when
-  (a) a degrading data fault (E2E, range/SNA/jerk, frozen, inverter state FAULT, foreign sender,
-  torque mismatch: not "speed low" and never a timeout) stays set (sticky, i.e. not yet cleared by a
-  recovery) for ``fault_latch_ms`` (a peer that keeps talking nonsense), or (b) overruns come back to
+  (a) live bad data (E2E, range/SNA/jerk, frozen, inverter state FAULT, foreign sender, torque
+  mismatch: not "speed low" and never a timeout) comes again after ``fault_latch_ms`` during which
+  it never stopped for ``fault_latch_ms`` (a peer that keeps talking nonsense, even with short
+  recoveries in between), or (b) overruns come back to
   back for ``overrun_latch_ms``; and from any state (INIT included) when (c) the IMU reports
   Status = FAULT. Torque ramps to zero. Silence is never bad data: a source that times out stops
   counting towards (a), whatever its last frame said (an inverter whose last status was FAULT and
@@ -98,9 +99,9 @@ class Monitor:
         "imu_good", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
         "prev_sample_counter", "jerk_max_step_mps2",
         "speed_mps", "speed_low", "speed_lo_mps", "speed_hi_mps",
-        "inv_state", "inv_avail_nm", "avail_nm", "history", "mismatch_since_ns", "mismatch_active", "inv_sign",
+        "inv_state", "inv_avail_nm", "avail_nm", "history", "last_mismatch_ns", "mismatch_active", "inv_sign",
         "started", "period_ns", "clean_since_ns", "latch_clean_ns", "overrun_clean_ns", "last_overrun_ns",
-        "drop_torque", "latch_sticky", "last_latch_ns", "forget_ns",
+        "drop_torque", "latch_sticky", "last_latch_ns",
         "recovery_ns", "fault_latch_ns", "overrun_latch_ns", "frozen_ns", "imu_timeout_ns",
         "mismatch_window_ns", "mismatch_ns", "mismatch_tol_nm",
     )
@@ -145,7 +146,7 @@ class Monitor:
         self.inv_avail_nm = [0.0] * N_INVERTERS
         self.avail_nm = math.nan
         self.history = TorqueHistory()
-        self.mismatch_since_ns: list[int | None] = [None] * N_INVERTERS
+        self.last_mismatch_ns: list[int | None] = [None] * N_INVERTERS
         self.mismatch_active = [False] * N_INVERTERS
         self.started = False
         # the last cycle with a degrading condition / a latching condition / an overrun-free cycle
@@ -155,9 +156,6 @@ class Monitor:
         self.last_overrun_ns: int | None = None
         self.latch_sticky = 0
         self.last_latch_ns = 0
-        # bad data not heard again for longer than the longest receive timeout is forgotten: its
-        # source has gone silent (a timeout), and silence never latches
-        self.forget_ns = max(_ns(m.imu_timeout_ms), _ns(m.speed_timeout_ms), _ns(m.inverter_timeout_ms))
 
     # -- what the sources say ----------------------------------------------------------------
     def _imu(self, inp, now_ns: int) -> int:
@@ -265,19 +263,19 @@ class Monitor:
                     lo, hi = -hi, -lo
                 act = inp.inv_tq_actual_nm[i]
                 if self.mismatch_tol_nm + hi >= act >= lo - self.mismatch_tol_nm:  # False for NaN
-                    self.mismatch_since_ns[i] = None
                     self.mismatch_active[i] = False
                 else:
+                    # a mismatch counts once a second one follows within torque_mismatch_ms (one frame
+                    # alone may have been sampled while the torque crossed zero)
                     self.diag.mismatch += 1
-                    since = self.mismatch_since_ns[i]
-                    if since is None:
-                        self.mismatch_since_ns[i] = since = now_ns
-                    if now_ns - since >= self.mismatch_ns:
+                    prev = self.last_mismatch_ns[i]
+                    if self.mismatch_ns == 0 or (prev is not None and now_ns - prev <= self.mismatch_ns):
                         self.mismatch_active[i] = True
+                    self.last_mismatch_ns[i] = now_ns
             if rx.seen:
                 if now_ns - rx.last_ns > rx.timeout_ns:
                     # silent: its last words no longer count (the timeout bit says it is gone)
-                    self.mismatch_since_ns[i] = None
+                    self.last_mismatch_ns[i] = None
                     self.mismatch_active[i] = False
                     continue
                 if inv_state[i] == _INV_FAULT:
@@ -306,6 +304,13 @@ class Monitor:
         diag.stale += inp.rej_stale
         diag.frame_kind += inp.rej_frame_kind
         diag.foreign += inp.rej_foreign
+        # Silence is judged before this cycle's frames are taken: a source silent for longer than its
+        # timeout is a timeout this cycle even if a fresh frame arrives now (after a stall of the
+        # controller or of the bus), so the recovery window must pass before anything is actuated.
+        silent = 0
+        for rx in self.rx:
+            if rx.timed_out(now_ns):
+                silent |= rx.timeout_bit
 
         # what may latch FAULT: data faults of a peer that talks, never silence (timeouts)
         latch_now = 0
@@ -324,7 +329,7 @@ class Monitor:
         if self.drop_torque:
             latch_now |= F_TX_CONFLICT
         all_seen = True
-        now = 0
+        now = silent
         for rx in self.rx:
             if not rx.seen:
                 all_seen = False
@@ -353,25 +358,28 @@ class Monitor:
 
         # Sticky degrading bits: set by any violation, cleared by recovery_ms of clean data.
         sticky = (self.faults | now) & DEGRADING
+        # The latch: the bits of live bad data, held until fault_latch_ms pass without any (the peer
+        # fell silent, or talks sense again), so short recoveries in between do not restart it; FAULT
+        # when bad data is live again after the latch has been held for fault_latch_ms. Silence never
+        # latches: a source that times out stops being live bad data, whatever it said last.
         latch_sticky = self.latch_sticky | latch_now
         if latch_now:
             self.last_latch_ns = now_ns
-        elif latch_sticky and now_ns - self.last_latch_ns > self.forget_ns:
-            latch_sticky = 0  # its source stopped talking: a timeout now, not bad data that goes on
+        elif latch_sticky and now_ns - self.last_latch_ns >= self.fault_latch_ns:
+            latch_sticky = 0
         recovered = False
         if now & DEGRADING:
             self.clean_since_ns = now_ns
         elif now_ns - self.clean_since_ns >= self.recovery_ns:
             recovered = True
             sticky = 0
-            latch_sticky = 0
         self.faults = sticky | warn
         self.latch_sticky = latch_sticky
 
         state = self.state
         if state != FAULT and state != INIT:
             if latch_sticky:
-                if now_ns - self.latch_clean_ns >= self.fault_latch_ns:
+                if latch_now and now_ns - self.latch_clean_ns >= self.fault_latch_ns:
                     state = FAULT
                     self.latch_reason = f"fault bits 0x{latch_sticky:03x} persisted"
             else:

@@ -137,6 +137,18 @@ class SocketcanDropReader:
         return msg if self._bus._matches_filters(msg) else None  # type: ignore[attr-defined]
 
 
+#: Frame kinds python-can's writer for a suffix drops with only a log warning (its ``.trc`` writer
+#: writes no error, remote or CAN FD frame): counted as ``unwritable`` here, never counted as written.
+DROPPED_BY_WRITER: dict[str, tuple[str, ...]] = {".trc": ("is_error_frame", "is_remote_frame", "is_fd")}
+
+
+def _dropped_kinds(path: Path) -> tuple[str, ...]:
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    return DROPPED_BY_WRITER.get(suffixes[-1] if suffixes else "", ())
+
+
 def new_summary() -> dict[str, Any]:
     """The recorder's counters, all zero (the keys of its JSON summary)."""
     return {"frames": 0, "error": 0, "remote": 0, "fd": 0, "extended": 0, "out_of_order": 0, "unwritable": 0,
@@ -162,6 +174,7 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
     t_end = None if duration_s is None else time.monotonic() + duration_s
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = can.Logger(path)
+    dropped_kinds = _dropped_kinds(path)
     last_t: float | None = None
     last_warn = -1e9
 
@@ -169,6 +182,9 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
         nonlocal last_t, last_warn
         msg.channel = channel_name  # a candump interface name, not the bus's HOST:PORT
         try:
+            for kind in dropped_kinds:
+                if getattr(msg, kind):
+                    raise ValueError(f"{path.suffix} logs have no {kind[3:].replace('_', ' ')}s")
             writer.on_message_received(msg)
         except Exception as exc:  # a frame this format cannot hold: counted, never fatal
             summary["unwritable"] += 1

@@ -181,7 +181,8 @@ def analyze_log(path: Path, latency_match_max_s: float, *, time_scale: float | N
     diag_cycle_s = codec.cycle_ms["RB_DiagTiming"] * 1e-3
     overrun_wrap = codec.signal("RB_DiagTiming_Overruns").raw_max
     imu_id, status_id, timing_id = ids["RB_IMU"], ids["RB_Status"], ids["RB_DiagTiming"]
-    rej_ids = {ids["RB_DiagRejects"], ids["RB_DiagRejects2"]}
+    # every rejection-count frame of the controller (RB_DiagRejects, ...2, ...3), from the DBC
+    rej_ids = {fid for name, fid in ids.items() if name.startswith("RB_DiagRejects") and fid in controller_ids}
     frames = bits = tx = rx = e2e_bad = n_err = n_rtr = n_fd = out_of_order = 0
     t_first = t_last = None
     tq_max = act_max = 0.0
