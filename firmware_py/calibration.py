@@ -115,6 +115,10 @@ class MonitorCal:
     # above 3e4 the check could not tell a +-40 m/s^2 square wave at 500 Hz (4e4 m/s^3) from a body
     zb_ddot_jerk_max_mps3: float = field(metadata=number(0.0, 3e4, lo_open=True,
                                                          why="3e4 (a +-40 m/s^2 square wave at 500 Hz is 4e4)"))
+    zb_ddot_mean_max_mps2: float = field(metadata=number(0.0, lambda v: v["zb_ddot_max_mps2"], lo_open=True,
+                                                         why="<= monitor.zb_ddot_max_mps2"))
+    zb_ddot_mean_window_ms: float = field(metadata=number(lambda v: v["imu_timeout_ms"], 2000.0,
+                                                          why=">= monitor.imu_timeout_ms and <= 2000"))
     speed_min_mps: float = field(metadata=number(0.0, _dbc_max("ESC_VehSpeed_Speed")))
     speed_hysteresis_mps: float = field(metadata=number(0.0, 10.0))
     fault_latch_ms: float = field(metadata=number(lambda v: v["recovery_ms"], WINDOW_MS_MAX,

@@ -66,14 +66,16 @@ def armed(kp: float = 300.0, zb: float = -2.0, **sections) -> TimedFeeder:
 
 def test_a_burst_of_imu_frames_moves_the_torque_no_faster_than_the_rate():
     # The attack: a burst of valid IMU frames with a large zb_ddot moved the request by 800 Nm
-    # within 2 ms (4x the calibrated 200 Nm per 2 ms). 200 frames 10 us apart: 2 ms in all.
+    # within 2 ms (4x the calibrated 200 Nm per 2 ms). 60 frames 10 us apart: 0.6 ms in all (few enough
+    # that the 0.5-s mean of zb_ddot stays plausible: the rate limit is what is under test).
     f = armed(zb=0.01)
     t0, t_start = f.t_ns, f.out.torque_front_nm
-    for i in range(1, 201):
+    for i in range(1, 61):
         out = f.at(t0 + i * 10_000, 30.0 if i % 2 else 29.9)
+    assert out.state == ACTIVE
     moved = abs(out.torque_front_nm - t_start)
-    assert moved <= RATE * 2e-3 * (1 + 1e-9)  # rate x 2 ms, not 200 steps
-    assert moved > 0.5 * RATE * 2e-3  # and it did move: the law asked for far more
+    assert moved <= RATE * 0.6e-3 * (1 + 1e-9)  # rate x 0.6 ms, not 60 steps
+    assert moved > 0.5 * RATE * 0.6e-3  # and it did move: the law asked for far more
 
 
 def test_the_core_does_not_ramp_400_nm_in_0_2_ms():
@@ -486,3 +488,23 @@ def test_a_dlc_field_that_is_not_the_payloads_length_is_malformed():
     msg = _imu_frame(codec)
     msg.dlc = 8  # six data bytes, DLC 8
     assert reader.ingest(msg, inp) is False and not inp.imu_new and inp.rej_dlc == 1
+
+
+def test_a_sensor_that_holds_a_large_value_with_a_dither_is_implausible():
+    # review: a ramp to 39.9 m/s^2 held with a 1-LSB dither passed every check (the frozen check needs
+    # equal values) and held -1500 Nm; a body cannot keep a mean acceleration of 10 m/s^2 for 0.5 s
+    f = armed()
+    t = f.t_ns
+    lsb = 0.002
+    states = []
+    for i in range(1, 400):
+        x = min(39.9, 0.5 * i) + (lsb if i % 2 else 0.0)  # within the jerk bound all the way
+        out = f.at(t + i * PERIOD_NS, x)
+        states.append(out.state)
+    assert DEGRADED in states and out.state != ACTIVE
+    assert out.faults & ControllerFault.IMU_RANGE
+    # a rough road's own mean stays below the bound (6.1 m/s^2 measured at k = 7, 40 m/s)
+    g = armed()
+    for i in range(1, 1000):
+        out = g.at(g.t_ns + PERIOD_NS, 6.0 + 20.0 * math.sin(i * 0.3))
+    assert out.state == ACTIVE

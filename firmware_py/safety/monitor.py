@@ -2,7 +2,7 @@
 
 Per cycle :meth:`Monitor.update` runs the receive checks of every source (the table of
 :mod:`firmware_py.safety.rx`), then what only the monitor knows: the plausibility of the IMU sample
-(range, SNA, status, frozen), the speed and its low-speed hysteresis, the inverters' states and
+(range, SNA, status, rate of change, mean over a window, frozen), the speed and its low-speed hysteresis, the inverters' states and
 available torque; then the fault bits and the state machine (RB_Status_State)::
 
     INIT --all sources seen--> STANDBY --N good cycles--> ACTIVE <--> DEGRADED --latch--> FAULT
@@ -97,7 +97,8 @@ class Monitor:
     __slots__ = (
         "cal", "diag", "rx", "rx_imu", "rx_speed", "rx_inv", "state", "faults", "permitted", "latch_reason",
         "imu_good", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
-        "prev_sample_counter", "jerk_max_step_mps2",
+        "prev_sample_counter", "jerk_max_step_mps2", "mean_ring", "mean_head", "mean_count", "mean_sum",
+        "mean_max_sum",
         "speed_mps", "speed_low", "speed_lo_mps", "speed_hi_mps",
         "inv_state", "inv_avail_nm", "avail_nm", "history", "last_mismatch_ns", "mismatch_active", "inv_sign",
         "started", "period_ns", "clean_since_ns", "latch_clean_ns", "overrun_clean_ns", "last_overrun_ns",
@@ -121,6 +122,13 @@ class Monitor:
         self.overrun_latch_ns = _ns(m.overrun_latch_ms)
         self.frozen_ns = _ns(m.frozen_ms)
         self.imu_timeout_ns = _ns(m.imu_timeout_ms)
+        # the mean over the last zb_ddot_mean_window_ms of samples: a ring and its running sum
+        n_mean = max(1, int(round(m.zb_ddot_mean_window_ms / cal.control.period_ms)))
+        self.mean_ring = [0.0] * n_mean
+        self.mean_head = 0
+        self.mean_count = 0
+        self.mean_sum = 0.0
+        self.mean_max_sum = m.zb_ddot_mean_max_mps2 * n_mean
         # the largest change between two consecutive samples (one sample period apart)
         self.jerk_max_step_mps2 = m.zb_ddot_jerk_max_mps3 * cal.control.period_s
         self.mismatch_window_ns = _ns(m.torque_mismatch_window_ms)
@@ -200,6 +208,18 @@ class Monitor:
             if dx > self.jerk_max_step_mps2 * periods:
                 diag.range += 1
                 return F_IMU_RANGE
+        # the mean over the window (judged once the window is full): a body cannot hold a large acceleration
+        ring = self.mean_ring
+        h = self.mean_head
+        self.mean_sum += x - ring[h]
+        ring[h] = x
+        h += 1
+        self.mean_head = h if h < len(ring) else 0
+        if self.mean_count < len(ring):
+            self.mean_count += 1
+        elif not -self.mean_max_sum <= self.mean_sum <= self.mean_max_sum:
+            diag.range += 1
+            return F_IMU_RANGE
         if x == self.frozen_value:
             if now_ns - self.frozen_since_ns >= self.frozen_ns:
                 diag.frozen += 1
