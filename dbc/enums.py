@@ -12,6 +12,8 @@ import enum
 __all__ = [
     "GAIN_MODES",
     "WHEELS",
+    "LAW_NAMES",
+    "ControlLaw",
     "ControllerFault",
     "ControllerState",
     "GainMode",
@@ -46,6 +48,20 @@ class GainMode(enum.IntEnum):
 
 #: Gain-mode names as the CLI and the calibration spell them, in RB_Status_GainMode order.
 GAIN_MODES = tuple(m.name.lower() for m in GainMode)
+
+
+class ControlLaw(enum.IntEnum):
+    """RB_Status_Law: the law that computes the front axle force (``--law`` and calibration
+    ``law.name`` use the lower-case names)."""
+
+    P = 0
+    SKYHOOK = 1
+    FILTER = 2
+    PREVIEW = 3
+
+
+#: Law names as the CLI and the calibration spell them, in RB_Status_Law order.
+LAW_NAMES = tuple(m.name.lower() for m in ControlLaw)
 
 
 class RoadClass(enum.IntEnum):

@@ -13,14 +13,15 @@ bound, so the firmware loops never have to re-check a calibration value.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rideblend_dbc.codec import default_codec
-from rideblend_dbc.config import (ConfigError, check, choice, fail, from_table, integer, load_toml, number, recheck,
-                                  text, vector)
+from rideblend_dbc.config import (MISSING, ConfigError, check, choice, fail, from_table, integer, load_toml, number,
+                                  recheck, text, vector)
 from rideblend_dbc.e2e import MAX_COUNTER_JUMP
-from rideblend_dbc.enums import GAIN_MODES, RoadClass
+from rideblend_dbc.enums import GAIN_MODES, LAW_NAMES, RoadClass
 from rideblend_dbc.hardware import motor
 from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
 
@@ -191,9 +192,85 @@ class EstimatorCal:
             "run `rideblend calibrate --periods-ms ...`)")
 
 
+#: Most second-order sections in one filter of a law: bounds the step time (each costs ~0.3 us).
+LAW_SOS_MAX = 8
+#: Largest road-adaptation scale a calibration may set: 2^4, four road classes smoother than k_ref.
+LAW_SCALE_MAX = 16.0
+#: Longest delay line a preview law may allocate (samples): 4 s at 1 ms -- far more than any
+#: wheelbase needs at any speed the law schedules (2.974 m at 1 m/s is 3 s).
+PREVIEW_BUFFER_MAX = 4000
+
+
+@dataclass(frozen=True)
+class SkyhookCal:
+    """``[law.skyhook]``: F_xf = -c * zb_dot, zb_dot from a leaky integrator of zb_ddot."""
+
+    damping_n_s_per_m: float = field(metadata=number(0.0, 1e5))
+    # well above the control period (the integrator must integrate) and below the time in which an
+    # offset in zb_ddot would integrate into a large false velocity
+    tau_s: float = field(metadata=number(0.01, 10.0))
+
+
+@dataclass(frozen=True)
+class FilterCal:
+    """``[law.filter]``: H(z) on zb_ddot (m/s^2 -> N) and G(z) on the pitch rate (rad/s -> N), each
+    cascaded second-order sections [b0, b1, b2, a1, a2] (a0 = 1)."""
+
+    # the control period the coefficients were designed for: they mean nothing at another one
+    period_ms: float = field(metadata=number(CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX))
+    h_sos: tuple[tuple[float, ...], ...] = ()
+    g_sos: tuple[tuple[float, ...], ...] = ()
+
+
+@dataclass(frozen=True)
+class PreviewCal:
+    """``[law.preview]``: the preview branch Hp, Gp on zb_ddot and the pitch rate delayed by
+    wheelbase / v - offset, scheduled on the measured speed down to ``speed_min_mps``."""
+
+    period_ms: float = field(metadata=number(CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX))
+    wheelbase_m: float = field(metadata=number(1.0, 5.0, why="a passenger car's wheelbase"))
+    offset_ms: float = field(metadata=number(0.0, 100.0))
+    speed_min_mps: float = field(metadata=number(1.0, _dbc_max("ESC_VehSpeed_Speed"),
+                                                 why="1 m/s .. the range of ESC_VehSpeed_Speed"))
+    hp_sos: tuple[tuple[float, ...], ...] = ()
+    gp_sos: tuple[tuple[float, ...], ...] = ()
+
+
+@dataclass(frozen=True)
+class LawCal:
+    """``[law]``: which law computes F_xf (:mod:`firmware_py.laws`), its road adaptation, and the
+    parameters of each law in a sub-table (``[law.skyhook]``, ``[law.filter]``, ``[law.preview]``).
+
+    Every law but ``p`` has its output scaled by 2^(k_ref - k_hat), clamped to [scale_min, scale_max]
+    and slewed at ``scale_rate_per_s``; ``scale_initial`` until the estimator is valid. ``p`` keeps
+    the gain schedule of ``[gain]``. ``estimator_kp_kg`` is the P gain whose closed loop the road
+    estimator's rms_ref table is read at while such a law acts (times the scale).
+    """
+
+    name: str = field(metadata=choice(LAW_NAMES))
+    k_ref: float = field(metadata=number(0.0, _dbc_max("RB_Status_KHat"), why="the range of RB_Status_KHat"))
+    scale_min: float = field(metadata=number(0.0, LAW_SCALE_MAX, lo_open=True))
+    scale_max: float = field(metadata=number(lambda v: v["scale_min"], LAW_SCALE_MAX,
+                                             why=">= law.scale_min and <= LAW_SCALE_MAX"))
+    scale_initial: float = field(metadata=number(lambda v: v["scale_min"], lambda v: v["scale_max"],
+                                                 why="in [law.scale_min, law.scale_max]"))
+    scale_rate_per_s: float = field(metadata=number(0.0, 100.0, lo_open=True))
+    estimator_kp_kg: float = field(metadata=number(0.0, _dbc_max("RB_Status_Kp"), why="the range of RB_Status_Kp"))
+    skyhook: SkyhookCal | None = None
+    filter: FilterCal | None = None
+    preview: PreviewCal | None = None
+
+
+#: The sub-tables of ``[law]`` each law needs (a law's table missing is an error; any present is checked).
+LAW_TABLES = {"p": (), "skyhook": ("skyhook",), "filter": ("filter",), "preview": ("filter", "preview")}
+#: Sub-table of ``[law]`` -> (its dataclass, its keys that are lists of second-order sections).
+_LAW_SUBTABLES = {"skyhook": (SkyhookCal, ()), "filter": (FilterCal, ("h_sos", "g_sos")),
+                  "preview": (PreviewCal, ("hp_sos", "gp_sos"))}
+
+
 #: Sections of a calibration file, in file order: section name -> dataclass.
 SECTIONS = {"control": ControlCal, "limits": LimitsCal, "monitor": MonitorCal, "gain": GainCal,
-            "road_class": RoadClassCal, "estimator": EstimatorCal}
+            "road_class": RoadClassCal, "estimator": EstimatorCal, "law": LawCal}
 
 
 @dataclass(frozen=True)
@@ -206,12 +283,15 @@ class Calibration:
     gain: GainCal
     road_class: RoadClassCal
     estimator: EstimatorCal
+    law: LawCal
     source: str = ""
 
     def with_overrides(self, *, period_ms: float | None = None, gain_mode: str | None = None,
-                       kp_initial: float | None = None) -> "Calibration":
-        """A validated copy with CLI overrides (period, gain mode, fixed/initial Kp)."""
+                       kp_initial: float | None = None, law: str | None = None) -> "Calibration":
+        """A validated copy with CLI overrides (period, gain mode, fixed/initial Kp, law)."""
         cal = self
+        if law is not None:
+            cal = dataclasses.replace(cal, law=dataclasses.replace(cal.law, name=law))
         if period_ms is not None:
             cal = dataclasses.replace(cal, control=dataclasses.replace(cal.control, period_ms=float(period_ms)))
         if gain_mode is not None:
@@ -225,6 +305,45 @@ class Calibration:
 
 
 _STABLE_BIQUAD = "a stable section [b0, b1, b2, a1, a2] (|a2| < 1, |a1| < 1 + a2)"
+
+
+def parse_sos(key: str, raw, path: Path | str | None, max_sections: int | None = None) -> tuple[tuple[float, ...], ...]:
+    """Second-order sections [b0, b1, b2, a1, a2] (a0 = 1) from a TOML list of lists: a non-empty list,
+    exactly five finite numbers per section, each inside the biquad stability triangle; CalibrationError
+    naming ``key[i]`` otherwise."""
+    if not isinstance(raw, list) or not raw or (max_sections is not None and len(raw) > max_sections):
+        most = f", at most {max_sections}" if max_sections is not None else ""
+        fail(CalibrationError, key, raw, f"a non-empty list{most} of [b0, b1, b2, a1, a2]", path)
+    sos = []
+    for i, row in enumerate(raw):
+        vals = check(vector(5), f"{key}[{i}]", row, error=CalibrationError, file=path)
+        # Exactly 5 coefficients, inside the biquad stability triangle |a2| < 1, |a1| < 1 + a2.
+        if len(vals) != 5 or not (abs(vals[4]) < 1.0 and abs(vals[3]) < 1.0 + vals[4]):
+            fail(CalibrationError, f"{key}[{i}]", row, _STABLE_BIQUAD, path)
+        sos.append(vals)
+    return tuple(sos)
+
+
+def _parse_law(table, path: Path) -> LawCal:
+    """``[law]`` and its sub-tables: each present sub-table is checked, the chosen law's are required."""
+    if not isinstance(table, dict):
+        return from_table(LawCal, table, section="law", file=path, error=CalibrationError)  # the error
+    subs = {k: table[k] for k in _LAW_SUBTABLES if k in table}
+    common = {k: v for k, v in table.items() if k not in subs}
+    law = from_table(LawCal, common, section="law", file=path, error=CalibrationError)
+    parsed = {}
+    for name, raw in subs.items():
+        cls, sos_keys = _LAW_SUBTABLES[name]
+        sec = f"law.{name}"
+        if not isinstance(raw, dict):
+            fail(CalibrationError, f"[{sec}]", raw, "a table of the file", path)
+        plain = {k: v for k, v in raw.items() if k not in sos_keys}
+        for k in sos_keys:
+            if k not in raw:
+                fail(CalibrationError, f"{sec}.{k}", MISSING, "a non-empty list of [b0, b1, b2, a1, a2]", path)
+        sos = {k: parse_sos(f"{sec}.{k}", raw[k], path, LAW_SOS_MAX) for k in sos_keys}
+        parsed[name] = dataclasses.replace(from_table(cls, plain, section=sec, file=path, error=CalibrationError), **sos)
+    return dataclasses.replace(law, **parsed)
 
 
 def _parse_table(path: Path, est: EstimatorCal) -> EstimatorCal:
@@ -248,16 +367,7 @@ def _parse_table(path: Path, est: EstimatorCal) -> EstimatorCal:
     for n, d in enumerate(designs_raw):
         dsec = f"{sec}.design[{n}]"
         period = get("period_ms", number(CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX), d, dsec)
-        sos_raw = d.get("sos")
-        if not isinstance(sos_raw, list) or not sos_raw:
-            fail(CalibrationError, f"{dsec}.sos", sos_raw, "a non-empty list of [b0, b1, b2, a1, a2]", path)
-        sos = []
-        for i, row in enumerate(sos_raw):
-            vals = check(vector(5), f"{dsec}.sos[{i}]", row, error=CalibrationError, file=path)
-            # Exactly 5 coefficients, inside the biquad stability triangle |a2| < 1, |a1| < 1 + a2.
-            if len(vals) != 5 or not (abs(vals[4]) < 1.0 and abs(vals[3]) < 1.0 + vals[4]):
-                fail(CalibrationError, f"{dsec}.sos[{i}]", row, _STABLE_BIQUAD, path)
-            sos.append(vals)
+        sos = parse_sos(f"{dsec}.sos", d.get("sos"), path)
         rms_raw = d.get("rms_ref")
         if not isinstance(rms_raw, list) or len(rms_raw) != len(speed_bp):
             fail(CalibrationError, f"{dsec}.rms_ref", rms_raw, f"{len(speed_bp)} rows (one per speed breakpoint)", path)
@@ -267,7 +377,7 @@ def _parse_table(path: Path, est: EstimatorCal) -> EstimatorCal:
             if len(vals) != len(kp_bp) or min(vals) <= 0.0:
                 fail(CalibrationError, f"{dsec}.rms_ref[{i}]", row, f"{len(kp_bp)} positive values", path)
             rows.append(vals)
-        designs.append(EstimatorDesign(period, tuple(sos), tuple(rows)))
+        designs.append(EstimatorDesign(period, sos, tuple(rows)))
     return dataclasses.replace(est, speed_bp_mps=speed_bp, kp_bp=kp_bp, designs=tuple(designs))
 
 
@@ -300,8 +410,30 @@ def validate(cal: Calibration, require_table: bool = True) -> None:
         bad("estimator.k_hat_min", est.k_hat_min, f"< estimator.k_hat_max ({est.k_hat_max})")
     if est.window_s / c.period_s > 100_000:
         bad("estimator.window_s", est.window_s, "<= 100000 control periods (ring buffer size)")
+    law = cal.law
+    for sub in LAW_TABLES[law.name]:
+        if getattr(law, sub) is None:
+            bad(f"[law.{sub}]", MISSING, f"a table of the file (law.name = {law.name!r} needs it)")
+        sec = getattr(law, sub)
+        designed = getattr(sec, "period_ms", None)
+        if designed is not None and abs(designed - c.period_ms) > 1e-9:
+            bad(f"law.{sub}.period_ms", designed, f"== control.period_ms ({c.period_ms:g}): the coefficients of "
+                f"law {law.name!r} are designed for one control period")
+    if law.skyhook is not None and not law.skyhook.tau_s >= 5.0 * c.period_s:
+        bad("law.skyhook.tau_s", law.skyhook.tau_s, f">= 5 control periods ({5.0 * c.period_s:g} s)")
+    pv = law.preview
+    if pv is not None and preview_buffer_len(pv, c.period_s) > PREVIEW_BUFFER_MAX:
+        bad("law.preview.speed_min_mps", pv.speed_min_mps,
+            f"high enough for a delay line of <= {PREVIEW_BUFFER_MAX} samples (wheelbase_m / speed_min_mps "
+            f"<= {PREVIEW_BUFFER_MAX - 2} control periods)")
     if require_table:
         est.design_for(c.period_ms)
+
+
+def preview_buffer_len(pv: PreviewCal, period_s: float) -> int:
+    """Samples of the preview delay line: the longest delay it schedules (at ``speed_min_mps``) plus the
+    two samples the linear interpolation reads around it."""
+    return int(math.ceil(max(0.0, pv.wheelbase_m / pv.speed_min_mps - pv.offset_ms * 1e-3) / period_s)) + 2
 
 
 def load_calibration(path: str | Path | None = None, require_table: bool = True) -> Calibration:
@@ -313,7 +445,8 @@ def load_calibration(path: str | Path | None = None, require_table: bool = True)
     path = Path(path) if path is not None else DEFAULT_CALIBRATION_PATH
     doc = load_toml(path, CalibrationError)
     sections = {name: from_table(cls, doc.get(name), section=name, file=path, error=CalibrationError)
-                for name, cls in SECTIONS.items()}
+                for name, cls in SECTIONS.items() if cls is not LawCal}
+    sections["law"] = _parse_law(doc.get("law"), path)
     unknown = [k for k in doc if k not in SECTIONS]
     if unknown:
         fail(CalibrationError, f"[{unknown[0]}]", doc[unknown[0]], f"a known section ({', '.join(SECTIONS)})", path)

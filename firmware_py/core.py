@@ -5,8 +5,10 @@ nothing; it mutates the preallocated :class:`State` (and its :class:`Outputs`) i
 returns the same objects, so a cycle allocates nothing. ``now_ns`` is the monotonic time of the
 cycle (ns), supplied by the shell (or a fake clock in tests).
 
-Control law, paper Eq. (28): F_xf = -Kp * zb_ddot, F_xr = -F_xf. Per motor (two per axle)
-T = F * R_w / 2, so front torque = -Kp * zb_ddot * R_w / 2 and rear = -front. Every limit acts
+Control law: the front axle force F_xf (N) comes from the law the calibration names
+(:mod:`firmware_py.laws`: the paper's Eq. (28) F_xf = -Kp * zb_ddot by default, or skyhook, filter,
+preview), F_xr = -F_xf. Per motor (two per axle) T = F * R_w / 2, so front torque = F_xf * R_w / 2
+and rear = -front, whatever the law. Every limit acts
 on the front per-motor torque (one axle force magnitude) before mirroring
 (:class:`firmware_py.safety.TorqueLimiter`, then :func:`firmware_py.safety.mirror`), so
 rear == -front exactly and there is never a net longitudinal force.
@@ -15,7 +17,9 @@ Every limit and window is in time: ``now_ns`` drives the timeouts and windows of
 limiter's rate limit (a burst of cycles within one period moves the torque no faster than the rate).
 
 In a cycle without a new accepted IMU sample (a watchdog or timer cycle of the shell) the last
-accepted sample is held; fault handling and the state machine are
+accepted sample is held (the law's last output; ``p`` applies the current Kp to the last sample). A law
+is fed accepted samples only, and forgets its state when no sample was accepted for longer than the
+IMU timeout (its memory is of road that is no longer under the car); fault handling and the state machine are
 :class:`firmware_py.safety.Monitor`. Frames become :class:`Inputs` and :class:`Outputs` become
 frames in :mod:`firmware_py.frames`.
 """
@@ -26,6 +30,7 @@ import math
 from firmware_py.calibration import Calibration
 from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator
 from firmware_py.gain import GainSchedule
+from firmware_py.laws import RoadScale, make_law
 from firmware_py.safety import Monitor, TorqueLimiter, mirror
 from rideblend_dbc.enums import WHEELS, ControllerState, GainMode, ImuStatus, InverterState
 
@@ -47,7 +52,7 @@ class Inputs:
     Only what a check or the law reads is here (inverter arrays in :data:`WHEELS` order).
     """
 
-    __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2",
+    __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2", "imu_pitch_rate_radps",
                  "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps",
                  "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm", "inv_tq_actual_nm",
                  "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun")
@@ -58,6 +63,7 @@ class Inputs:
         self.imu_counter = 0
         self.imu_status = ImuStatus.OK.value
         self.imu_zb_ddot_mps2 = 0.0
+        self.imu_pitch_rate_radps = 0.0
         self.speed_new = False
         self.speed_e2e_ok = True
         self.speed_counter = 0
@@ -92,11 +98,16 @@ class Inputs:
 
 
 class Outputs:
-    """Commands and status of one cycle (torques in Nm per motor, Kp in kg)."""
+    """Commands and status of one cycle (torques in Nm per motor, Kp in kg).
+
+    ``law`` is the running law's RB_Status_Law code, ``law_scale`` its road scale (1.0 for ``p``, whose
+    adaptation is Kp), ``force_front_n`` the law's F_xf before any limit, ``kp`` the P gain of the loop
+    (for a law other than ``p``: the one the estimator assumes, see :meth:`firmware_py.laws.PLaw.loop_kp`).
+    """
 
     __slots__ = ("torque_front_nm", "torque_rear_nm", "enable", "state", "faults", "kp",
                  "k_hat", "k_hat_valid", "road_class", "gain_mode", "soft_limit_nm",
-                 "thermal_derated", "request_front_nm")
+                 "thermal_derated", "request_front_nm", "law", "law_scale", "force_front_n")
 
     def __init__(self) -> None:
         self.torque_front_nm = 0.0
@@ -112,13 +123,17 @@ class Outputs:
         self.soft_limit_nm = 0.0
         self.thermal_derated = False
         self.request_front_nm = 0.0
+        self.law = 0  # set from the calibration by State
+        self.law_scale = 1.0
+        self.force_front_n = 0.0
 
 
 class State:
     """All mutable controller state, preallocated by :func:`make_state`."""
 
     __slots__ = ("cal", "monitor", "limiter", "estimator", "gain", "outputs", "last_ns",
-                 "period_s", "half_wheel_radius_m", "zb_ddot_mps2", "cycles")
+                 "period_s", "half_wheel_radius_m", "zb_ddot_mps2", "cycles", "law", "scale", "law_sample_ns",
+                 "law_stale_ns")
 
     def __init__(self, cal: Calibration) -> None:
         self.cal = cal
@@ -132,6 +147,12 @@ class State:
         self.outputs = Outputs()
         self.outputs.gain_mode = self.gain.mode_code
         self.outputs.kp = self.gain.kp
+        self.law = make_law(cal)
+        self.scale = RoadScale(cal)
+        self.outputs.law = self.law.code.value
+        #: the time of the last sample the law was fed, and the gap after which it starts from rest
+        self.law_sample_ns: int | None = None
+        self.law_stale_ns = int(round(cal.monitor.imu_timeout_ms * 1e6))
         self.last_ns: int | None = None
         self.zb_ddot_mps2 = 0.0
         self.cycles = 0
@@ -158,20 +179,27 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     if mon.drop_torque:  # a foreign sender on our IDs: no ramp, request nothing from now on
         limiter.torque_nm = 0.0
 
+    law = state.law
+    scale = state.scale
     if mon.imu_good:
         zb = mon.zb_ddot_mps2
         state.zb_ddot_mps2 = zb
         est.push(zb)
+        last_sample = state.law_sample_ns
+        if last_sample is not None and now_ns - last_sample > state.law_stale_ns:
+            law.reset()  # no sample for longer than the IMU timeout: its memory is of other road
+        state.law_sample_ns = now_ns
+        law.push(zb, inputs.imu_pitch_rate_radps, mon.speed_mps)
         # The loop gain the plant actually saw: 0 while the controller does not actuate.
-        est.estimate(mon.speed_mps, state.gain.kp if mon.permitted else 0.0)
-    else:
-        zb = state.zb_ddot_mps2  # zero-order hold between frames; unused unless permitted
+        est.estimate(mon.speed_mps, law.loop_kp(state.gain.kp, scale.value) if mon.permitted else 0.0)
 
     gain = state.gain
     kp = gain.update(est.k_hat, est.valid, dt_s)
+    s = scale.update(est.k_hat, est.valid, dt_s)
 
-    # Eq. (28) per front motor: T = F_xf * R_w / 2 with F_xf = -Kp * zb_ddot.
-    request = -kp * zb * state.half_wheel_radius_m
+    # The law's F_xf (held between samples) per front motor: T = F_xf * R_w / 2.
+    force = law.force_n(kp, s)
+    request = force * state.half_wheel_radius_m
     front = limiter.step(request, mon.permitted, mon.avail_nm, dt_s)
     mon.history.record(now_ns, front)
 
@@ -180,7 +208,9 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     out.enable = mon.permitted or front != 0.0
     out.state = mon.state
     out.faults = mon.faults
-    out.kp = kp
+    out.kp = law.loop_kp(kp, s)
+    out.law_scale = law.applied_scale(s)
+    out.force_front_n = force
     out.k_hat = est.k_hat
     out.k_hat_valid = est.valid
     out.road_class = est.road_class

@@ -88,6 +88,9 @@ class FrameReader:
             zb = sig.get("RB_IMU_ZbDdot", math.nan)
             # a value outside the DBC range is implausible: the core counts it as a range reject
             inp.imu_zb_ddot_mps2 = math.inf if fault is DecodeFault.RANGE else zb
+            # SNA is NaN: a law that uses the pitch rate rejects that sample (a RANGE fault already
+            # makes the whole sample implausible through zb_ddot)
+            inp.imu_pitch_rate_radps = sig.get("RB_IMU_PitchRate", math.nan)
             return True
         if name == "ESC_VehSpeed":
             inp.speed_new = True
@@ -148,11 +151,12 @@ class FrameWriter:
         return f, r
 
     def status_signals(self, out: Outputs) -> dict:
-        """RB_Status: state, gain mode, road class, k_hat and Kp (clipped to their DBC ranges), faults."""
+        """RB_Status: state, gain mode, road class, law, k_hat and Kp (clipped to their DBC ranges), faults."""
         clip = self.codec.clip
         s = self.status
         s["RB_Status_State"] = out.state
         s["RB_Status_GainMode"] = out.gain_mode
+        s["RB_Status_Law"] = out.law
         s["RB_Status_RoadClass"] = out.road_class
         s["RB_Status_KHat"] = clip("RB_Status_KHat", out.k_hat if out.k_hat_valid else 0.0)
         s["RB_Status_Kp"] = clip("RB_Status_Kp", out.kp)

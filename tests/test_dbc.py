@@ -40,7 +40,7 @@ VALUES = {
     "RB_TorqueReq_F": {"RB_TorqueReq_F_Enable": 1, "RB_TorqueReq_F_Left": -1234.5, "RB_TorqueReq_F_Right": 1499.9},
     "RB_TorqueReq_R": {"RB_TorqueReq_R_Enable": 1, "RB_TorqueReq_R_Left": 1234.5, "RB_TorqueReq_R_Right": -2999.9},
     "ESC_VehSpeed": {"ESC_VehSpeed_Speed": 27.78},
-    "RB_Status": {"RB_Status_State": 2, "RB_Status_GainMode": 2, "RB_Status_RoadClass": 3,
+    "RB_Status": {"RB_Status_State": 2, "RB_Status_GainMode": 2, "RB_Status_RoadClass": 3, "RB_Status_Law": 3,
                   "RB_Status_KHat": 4.35, "RB_Status_Kp": 150.0, "RB_Status_Faults": 0x0501},
     "RB_DiagTiming": {"RB_DiagTiming_StepTime": 812, "RB_DiagTiming_StepTimeMax": 1500,
                       "RB_DiagTiming_LatenessMax": 65535, "RB_DiagTiming_Overruns": 7},

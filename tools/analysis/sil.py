@@ -2,7 +2,8 @@
 
 The same loop as the HIL lockstep run -- plant step, IMU sample, controller step, torque requests
 to the four inverters -- with the frames replaced by direct calls (the IMU sample is quantised to
-the DBC's resolution of RB_IMU_ZbDdot, as the bus would). Used for the ``sil_speedup`` benchmark
+the DBC's resolutions of RB_IMU_ZbDdot and RB_IMU_PitchRate, as the bus would: a law that uses the
+pitch rate sees the plant's). Used for the ``sil_speedup`` benchmark
 and for fast closed-loop checks.
 """
 from __future__ import annotations
@@ -40,16 +41,18 @@ class SilResult:
 
 def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0, seed: int = 1,
             gain_mode: str = "fixed", kp: float | None = 300.0, record: bool = True,
-            road: iso8608.RoadProfile | None = None, model: str | None = None) -> SilResult:
+            road: iso8608.RoadProfile | None = None, model: str | None = None, law: str | None = None,
+            calibration: str | None = None) -> SilResult:
     """Closed loop in one process; returns the true body acceleration at the plant boundaries.
 
     ``road``: the profile to drive (e.g. :func:`step_road`); ``None`` builds the Eq. (44) road of
     ``road_k`` with ``make_road`` (``road_k`` is ignored when a profile is given). The plant places
     the wheels as it does for any profile (periodic: the front wheel at x_m[0], the rear a
     wheelbase behind it, wrapped; non-periodic: the rear wheel at x_m[0], the front a wheelbase
-    ahead).
+    ahead). ``calibration``: a calibration file (default the packaged one); ``law``: the law to run
+    instead of the calibration's ``[law] name``.
     """
-    cal = load_calibration().with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp)
+    cal = load_calibration(calibration).with_overrides(period_ms=None, gain_mode=gain_mode, kp_initial=kp, law=law)
     pcfg = load_plant_config() if model is None else load_plant_config(sim__model=model)
     if road is None:
         road = make_road(pcfg, road_k, speed_mps, seed, seconds)
@@ -66,7 +69,10 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     kp_log = np.empty(n_steps)
     states = set()
     step = core.step
-    lsb = default_codec().signal("RB_IMU_ZbDdot").scale  # the bus's resolution of the sample
+    codec = default_codec()
+    lsb = codec.signal("RB_IMU_ZbDdot").scale  # the bus's resolution of the sample
+    lsb_q = codec.signal("RB_IMU_PitchRate").scale
+    clip_q = codec.clip
     ctr = COUNTER_MODULO  # alive counters as the senders' codecs would count
     t0 = time.perf_counter()
     for n in range(n_steps):
@@ -75,6 +81,8 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
         inp.imu_new = True
         inp.imu_counter = n % ctr
         inp.imu_zb_ddot_mps2 = round(plant.imu_zb_ddot_mps2 / lsb) * lsb
+        # clipped to the DBC range first, as the plant's sender does
+        inp.imu_pitch_rate_radps = round(clip_q("RB_IMU_PitchRate", plant.imu_pitch_rate_radps) / lsb_q) * lsb_q
         if n % speed_every == 0:
             inp.speed_new = True
             inp.speed_counter = (n // speed_every) % ctr
@@ -85,6 +93,9 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
                 inp.inv_counter[j] = (n // status_every) % ctr
                 inp.inv_state[j] = inv.state
                 inp.inv_tq_avail_nm[j] = inv.tq_avail_nm
+                # what the motor applies, as INV_xx_Status_TqActual says: without it the torque check
+                # sees 0 Nm and flags a law whose torque keeps one sign for 40 ms as a mismatch
+                inp.inv_tq_actual_nm[j] = inv.torque_nm
         state, out = step(state, inp, n * period_ns)
         states.add(out.state)
         en = out.enable

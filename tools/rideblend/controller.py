@@ -30,10 +30,12 @@ def _positive_float(text: str) -> float:
 def register(sub: argparse._SubParsersAction) -> None:
     from firmware_py.runner import DEFAULT_TRIGGER, TRIGGERS
     from rideblend.options import add_bus_args
-    from rideblend_dbc.enums import GAIN_MODES
+    from rideblend_dbc.enums import GAIN_MODES, LAW_NAMES
 
     p = sub.add_parser("controller", help="run the ride-blend controller on a CAN bus")
     add_bus_args(p)
+    p.add_argument("--law", choices=LAW_NAMES,
+                   help="the control law that computes F_xf (default: the calibration's law.name)")
     p.add_argument("--gain-mode", choices=GAIN_MODES,
                    help="how Kp is scheduled (default: the calibration's gain.mode)")
     p.add_argument("--kp", type=float, metavar="KG",
@@ -52,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def load_controller_calibration(path: str | None, *, period_ms: float | None = None, gain_mode: str | None = None,
-                                kp: float | None = None):
+                                kp: float | None = None, law: str | None = None):
     """The calibration the controller runs with: ``path`` (default the packaged one) loaded and
     validated by :func:`firmware_py.calibration.load_calibration`, the command-line overrides checked
     and applied. OptionError / CalibrationError (both ValueError) name the bad value.
@@ -62,7 +64,10 @@ def load_controller_calibration(path: str | None, *, period_ms: float | None = N
     from firmware_py.calibration import load_calibration
     from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
     from rideblend.options import OptionError, check_range
+    from rideblend_dbc.enums import LAW_NAMES
 
+    if law is not None and law not in LAW_NAMES:
+        raise OptionError(f"--law: must be one of {', '.join(LAW_NAMES)}, got {law!r}")
     if period_ms is not None:
         check_range("--period-ms", period_ms, CONTROL_PERIOD_MS_MIN, CONTROL_PERIOD_MS_MAX, unit="ms")
     if kp is not None:
@@ -70,12 +75,13 @@ def load_controller_calibration(path: str | None, *, period_ms: float | None = N
     if gain_mode == "fixed" and kp is None:
         raise OptionError("--gain-mode fixed needs --kp")
     cal = load_calibration(path)
-    return cal.with_overrides(period_ms=period_ms, gain_mode=gain_mode, kp_initial=kp)
+    return cal.with_overrides(period_ms=period_ms, gain_mode=gain_mode, kp_initial=kp, law=law)
 
 
 def load_for_args(args: argparse.Namespace):
     """Calibration with the CLI overrides applied (CalibrationError names the bad value)."""
-    return load_controller_calibration(args.calibration, period_ms=args.period_ms, gain_mode=args.gain_mode, kp=args.kp)
+    return load_controller_calibration(args.calibration, period_ms=args.period_ms, gain_mode=args.gain_mode, kp=args.kp,
+                                       law=args.law)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 if args.ready_file:
                     Path(args.ready_file).write_text(f"{os.getpid()}\n")
-                log.info("controller: %s ms, gain mode %s, %s", cal.control.period_ms, cal.gain.mode,
+                log.info("controller: %s ms, law %s, gain mode %s, %s", cal.control.period_ms, cal.law.name, cal.gain.mode,
                          "lockstep" if args.lockstep else f"{args.trigger}-triggered")
                 snap = runner.run(duration_s=args.duration)
             finally:

@@ -28,7 +28,7 @@ from rideblend.hil.run import check_before_start, run_hil
 from rideblend.hil.processes import Child, HilError, ProcessGroup, rideblend_argv, wait_for
 from rideblend.hil.report import pct_text
 from plant_sim.config import MODELS
-from rideblend_dbc.enums import GAIN_MODES
+from rideblend_dbc.enums import GAIN_MODES, LAW_NAMES
 
 __all__ = ["Child", "HilConfig", "HilError", "OutputError", "OutputLockedError", "ProcessGroup", "check_before_start",
            "register", "rideblend_argv", "run_hil", "wait_for"]
@@ -37,7 +37,7 @@ __all__ = ["Child", "HilConfig", "HilError", "OutputError", "OutputLockedError",
 def config_from_args(args: argparse.Namespace) -> HilConfig:
     return HilConfig(
         road_k=args.road_k, speed_mps=args.speed, seconds=args.seconds, seed=args.seed, mode=args.mode,
-        gain_mode=args.gain_mode, kp=args.kp, period_ms=args.period_ms, model=args.model,
+        gain_mode=args.gain_mode, kp=args.kp, law=args.law, period_ms=args.period_ms, model=args.model,
         interface=args.interface, channel=args.channel, calibration=args.calibration, plant_config=args.plant_config,
         out=Path(args.out) if args.out else None, json_path=Path(args.json) if args.json else None,
         log_dir=Path(args.log_dir) if args.log_dir else None, progress=not args.quiet, cpus=args.cpus,
@@ -76,6 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"plant pacing (default {d.mode}: deterministic, faster than real time)")
     p.add_argument("--gain-mode", default=d.gain_mode, choices=GAIN_MODES, help=f"how Kp is scheduled (default {d.gain_mode})")
     p.add_argument("--kp", type=float, help="gain for --gain-mode fixed, kg (N per m/s^2)")
+    p.add_argument("--law", choices=LAW_NAMES, help="control law of the closed-loop run (default: the calibration's "
+                                                    "law.name; the open-loop run is always p with Kp = 0)")
     p.add_argument("--period-ms", type=float, default=d.period_ms, help=f"control and plant period, ms (default {d.period_ms:g})")
     p.add_argument("--model", default=d.model, choices=MODELS, help=f"plant body model (default {d.model}, as the paper)")
     p.add_argument("-i", "--interface", help="python-can interface (default: python-can's configuration, else the embedded bus)")

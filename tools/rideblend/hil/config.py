@@ -8,7 +8,7 @@ from plant_sim.process import MODES as PLANT_MODES
 from rideblend.hil.processes import pick_cpus
 from rideblend.options import OptionError, check_range
 from rideblend_dbc.codec import default_codec
-from rideblend_dbc.enums import GAIN_MODES
+from rideblend_dbc.enums import GAIN_MODES, LAW_NAMES
 from rideblend_dbc.timing import CONTROL_PERIOD_MS_MAX, CONTROL_PERIOD_MS_MIN
 
 #: Plant pacing modes, the default first: lockstep (deterministic) or realtime.
@@ -34,6 +34,9 @@ class HilConfig:
     mode: str = MODES[0]
     gain_mode: str = "table"
     kp: float | None = None
+    #: the law of the closed phase (None: the calibration's law.name); the open phase is always
+    #: ``p`` with Kp = 0 (passive)
+    law: str | None = None
     #: the control cycle of the DBC's RB_IMU (and of both default configurations)
     period_ms: float = float(default_codec().cycle_ms["RB_IMU"])
     model: str = "rigid"
@@ -62,6 +65,8 @@ class HilConfig:
             raise OptionError(f"--mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.gain_mode not in GAIN_MODES:
             raise OptionError(f"--gain-mode: must be one of {', '.join(GAIN_MODES)}, got {self.gain_mode!r}")
+        if self.law is not None and self.law not in LAW_NAMES:
+            raise OptionError(f"--law: must be one of {', '.join(LAW_NAMES)}, got {self.law!r}")
         if self.kp is not None:
             check_range("--kp", self.kp, 0.0)
         if self.gain_mode == "fixed" and self.kp is None:

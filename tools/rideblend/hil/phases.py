@@ -160,9 +160,11 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     ctrl_ready = workdir / f"controller_{phase}.ready"
     ctrl_args = ["controller", *bus_args, "--period-ms", f"{cfg.period_ms:g}", "--ready-file", str(ctrl_ready)]
     if phase == "open":
-        ctrl_args += ["--gain-mode", "fixed", "--kp", "0"]  # passive: runs, sends zero torque
+        ctrl_args += ["--law", "p", "--gain-mode", "fixed", "--kp", "0"]  # passive: runs, sends zero torque
     else:
         ctrl_args += ["--gain-mode", cfg.gain_mode]
+        if cfg.law is not None:
+            ctrl_args += ["--law", cfg.law]
         if cfg.kp is not None:
             ctrl_args += ["--kp", f"{cfg.kp:g}"]
     if cfg.mode == "lockstep":

@@ -72,8 +72,9 @@ def check_before_start(cfg: HilConfig) -> tuple[str | None, str | None, list[Cal
     interface, channel = resolve_bus(cfg)
     cals = []
     for phase in cfg.phases:
-        gain_mode, kp = ("fixed", 0.0) if phase == "open" else (cfg.gain_mode, cfg.kp)
-        cals.append(load_controller_calibration(cfg.calibration, period_ms=cfg.period_ms, gain_mode=gain_mode, kp=kp))
+        gain_mode, kp, law = ("fixed", 0.0, "p") if phase == "open" else (cfg.gain_mode, cfg.kp, cfg.law)
+        cals.append(load_controller_calibration(cfg.calibration, period_ms=cfg.period_ms, gain_mode=gain_mode, kp=kp,
+                                                law=law))
     pcfg = load_plant_config(cfg.plant_config, sim__model=cfg.model, sim__period_ms=cfg.period_ms,
                              sim__speed_mps=cfg.speed_mps)
     return interface, channel, cals, pcfg
