@@ -286,61 +286,119 @@ PROP_CALS = {name: law_cal(name, _PROP_BASE, scale_min=0.5, scale_max=2.0, scale
              for name in LAW_NAMES}
 
 
-@pytest.mark.parametrize("name", LAW_NAMES)
-def test_command_invariants_under_every_law(name):
-    cal = PROP_CALS[name]
-    peak = cal.limits.torque_peak_nm
-    rate = cal.limits.max_torque_rate_nm_per_s
-    step = rate * cal.control.period_s
-    stall_ns = cal.monitor.imu_timeout_ms * MS
+class InvariantDriver:
+    """Drives a core with events and checks, every cycle, what must hold under any law: |T| <= peak,
+    rear == -front exactly, the rate limit over one cycle and over any window, only a ramp down outside
+    ACTIVE; ``limited`` counts the cycles a limit shaped. ``perfect_inverters``: every inverter frame
+    reports the torque requested of it."""
 
-    @settings(max_examples=max(1, FUZZ // len(LAW_NAMES)), deadline=None)
+    def __init__(self, cal, perfect_inverters: bool = False) -> None:
+        self.cal = cal
+        self.state = core.make_state(cal)
+        self.inp = core.Inputs()
+        self.perfect = perfect_inverters
+        self.t = 1_000_000_000
+        self.times: list[int] = []
+        self.torques: list[float] = []
+        self.prev = 0.0
+        self.ctr = 0
+        self.peak = cal.limits.torque_peak_nm
+        self.rate = cal.limits.max_torque_rate_nm_per_s
+        self.stall_ns = cal.monitor.imu_timeout_ms * MS
+        self.limited = 0
+
+    def cycle(self, gap, kind, zb, q, speed, tq_act) -> core.Outputs:
+        inp, cal = self.inp, self.cal
+        inp.clear()
+        if kind != "drop":
+            inp.imu_new, inp.imu_e2e_ok, inp.imu_status = True, kind != "crc", 0
+            inp.imu_zb_ddot_mps2, inp.imu_pitch_rate_radps = zb, q
+            inp.imu_counter = (self.ctr - 1) & 15 if kind == "repeat" else self.ctr
+            if kind != "repeat":
+                self.ctr = (self.ctr + 1) & 15
+        if speed is not None:
+            inp.speed_new, inp.speed_counter, inp.speed_mps = True, self.ctr, speed
+        if tq_act is not None:
+            front = self.state.limiter.torque_nm
+            for i in range(4):
+                inp.inv_new[i], inp.inv_counter[i] = True, (self.ctr + i) & 15
+                inp.inv_state[i], inp.inv_tq_avail_nm[i] = 2, 1500.0
+                inp.inv_tq_actual_nm[i] = (front if i < 2 else -front) if self.perfect else tq_act
+        self.t += gap
+        t = self.t
+        _, out = core.step(self.state, inp, t)
+        front, rear = out.torque_front_nm, out.torque_rear_nm
+        assert rear == -front  # exact mirror under every law
+        assert -self.peak <= front <= self.peak
+        # a limit did the work: the soft (peak or thermal) limit, or a full rate-limited step
+        full_step = self.rate * min(gap, cal.control.period_s * 1e9) * 1e-9
+        self.limited += abs(front) == out.soft_limit_nm or (gap > 0 and abs(abs(front - self.prev) - full_step) < 1e-6)
+        if gap > self.stall_ns:
+            self.prev, self.times, self.torques = 0.0, [], []
+        rate = self.rate
+        assert abs(front - self.prev) <= rate * min(gap, cal.control.period_s * 1e9) * 1e-9 * (1 + 1e-9) + 1e-9
+        if out.state != ACTIVE:
+            assert abs(front) <= abs(self.prev) + 1e-9  # outside ACTIVE the torque only ramps down
+        step = rate * cal.control.period_s
+        for tj, qj in zip(self.times, self.torques):
+            assert abs(front - qj) <= rate * (t - tj) * 1e-9 + step + 1e-6
+        self.times.append(t)
+        self.torques.append(front)
+        self.prev = front
+        return out
+
+    def not_poisoned(self) -> None:
+        """Whatever came, good samples give a finite force again (no NaN lives on in a law's state)."""
+        for i in range(5):
+            out = self.cycle(2 * MS, "ok", wiggle(i), 0.01, 30.0, 0.0)
+            assert math.isfinite(out.force_front_n)
+
+
+@pytest.mark.parametrize("name", LAW_NAMES)
+def test_command_invariants_under_every_law_for_any_timing_and_content(name):
+    @settings(max_examples=max(1, FUZZ // (2 * len(LAW_NAMES))), deadline=None)
     @given(st.lists(law_event, min_size=1, max_size=150))
     def run(events):
-        state = core.make_state(cal)
-        inp = core.Inputs()
-        t = 1_000_000_000
-        times, torques = [], []
-        prev, ctr = 0.0, 0
-        for gap, kind, zb, q, speed, tq_act in events:
-            inp.clear()
-            if kind != "drop":
-                inp.imu_new, inp.imu_e2e_ok, inp.imu_status = True, kind != "crc", 0
-                inp.imu_zb_ddot_mps2, inp.imu_pitch_rate_radps = zb, q
-                inp.imu_counter = (ctr - 1) & 15 if kind == "repeat" else ctr
-                if kind != "repeat":
-                    ctr = (ctr + 1) & 15
-            if speed is not None:
-                inp.speed_new, inp.speed_counter, inp.speed_mps = True, ctr, speed
-            if tq_act is not None:
-                for i in range(4):
-                    inp.inv_new[i], inp.inv_counter[i] = True, (ctr + i) & 15
-                    inp.inv_state[i], inp.inv_tq_avail_nm[i], inp.inv_tq_actual_nm[i] = 2, 1500.0, tq_act
-            t += gap
-            _, out = core.step(state, inp, t)
-            front, rear = out.torque_front_nm, out.torque_rear_nm
-            assert rear == -front  # exact mirror under every law
-            assert -peak <= front <= peak
-            if gap > stall_ns:
-                prev, times, torques = 0.0, [], []
-            assert abs(front - prev) <= rate * min(gap, cal.control.period_s * 1e9) * 1e-9 * (1 + 1e-9) + 1e-9
-            if out.state != ACTIVE:
-                assert abs(front) <= abs(prev) + 1e-9
-            for tj, qj in zip(times, torques):
-                assert abs(front - qj) <= rate * (t - tj) * 1e-9 + step + 1e-6
-            times.append(t)
-            torques.append(front)
-            prev = front
-        # whatever came, the law's state is not poisoned: good samples give a finite force again
-        for i in range(5):
-            inp.clear()
-            inp.imu_new, inp.imu_e2e_ok, inp.imu_status, inp.imu_counter = True, True, 0, (ctr + i) & 15
-            inp.imu_zb_ddot_mps2, inp.imu_pitch_rate_radps = wiggle(i), 0.01
-            t += 2 * MS
-            _, out = core.step(state, inp, t)
-            assert math.isfinite(out.force_front_n) and abs(out.torque_front_nm) <= peak
+        d = InvariantDriver(PROP_CALS[name])
+        for ev in events:
+            d.cycle(*ev)
+        d.not_poisoned()
 
     run()
+
+
+#: A live bus: the controller armed first, then plausible samples (within the range and jerk bounds) at
+#: about the period with bursts, the odd bad frame, an SNA pitch rate, speeds across the preview's range,
+#: perfect inverters: the laws act, so the limits are the ones doing the work.
+live_event = st.tuples(
+    st.one_of(st.integers(1_900_000, 2_100_000), st.integers(0, 50_000), st.integers(2_000_000, 12_000_000)),
+    st.sampled_from(["ok"] * 12 + ["drop", "crc", "repeat"]),
+    st.floats(-39.9, 39.9),
+    st.one_of(st.floats(-3.2767, 3.2767), st.just(math.nan)),
+    st.one_of(st.none(), st.floats(2.5, 100.0)),
+    st.just(0.0),
+)
+
+
+@pytest.mark.parametrize("name", LAW_NAMES)
+def test_command_invariants_under_every_law_while_it_acts(name):
+    peaks = []
+
+    @settings(max_examples=max(1, FUZZ // (2 * len(LAW_NAMES))), deadline=None)
+    @given(st.lists(live_event, min_size=20, max_size=150))
+    def run(events):
+        d = InvariantDriver(PROP_CALS[name], perfect_inverters=True)
+        for i in range(60):  # armed: ACTIVE after recovery_ms of clean 2-ms cycles
+            out = d.cycle(2 * MS, "ok", wiggle(i), 0.01, 30.0, 0.0)
+        assert out.state == ACTIVE
+        for ev in events:
+            d.cycle(*ev)
+        peaks.append(d.limited)
+        d.not_poisoned()
+
+    run()
+    # the property means something only if the laws drive the torque into its limits (in most examples)
+    assert sum(1 for p in peaks if p) >= 0.5 * len(peaks), (name, sum(1 for p in peaks if p), len(peaks))
 
 
 def test_the_strong_laws_do_reach_the_limits():
