@@ -28,7 +28,7 @@ from rideblend_analysis import study
 from rideblend_analysis.sil import run_sil
 from rideblend_dbc.codec import Codec, default_codec
 from rideblend_dbc.e2e import COUNTER_MODULO
-from rideblend_dbc.enums import ImuStatus, InverterState
+from rideblend_dbc.enums import LAW_NAMES, ImuStatus, InverterState
 from rideblend_dbc.hardware import motor
 from rideblend_dbc.timing import percentiles
 
@@ -91,8 +91,9 @@ def _synthetic_zb(n: int, period_s: float, seed: int = 1) -> list[float]:
     return out
 
 
-def _step_times_us(quick: bool) -> list[float]:
-    cal = load_calibration()
+def _step_times_us(quick: bool, law: str | None = None) -> list[float]:
+    """Step times (us) of the core on a synthetic road, with the calibration's law or ``law``."""
+    cal = load_calibration().with_overrides(law=law)
     state = core.make_state(cal)
     inp = core.Inputs()
     period_ns = int(cal.control.period_ms * 1e6)
@@ -110,6 +111,7 @@ def _step_times_us(quick: bool) -> list[float]:
         inp.imu_new = True
         inp.imu_counter = i % ctr
         inp.imu_zb_ddot_mps2 = zb[i]
+        inp.imu_pitch_rate_radps = 0.01 * zb[i]  # (a live value: the filters run on numbers, not zeros)
         if i % speed_every == 0:
             inp.speed_new = True
             inp.speed_counter = (i // speed_every) % ctr
@@ -142,11 +144,17 @@ def _controller_peak_rss_mb(duration_s: float) -> float:
 
 
 def controller_bench(quick: bool) -> dict:
-    """Section "controller": step time percentiles (us) and controller peak RSS (MB)."""
+    """Section "controller": step time percentiles (us) with the calibration's law and with each law
+    (``step_us_by_law``: the shipped coefficients of each), and the controller's peak RSS (MB)."""
     t = _step_times_us(quick)
     step = {k: round(v, 2) for k, v in percentiles(t).items()}
+    by_law = {}
+    for name in LAW_NAMES:
+        tl = _step_times_us(quick, law=name)
+        by_law[name] = {**{k: round(v, 2) for k, v in percentiles(tl).items()}, "n": len(tl)}
     return {
         "step_us": {**step, "n": len(t), "targets": {"p50": 20.0, "p99": 50.0}},
+        "step_us_by_law": by_law,
         "controller_peak_rss_mb": round(_controller_peak_rss_mb(1.5 if quick else 3.0), 1),
     }
 
