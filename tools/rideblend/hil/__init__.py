@@ -44,6 +44,10 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
     )
 
 
+def _pct(value) -> str:
+    return "none for this law" if value is None else f"{value:.2f} %"
+
+
 def _run(args: argparse.Namespace) -> int:
     import signal
 
@@ -56,7 +60,8 @@ def _run(args: argparse.Namespace) -> int:
         report = run_hil(cfg)
     cl = report.get("closed_loop", {})
     print(f"a_w open {report['open_loop']['aw_mps2']:.4f} -> closed {cl.get('aw_mps2', float('nan')):.4f} m/s^2: "
-          f"decrease {report.get('aw_decrease_pct', float('nan')):.2f} % (predicted {report.get('predicted_aw_decrease_pct', float('nan')):.2f} %)")
+          f"decrease {report.get('aw_decrease_pct', float('nan')):.2f} % (predicted {_pct(report.get('predicted_aw_decrease_pct'))}, "
+          f"law {report.get('law')})")
     t = report.get("timing", {})
     print(f"latency {pct_text(t.get('latency_us'))} us; deadline misses {t.get('deadline_misses')}; "
           f"torque cmd max {cl.get('torque_cmd_max_nm', 0):.1f} Nm; bus load {report.get('bus_load_pct', 0):.1f} %")

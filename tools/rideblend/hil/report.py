@@ -118,16 +118,25 @@ def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float]) -> di
                                   realtime=cfg.mode == "realtime")
 
 
+def _prediction_text(report: dict) -> str:
+    pred = report.get("prediction", {})
+    if report.get("predicted_aw_decrease_pct") is None:
+        return pred.get("note", "none")
+    return (f"{report['predicted_aw_decrease_pct']:.2f} % (Kp {pred.get('kp', float('nan')):.1f}, "
+            f"loop delay {1e3 * pred.get('delay_s', float('nan')):.2f} ms)")
+
+
 def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult]) -> tuple[dict, dict]:
     """The HIL JSON (issue contract) and the arrays the figures need."""
     cont_n, peak_n = axle_force_limits_n(load_vehicle_params())
     # a torque request more than an IMU timeout after an IMU frame does not answer it
     cal = load_calibration(cfg.calibration).with_overrides(period_ms=cfg.period_ms)
     latency_match_s = cal.monitor.imu_timeout_ms * 1e-3
+    law = cal.with_overrides(law=cfg.law).law.name  # the closed phase's law
     data: dict = {}
     report: dict = {
         "road_k": cfg.road_k, "speed_mps": cfg.speed_mps, "seconds": cfg.seconds, "mode": cfg.mode, "bus": bus_desc,
-        "gain_mode": cfg.gain_mode, "seed": cfg.seed, "model": cfg.model,
+        "gain_mode": cfg.gain_mode, "law": law, "seed": cfg.seed, "model": cfg.model,
     }
     report["log_loss"] = {}
     for name, res in results.items():
@@ -163,7 +172,10 @@ def build_report(cfg: HilConfig, bus_desc: str, results: dict[str, PhaseResult])
         n_settle = int(len(st.kp_values) * SETTLE_S / max(cfg.seconds, 1e-9))
         kp_used = cfg.kp if cfg.gain_mode == "fixed" else (float(np.mean(st.kp_values[n_settle:])) if st.kp_values[n_settle:] else 0.0)
         lat = percentiles(st.latency_us)
-        pred = predicted_decrease(cfg, kp_used, st.latency_us)
+        if law == "p":
+            pred = predicted_decrease(cfg, kp_used, st.latency_us)
+        else:  # the model has the P law only: no number rather than the P law's at Kp = 0
+            pred = {"aw_decrease_pct": None, "note": f"no prediction for law {law!r} yet (the model has the p law only)"}
         report["predicted_aw_decrease_pct"] = pred["aw_decrease_pct"]
         if "open_loop" in report:
             report["rms_change_pct"] = 100.0 * (report["closed_loop"]["rms_mps2"] / report["open_loop"]["rms_mps2"] - 1.0)
@@ -220,13 +232,13 @@ def report_markdown(report: dict, figures: list[str]) -> str:
                   "and are marked *(from an incomplete log)*.", ""]
     lines += [
         f"Road k = {report['road_k']:g}, {report['speed_mps']:g} m/s, {report['seconds']:g} s, seed {report['seed']}, "
-        f"mode **{report['mode']}**, bus `{report['bus']}`, gain mode {report['gain_mode']}, model {report['model']}.", "",
+        f"mode **{report['mode']}**, bus `{report['bus']}`, law {report.get('law', 'p')}, gain mode {report['gain_mode']}, "
+        f"model {report['model']}.", "",
         "| | open loop (passive) | closed loop |", "|---|---|---|",
         f"| a_w (m/s², ISO 2631-1 W_k, physical) | {ol.get('aw_mps2', float('nan')):.4f} | {cl.get('aw_mps2', float('nan')):.4f} |",
         f"| RMS z̈b (m/s², plant rate) | {ol.get('rms_mps2', float('nan')):.4f} | {cl.get('rms_mps2', float('nan')):.4f} |", "",
         f"a_w decrease **{report.get('aw_decrease_pct', float('nan')):.2f} %**; predicted by the frequency-domain model with the "
-        f"same chain: {report.get('predicted_aw_decrease_pct', float('nan')):.2f} % (Kp {report.get('prediction', {}).get('kp', float('nan')):.1f}, "
-        f"loop delay {1e3 * report.get('prediction', {}).get('delay_s', float('nan')):.2f} ms).", "",
+        f"same chain: {_prediction_text(report)}.", "",
         f"Front axle force: RMS {cl.get('force_front_rms_n', 0):.0f} N, max {cl.get('force_front_max_n', 0):.0f} N; "
         f"torque requests max {cl.get('torque_cmd_max_nm', 0):.1f} Nm, actual max {cl.get('torque_actual_max_nm', 0):.1f} Nm "
         f"({m.name}: {m.continuous_torque_nm:g} Nm continuous, {m.peak_torque_nm:g} Nm peak).", "",
