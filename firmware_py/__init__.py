@@ -3,6 +3,7 @@
 It builds on the bus contract (``rideblend_dbc``) and nothing else of ours:
 
 * :mod:`~firmware_py.core` -- ``step(state, inputs, now_ns) -> (state, outputs)``, no I/O;
+* :mod:`~firmware_py.laws` -- the control laws (p, skyhook, filter, preview): F_xf from the IMU;
 * :mod:`~firmware_py.safety` -- receive checks, monitor and state machine, torque limiter, transmit
   allow-list;
 * :mod:`~firmware_py.estimator`, :mod:`~firmware_py.gain`, :mod:`~firmware_py.lookup` -- the road
