@@ -196,8 +196,8 @@ class EstimatorCal:
 LAW_SOS_MAX = 8
 #: Largest road-adaptation scale a calibration may set: 2^4, four road classes smoother than k_ref.
 LAW_SCALE_MAX = 16.0
-#: Longest delay line a preview law may allocate (samples): 4 s at 1 ms -- far more than any
-#: wheelbase needs at any speed the law schedules (2.974 m at 1 m/s is 3 s).
+#: Longest delay line a preview law may allocate (samples): 4 s at the fastest period (1 ms), more than
+#: the longest delay a car needs at the lowest speed a calibration may schedule (2.974 m at 1 m/s: 3 s).
 PREVIEW_BUFFER_MAX = 4000
 
 
@@ -425,7 +425,7 @@ def validate(cal: Calibration, require_table: bool = True) -> None:
     if pv is not None and preview_buffer_len(pv, c.period_s) > PREVIEW_BUFFER_MAX:
         bad("law.preview.speed_min_mps", pv.speed_min_mps,
             f"high enough for a delay line of <= {PREVIEW_BUFFER_MAX} samples (wheelbase_m / speed_min_mps "
-            f"<= {PREVIEW_BUFFER_MAX - 2} control periods)")
+            f"- offset_ms <= {PREVIEW_BUFFER_MAX - 2} control periods)")
     if require_table:
         est.design_for(c.period_ms)
 
