@@ -349,8 +349,10 @@ def test_command_invariants_for_any_timing_and_content(events):
         front, rear = out.torque_front_nm, out.torque_rear_nm
         assert rear == -front  # exact mirror: no net longitudinal force
         assert -peak <= front <= peak
-        if gap > stall_ns:
-            prev = 0.0  # after a stall the command starts again from zero
+        if foreign:  # another sender on our IDs: the request drops to zero at once (no ramp)
+            assert front == 0.0 and not out.enable
+        if gap > stall_ns or foreign:
+            prev = 0.0  # after a stall (or that drop) the command starts again from zero
             times, torques = [], []
         allowed = rate * min(gap, cal.control.period_s * 1e9) * 1e-9
         assert abs(front - prev) <= allowed * (1 + 1e-9) + 1e-9
@@ -358,8 +360,6 @@ def test_command_invariants_for_any_timing_and_content(events):
             assert abs(front) <= abs(prev) + 1e-9  # outside ACTIVE the torque only ramps down
             if front == 0.0:
                 assert not out.enable  # and Enable = 1 only while that ramp is above zero
-        if foreign:
-            assert front == 0.0 and not out.enable
         # over any window: |dT| <= rate * dt + one period's step
         for tj, qj in zip(times, torques):
             assert abs(front - qj) <= rate * (t - tj) * 1e-9 + step + 1e-6
