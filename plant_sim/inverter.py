@@ -14,7 +14,16 @@ ID, so with a valid CRC two things can only come from a second sender:
   values (the same values again are a stale repeat: rejected as ``counter``, no conflict);
 * *interleaving*: a counter that is a wrong sequence after the last tracked frame but a valid
   successor (1..``max_counter_delta``) of the frame before it -- the last frame was inserted
-  into someone else's sequence.
+  into someone else's sequence;
+* *stepping back*: one sender never steps backwards, so a counter 1..``max_counter_delta`` behind
+  (or equal to) a tracked frame of the last ``request_timeout_ms`` -- or a wrong sequence after
+  the last frame that continues (1..``max_counter_delta``) an earlier one of that window -- is a
+  second sequence. A single sender would have to advance its counter by 16 - ``max_counter_delta``
+  (13) or more inside the timeout for this to fire: at one frame per control period that is
+  more than 20 ms of frames inside the 10 ms window (losing 13+ frames in a row times the
+  tracking out first). A restart without a silence whose counter lands just behind the old one
+  is therefore a conflict too (it cannot be told from a second sender); a restart after
+  ``request_timeout_ms`` of silence starts afresh.
 
 "Tracked" frames are those with a good DLC, CRC and range (SNA ones included); the tracking is
 forgotten after ``request_timeout_ms`` without one, so a restarted controller starts afresh. The
@@ -51,6 +60,9 @@ FAULT_CONFLICT = InverterFault.SENDER_CONFLICT.value
 #: Reasons a torque request is rejected, in summary order (``conflict``: otherwise valid, not used
 #: because a sender conflict holds).
 REJECT_REASONS = ("crc", "counter", "range", "sna", "dlc", "conflict")
+#: Tracked frames remembered for the stepping-back check (module docstring): more than one
+#: sender's frames in ``request_timeout_ms`` (5 at 10 ms / 2 ms) plus an intruder's.
+HISTORY = 8
 
 
 class Inverter:
@@ -70,7 +82,7 @@ class Inverter:
                  "last_accept_ns", "last_e2e_err_ns", "last_range_ns", "rejected", "accepted", "state",
                  "faults", "temp_degc", "tq_avail_nm", "target_nm", "start_nm", "torque_nm", "_overtemp", "_codec",
                  "_status_names", "_hold_ns", "prev2_counter", "prev_values", "last_tracked_ns", "last_valid_ns",
-                 "last_conflict_ns", "conflicts")
+                 "last_conflict_ns", "conflicts", "_recent")
 
     def __init__(self, cfg: InverterConfig, period_s: float, name: str = "FL") -> None:
         if name not in WHEELS:
@@ -98,6 +110,8 @@ class Inverter:
         self.last_valid_ns: int | None = None  # last request that passed every check (used or held off)
         self.last_conflict_ns: int | None = None
         self.conflicts = 0
+        # (counter, arrival ns) of the tracked frames before the last one, newest last (<= HISTORY)
+        self._recent: list[tuple[int, int]] = []
         self.req_enable = False
         self.req_torque_nm = 0.0
         self.last_accept_ns: int | None = None
@@ -146,11 +160,15 @@ class Inverter:
             reason = {DecodeFault.CRC: "crc", DecodeFault.RANGE: "range"}.get(d.fault, "dlc")
             return self._reject(reason, now_ns)
         last = self.last_tracked_ns
+        recent = self._recent
         if last is not None and now_ns - last > self._timeout_ns:
             self.prev_counter = self.prev2_counter = self.prev_values = None  # a new sender may start afresh
+            recent.clear()
         c = d.counter
         values = tuple(v if v == v else None for v in d.signals.values())  # None: SNA (nan != nan)
-        status = e2e.check_counter(self.prev_counter, c, self.cfg.max_counter_delta)
+        max_delta = self.cfg.max_counter_delta
+        prev = self.prev_counter
+        status = e2e.check_counter(prev, c, max_delta)
         revealed = False
         if status is e2e.E2EStatus.REPEATED:
             if values == self.prev_values:
@@ -158,11 +176,18 @@ class Inverter:
             revealed = True  # the same counter with other data: a second sender
         elif status is e2e.E2EStatus.WRONG_SEQUENCE:
             p2 = self.prev2_counter
-            # continues the sequence the last frame broke into
-            revealed = p2 is not None and 1 <= e2e.counter_delta(p2, c) <= self.cfg.max_counter_delta
+            # continues the sequence the last frame broke into, or steps back behind the last frame
+            revealed = ((p2 is not None and 1 <= e2e.counter_delta(p2, c) <= max_delta)
+                        or e2e.counter_delta(prev, c) >= e2e.COUNTER_MODULO - max_delta)
+        if not revealed and prev is not None:
+            revealed = self._steps_back(c, now_ns, status is e2e.E2EStatus.WRONG_SEQUENCE)
         if revealed:
             self._conflict(now_ns)
-        self.prev2_counter, self.prev_counter, self.prev_values = self.prev_counter, c, values
+        if prev is not None:
+            recent.append((prev, last))
+            if len(recent) > HISTORY:
+                del recent[0]
+        self.prev2_counter, self.prev_counter, self.prev_values = prev, c, values
         self.last_tracked_ns = now_ns
         if status is e2e.E2EStatus.WRONG_SEQUENCE and not revealed:
             return self._reject("counter", now_ns)  # resynchronised to the new sequence
@@ -176,6 +201,20 @@ class Inverter:
             return False
         self.accept(bool(en), float(tq), now_ns)
         return True
+
+    def _steps_back(self, c: int, now_ns: int, wrong_sequence: bool) -> bool:
+        """True if counter ``c`` is a second sequence against the tracked frames before the last
+        one within ``request_timeout_ms`` (module docstring: *stepping back*)."""
+        max_delta = self.cfg.max_counter_delta
+        behind = e2e.COUNTER_MODULO - max_delta
+        oldest = now_ns - self._timeout_ns
+        for counter, t in self._recent:
+            if t < oldest:
+                continue
+            delta = e2e.counter_delta(counter, c)
+            if delta == 0 or delta >= behind or (wrong_sequence and delta <= max_delta):
+                return True
+        return False
 
     def accept(self, enable: bool, torque_nm: float, now_ns: int) -> None:
         """Take a checked request (the SIL path)."""

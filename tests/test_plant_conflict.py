@@ -150,11 +150,45 @@ def test_stale_repeats_lost_frames_and_restarts_are_no_conflict():
     n += int(IC.request_timeout_ms * 1e6 / PNS) + 2
     run_controller(inv, 10, torque_nm=5.0, start=n, counter0=c - 1)  # c - 1: would be a "repeat" before
     assert inv.conflicts == 0 and inv.state == RUNNING
-    # a restart without silence is a single wrong sequence (resynchronised), not two sequences
+    # a restart without silence whose counter lands ahead (here 12 -> 0: 4 steps, beyond
+    # max_counter_delta) is a single wrong sequence (resynchronised), not two sequences
     inv = fl()
     n, c = run_controller(inv, 10, counter0=3)
-    n, c = run_controller(inv, 10, start=n, counter0=9)
+    n, c = run_controller(inv, 10, start=n, counter0=16)
     assert inv.conflicts == 0 and inv.rejected["counter"] == 1 and inv.state == RUNNING
+
+
+@pytest.mark.parametrize("back", range(1, IC.max_counter_delta + 1))
+def test_a_counter_that_steps_back_within_the_timeout_is_a_conflict(back):
+    # one sender never steps backwards: 1..max_counter_delta behind the last frame is a second
+    # sequence (a restart without a silence that lands there cannot be told from one); after a
+    # silence of request_timeout_ms the same step is a fresh start
+    inv = fl()
+    n, c = run_controller(inv, 10, counter0=3)
+    inv.receive(frame(10.0, c - 1 - back), n * PNS)
+    assert inv.conflicts == 1 and inv.conflict_held(n * PNS)
+    inv = fl()
+    n, c = run_controller(inv, 10, counter0=3)
+    n += int(IC.request_timeout_ms * 1e6 / PNS) + 1
+    assert inv.receive(frame(10.0, c - 1 - back), n * PNS) and inv.conflicts == 0
+
+
+def test_the_review_attack_two_frames_ahead_per_period_is_caught_in_the_first_period():
+    # the reviewer's attack: after the controller's counter c, the intruder's c+1 and c+2 at
+    # 1500 N m; c+1 from the controller then steps back behind c+2
+    inv = fl()
+    n, c = run_controller(inv, 50)
+    torques = []
+    for k in range(40):
+        now = (n + k) * PNS
+        inv.receive(frame(10.0, c + k), now)
+        inv.receive(frame(1500.0, c + k + 1), now + PNS // 20)
+        inv.receive(frame(1500.0, c + k + 2), now + PNS // 10)
+        inv.step(now + PNS // 2)
+        torques.append(inv.torque_nm)
+        if k >= 1:
+            assert inv.conflict_held(now) and inv.state == FAULT and inv.target_nm == 0.0
+    assert max(torques) <= 10.0 + IC.rate_limit_nm_per_s * DT and inv.conflicts == 1
 
 
 # ------------------------------------------------------------------ property
@@ -233,20 +267,64 @@ def test_torque_within_limits_and_zero_from_a_conflict_until_it_clears(prefix, a
         controller(c)
 
 
+#: one period of an intruder: 1..3 frames, each (counter offset from the controller's frame of
+#: that period, enable, |torque| (never the controller's 10 N m), sign, its place among the frames)
+_ATTACK = st.lists(st.tuples(st.integers(0, 15), st.booleans(), st.floats(20.0, 1500.0), st.booleans(),
+                             st.integers(0, 3)), min_size=1, max_size=3)
+
+
+@settings(max_examples=300, deadline=None)
+@given(periods=st.lists(_ATTACK, min_size=1, max_size=40), warmup=st.integers(1, 30))
+def test_any_interleaving_intruder_is_caught_within_one_period(periods, warmup):
+    """An intruder with valid CRCs and in-range values: 1..3 frames in each period, at any
+    counter offsets, before, between or after the controller's frame. Caught (conflict held) by
+    the end of its first period's successor at the latest, and the torque never goes beyond the
+    one rate-limited period towards the intruder's request (the attack is shorter than the
+    hold, so one detection covers it)."""
+    assert len(periods) * PNS < HOLD_NS
+    inv = fl()
+    n, c = run_controller(inv, warmup)
+    t_attack = n * PNS
+    exposure = IC.rate_limit_nm_per_s * DT
+    caught = None
+    for k, intr in enumerate(periods):
+        now = (n + k) * PNS
+        frames = [frame(10.0, c + k)]
+        for off, en, tq, neg, place in intr:
+            frames.insert(min(place, len(frames)), frame(-tq if neg else tq, c + k + off, int(en)))
+        for d in frames:
+            inv.receive(d, now)
+        inv.step(now)
+        if caught is None and inv.conflict_held(now):
+            caught = now
+        assert abs(inv.torque_nm) <= 10.0 + exposure + 1e-9, k
+        if k >= 1:
+            assert caught is not None and caught - t_attack <= PNS, k
+            assert inv.state == FAULT and inv.target_nm == 0.0
+    assert inv.conflicts <= 1
+
+
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 8), st.integers(0, 8), st.floats(-1500.0, 1500.0), st.booleans()),
+@given(st.lists(st.tuples(st.integers(0, 8), st.integers(0, 8), st.floats(-1500.0, 1500.0), st.booleans(),
+                          st.integers(0, 2), st.integers(0, 15)),
                 min_size=1, max_size=60))
 def test_the_controller_alone_is_never_a_conflict(bursts):
-    """One sender: bursts of lost frames (its counter runs on), silences, any values and enables.
-    Lost frames beyond max_counter_delta are counter rejections (resynchronised), never a
-    conflict, as long as fewer than 16 frames are lost within the request timeout (here at most
-    5 periods fit in it, so the counter cannot alias)."""
+    """One sender: bursts of lost frames (its counter runs on), silences, any values and enables,
+    stale repeats (the same frame again), restarts (any counter) after a silence of at least the
+    request timeout. Lost frames beyond max_counter_delta are counter rejections
+    (resynchronised), never a conflict, as long as fewer than 13 frames are lost within the
+    request timeout (here at most 5 periods fit in it, so the counter cannot alias)."""
     inv = fl()
     n = counter = 0
-    for lost, silence, tq, enable in bursts:
+    timeout_periods = int(IC.request_timeout_ms * 1e6 / PNS)
+    for lost, silence, tq, enable, repeats, restart_at in bursts:
         counter += lost + 1
         n += lost + silence
-        inv.receive(frame(tq, counter, int(enable)), n * PNS)
+        if lost + silence > timeout_periods:
+            counter = restart_at  # silent for longer than the timeout: may have restarted
+        d = frame(tq, counter, int(enable))
+        for _ in range(1 + repeats):
+            inv.receive(d, n * PNS)
         inv.step(n * PNS)
         n += 1
         assert inv.conflicts == 0 and inv.rejected["conflict"] == 0
