@@ -130,6 +130,11 @@ class Inverter:
         self.torque_nm = 0.0
         self._overtemp = False
 
+    def reject(self, reason: str, now_ns: int) -> bool:
+        """Count a frame rejected for *reason* (one of :data:`REJECT_REASONS`) at ``now_ns``;
+        the process shell uses it for frames it never decodes (a wrong DLC). Returns False."""
+        return self._reject(reason, now_ns)
+
     def _reject(self, reason: str, now_ns: int) -> bool:
         self.rejected[reason] += 1
         if reason in ("crc", "counter"):

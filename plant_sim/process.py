@@ -21,8 +21,16 @@ the plant and its road from the options and moves frames and time:
 
 Only classic data frames with the exact 11-bit ID and the DBC's DLC are torque requests. On the
 request IDs, CAN FD, remote and extended-ID frames, and error frames on any ID, are counted per
-kind (summary ``ignored_frames``) and dropped; a request ID's frame of the wrong length goes to
-the inverters, which count it as ``dlc``. Neither paces lockstep.
+kind (summary ``ignored_frames``) and dropped; a request ID's frame whose DLC field is not its
+data length or whose length is not the DBC's is counted by both inverters as ``dlc`` and never
+decoded. Neither paces lockstep.
+
+**Age (realtime only).** A torque request whose bus timestamp (``msg.timestamp``, the broker's
+``time.time()`` as it forwarded the frame) is older than the inverters' ``request_timeout_ms``
+when the plant takes it is counted (summary ``stale_requests``) and not given to the inverters:
+a request that old would have timed out on a real inverter, and frames held back by a stalled
+bus or a stalled plant must not arrive as fresh ones. A timestamp of 0.0 means "none" and is not
+judged; lockstep runs on simulated time, where the wall-clock age means nothing, and never judges.
 
 SIGTERM/SIGINT set a flag: the current step finishes, the record is written (FILE.tmp, then
 renamed), the bus is closed and a one-line JSON summary goes to stdout. Nothing is sent on exit:
@@ -143,7 +151,7 @@ class PlantProcess:
 
     def __init__(self, plant: Plant, bus: Any, opts: PlantOptions, *,
                  clock_ns: Callable[[], int] = time.monotonic_ns, sleep_s: Callable[[float], None] = time.sleep,
-                 codec: Codec | None = None) -> None:
+                 wall_s: Callable[[], float] = time.time, codec: Codec | None = None) -> None:
         import can  # the shell is the only place that needs python-can
 
         self._Message = can.Message
@@ -152,6 +160,7 @@ class PlantProcess:
         self.opts = opts
         self.clock_ns = clock_ns
         self.sleep_s = sleep_s
+        self.wall_s = wall_s  # the bus timestamps' clock (time.time()): a request's age in realtime
         self.codec = codec or Codec()
         self.stop_requested = False
         cfg = plant.cfg
@@ -170,6 +179,9 @@ class PlantProcess:
         self.deadline_misses = 0
         self.lockstep_timeouts = 0
         self.ignored_frames = dict.fromkeys(IGNORED_KINDS, 0)
+        self.stale_requests = 0
+        # realtime only (module docstring: Age); None: not judged
+        self._max_age_s = cfg.inverter.request_timeout_ms * 1e-3 if opts.mode == "realtime" else None
         self.error: str | None = None
         self.frames_sent = 0
         self.frames_received = 0
@@ -234,10 +246,11 @@ class PlantProcess:
     def handle(self, msg: Any) -> bool:
         """Feed one received frame to the inverters it addresses; True if it paces lockstep.
 
-        Only a classic data frame with a request's 11-bit ID goes to the inverters; it paces
-        lockstep only with the DBC's DLC (the inverters count a wrong one as ``dlc``). Other kinds
-        on the request IDs and error frames are counted in ``ignored_frames``; other IDs are
-        other nodes' traffic.
+        Only a classic data frame with a request's 11-bit ID, a DLC field equal to its data
+        length and the DBC's DLC goes to the inverters (a wrong DLC is counted by both as
+        ``dlc``), and in realtime only if it is not older than ``request_timeout_ms`` by its
+        bus timestamp (else counted in ``stale_requests``). Other kinds on the request IDs and
+        error frames are counted in ``ignored_frames``; other IDs are other nodes' traffic.
         """
         kind = self._ignored_kind(msg)
         if kind is not None:
@@ -252,12 +265,18 @@ class PlantProcess:
             return False
         self.frames_received += 1
         data = msg.data
-        d = self.codec.decode(fid, data)
         now = self.plant.now_ns
+        if msg.dlc != len(data) or len(data) != self.req_dlc[fid]:
+            pair[0].reject("dlc", now)
+            pair[1].reject("dlc", now)
+            return False
+        max_age = self._max_age_s
+        if max_age is not None and msg.timestamp and self.wall_s() - msg.timestamp > max_age:
+            self.stale_requests += 1
+            return False
+        d = self.codec.decode(fid, data)
         pair[0].receive(d, now)
         pair[1].receive(d, now)
-        if len(data) != self.req_dlc[fid] or msg.dlc != len(data):
-            return False
         if fid == self.id_req_f:
             self._got_f = True
         else:
@@ -385,7 +404,8 @@ class PlantProcess:
         """The run's one-line summary. Besides counts and timing: ``rejected`` per reason
         (:data:`plant_sim.inverter.REJECT_REASONS`, summed over the inverters),
         ``sender_conflicts`` (episodes per inverter), ``ignored_frames`` (per kind of
-        :data:`IGNORED_KINDS`), ``lockstep_wait_us`` (RB_IMU sent -> both requests in, per step),
+        :data:`IGNORED_KINDS`), ``stale_requests`` (realtime: requests older than
+        ``request_timeout_ms`` by their bus timestamp, not used), ``lockstep_wait_us`` (RB_IMU sent -> both requests in, per step),
         ``error`` (why the run failed, else None) and ``completed`` (ended as asked)."""
         p = self.plant
         return {
@@ -398,6 +418,7 @@ class PlantProcess:
             "lockstep_timeouts": self.lockstep_timeouts,
             "lockstep_wait_us": percentiles(x * 1e-3 for x in self.lockstep_wait_ns), "on_lockstep_timeout": self.opts.on_lockstep_timeout,
             "ignored_frames": dict(self.ignored_frames),
+            "stale_requests": self.stale_requests,
             "sender_conflicts": {i.name: i.conflicts for i in p.inverters},
             "error": self.error,
             "completed": self._completed(),

@@ -219,3 +219,66 @@ def test_the_issues_attack_through_the_shell_is_a_conflict_on_the_bus(tmp_path):
     # the status frames on the bus say so: FAULT with the sender-conflict bit
     sent = [CODEC.decode(fid, d) for fid, d in bus.sent if fid == CODEC.spec("INV_FL_Status").frame_id]
     assert sent[-1].signals["INV_FL_Status_State"] == 4 and sent[-1].signals["INV_FL_Status_Faults"] & (1 << 5)
+
+
+def test_a_request_whose_dlc_field_is_not_the_dbcs_never_reaches_the_inverters():
+    # the review's phase 5: a valid 1500 N m payload of the DBC's length, but the DLC field says
+    # 8; and the DLC field right but the data one byte short or long. Each is counted as dlc by
+    # both inverters of its axle and never decoded (accepted stays 0, no counter is tracked)
+    clock = Clock()
+    proc = make(process.PlantOptions(mode="realtime", seconds=0.1, seed=1), ScriptedBus(clock, lambda n: []), clock)
+    dbc_dlc = CODEC.spec("RB_TorqueReq_F").dlc
+    good = request("F", 1500.0, 1)
+    assert len(good) == dbc_dlc != 8
+    bad = [can.Message(arbitration_id=ID_F, data=good, dlc=8, is_extended_id=False, check=False),
+           can.Message(arbitration_id=ID_F, data=good, dlc=dbc_dlc - 1, is_extended_id=False, check=False),
+           can.Message(arbitration_id=ID_F, data=good + b"\0", is_extended_id=False)]
+    for m in bad:
+        assert proc.handle(m) is False
+    fl, fr, rl, rr = proc.plant.inverters
+    assert [i.rejected["dlc"] for i in proc.plant.inverters] == [3, 3, 0, 0]
+    assert fl.accepted == fr.accepted == 0 and fl.prev_counter is None and not proc._got_f
+    # the same payload with the right DLC field is a request
+    assert proc.handle(can.Message(arbitration_id=ID_F, data=good, is_extended_id=False))
+    assert fl.accepted == fr.accepted == 1
+
+
+class Wall:
+    """Fake time.time() for the age of a bus timestamp."""
+
+    def __init__(self, t_s):
+        self.t_s = t_s
+
+    def __call__(self):
+        return self.t_s
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_a_request_older_than_the_request_timeout_is_not_used_in_realtime(mode):
+    clock, wall = Clock(), Wall(1.7e9)
+    opts = process.PlantOptions(mode=mode, seconds=0.1, seed=1)
+    plant = process.make_plant(opts)
+    proc = process.PlantProcess(plant, ScriptedBus(clock, lambda n: []), opts, clock_ns=clock.now,
+                                sleep_s=lambda s: None, wall_s=wall)
+    timeout_s = plant.cfg.inverter.request_timeout_ms * 1e-3
+    fl = plant.inverters[0]
+
+    def req(counter, age_s, torque_nm=-255.0):
+        ts = 0.0 if age_s is None else wall.t_s - age_s
+        return can.Message(arbitration_id=ID_F, data=request("F", torque_nm, counter), is_extended_id=False,
+                           timestamp=ts)
+
+    # held in a stalled broker for 2 s (the review), and just beyond the timeout (0.5 ms over:
+    # the check is strict, floats of this size resolve ~1e-7 s)
+    old = [req(1, 2.0), req(2, timeout_s + 5e-4)]
+    used = [proc.handle(m) for m in old]
+    if mode == "realtime":
+        assert used == [False, False] and proc.stale_requests == 2 and fl.accepted == 0
+        assert fl.prev_counter is None  # never reached the inverter's checks either
+    else:  # simulated time: the wall-clock age means nothing
+        assert used == [True, True] and proc.stale_requests == 0 and fl.accepted == 2
+    # fresh enough (just inside the timeout), and no timestamp at all (0.0: not judged)
+    n0 = fl.accepted
+    assert proc.handle(req(3, timeout_s - 5e-4)) and proc.handle(req(4, None))
+    assert fl.accepted == n0 + 2
+    assert proc.summary()["stale_requests"] == proc.stale_requests
