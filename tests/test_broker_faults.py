@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import time
-from types import SimpleNamespace
+import socket
 
 import can
 import pytest
@@ -21,7 +21,7 @@ import zmq
 from can import BusState
 
 from rideblend.bus import wait_stop_signal
-from rideblend_vbus import HEARTBEAT_PERIOD_S, RideblendBus, start_broker
+from rideblend_vbus import HEARTBEAT_PERIOD_S, MAX_FRAME_AGE_S, RideblendBus, start_broker
 from rideblend_vbus.channel import endpoint
 from rideblend_vbus.framing import encode_frame, restamp, decode_frame
 from vbus_support import BrokerProcess
@@ -45,13 +45,19 @@ def _wait_state(bus: RideblendBus, state: BusState, timeout_s: float) -> float:
 # ------------------------------------------------------------------ unit
 
 
-def test_garbage_siginfo_after_sigcont_is_a_timeout_not_a_signal():
-    """sigtimedwait hands back an uninitialised siginfo after SIGSTOP/SIGCONT: it must not end the bus."""
-    answers = iter([SimpleNamespace(si_signo=978715968), None, SimpleNamespace(si_signo=signal.SIGTERM)])
-    assert wait_stop_signal(lambda: True, wait=lambda sigs, t: next(answers)) == signal.SIGTERM
-    # a dead broker thread ends the wait with None, whatever garbage came before
-    answers = iter([SimpleNamespace(si_signo=12345)])
-    assert wait_stop_signal(lambda: False, wait=lambda sigs, t: next(answers)) is None
+def test_only_a_stop_signal_from_the_wakeup_fd_ends_the_wait():
+    """The wait reads the numbers of the signals that really came (signal.set_wakeup_fd): other
+    signals (SIGCONT after a SIGSTOP, SIGCHLD) neither end it nor hide a stop signal after them."""
+    r, w = socket.socketpair()
+    with r, w:
+        r.setblocking(False)
+        w.send(bytes([signal.SIGCONT, signal.SIGCHLD, signal.SIGTERM]))
+        assert wait_stop_signal(lambda: True, r, poll_s=0.0) == signal.SIGTERM
+        # a dead broker thread ends the wait with None, whatever other signals came before
+        w.send(bytes([signal.SIGCONT]))
+        polls = []
+        assert wait_stop_signal(lambda: polls.append(1) or len(polls) < 3, r, poll_s=0.0) is None
+        assert len(polls) == 3  # nothing to read -> alive() asked each poll, until it is false
 
 
 def test_restamp_replaces_only_the_time():
@@ -63,8 +69,9 @@ def test_restamp_replaces_only_the_time():
 
 
 def test_broker_stamps_frames_with_its_own_time_whatever_the_sender_clock():
-    """A sender whose clock is off by +-100 s: receivers see the broker's time, in order."""
-    with start_broker(port=0) as b, RideblendBus(b.channel) as rx:
+    """A sender whose clock is off by +-100 s: receivers see the broker's time, in order (the
+    stale-frame bound off: a clock 100 s behind is otherwise stale, next test)."""
+    with start_broker(port=0, max_frame_age_s=None) as b, RideblendBus(b.channel) as rx:
         ctx = zmq.Context.instance()
         pub = ctx.socket(zmq.PUB)
         pub.setsockopt(zmq.LINGER, 0)
@@ -91,6 +98,38 @@ def test_broker_stamps_frames_with_its_own_time_whatever_the_sender_clock():
         # the broker's time.time() lies between the test's reads of it (±100 s would be far outside)
         assert all(t_before <= t <= t_after for t in stamps)
         assert b.frames_forwarded >= len(got)
+
+
+def test_broker_drops_frames_older_than_the_bound_by_their_sender_time():
+    """Sender time 0.5 s behind the broker's clock (5x the bound): dropped and counted; 50 ms
+    behind (half the bound: the sender-to-broker latency under load is a few ms) and 100 s
+    ahead: forwarded, restamped with the broker's time."""
+    assert MAX_FRAME_AGE_S == pytest.approx(0.1)
+    with start_broker(port=0) as b, RideblendBus(b.channel) as rx:
+        ctx = zmq.Context.instance()
+        pub = ctx.socket(zmq.PUB)
+        pub.setsockopt(zmq.LINGER, 0)
+        pub.connect(endpoint(b.host, b.port))
+        try:
+            deadline = time.monotonic() + REPORT_WITHIN_S
+            got = []
+            k = 0
+            while len(got) < 20 and time.monotonic() < deadline:  # PUB joins late: resend until heard
+                for age_s, arb in ((0.5, 0x1AA), (0.05, 0x100), (-100.0, 0x101)):
+                    pub.send(encode_frame(can.Message(arbitration_id=arb, data=bytes([k % 256]), is_extended_id=False),
+                                          b"F" * 8, time.time() - age_s))
+                k += 1
+                m = rx.recv(0.01)
+                while m is not None:
+                    got.append(m)
+                    m = rx.recv(0.0)
+        finally:
+            pub.close(0)
+        assert len(got) >= 20 and {m.arbitration_id for m in got} == {0x100, 0x101}
+        assert b.frames_dropped_stale >= len(got) // 2 and b.frames_dropped_stale <= k
+        assert all(abs(m.timestamp - time.time()) < REPORT_WITHIN_S for m in got)
+    with pytest.raises(ValueError, match="max_frame_age_s"):
+        start_broker(port=0, max_frame_age_s=0.0)
 
 
 # ------------------------------------------------------------------ multi-process
@@ -186,6 +225,36 @@ def test_broker_survives_sigstop_sigcont_and_buses_report_its_silence(caplog):
         lost = [r for r in caplog.records if "no heartbeat" in r.getMessage()]
         assert len(lost) == 1  # one warning for the whole silence, not one per receive call
     assert b._proc.returncode == 0  # and it still stops cleanly on SIGTERM
+
+
+@pytest.mark.hil
+def test_frames_held_by_a_stopped_broker_are_dropped_not_restamped_fresh():
+    """The review: frames sent while `rideblend bus` is SIGSTOPped for 2 s wait in the sockets;
+    after SIGCONT the broker drops them (2 s > MAX_FRAME_AGE_S by their sender time) instead of
+    forwarding them stamped as new. Frames sent after SIGCONT go through."""
+    with BrokerProcess(port=0) as b, RideblendBus(b.channel) as x, RideblendBus(b.channel) as y:
+        os.kill(b._proc.pid, signal.SIGSTOP)
+        try:
+            for k in range(5):
+                x.send(can.Message(arbitration_id=0x0B0, data=bytes([k]), is_extended_id=False))
+            time.sleep(2.0)  # the review's stop
+        finally:
+            os.kill(b._proc.pid, signal.SIGCONT)
+        _wait_state(y, BusState.ACTIVE, REPORT_WITHIN_S)
+        x.send(can.Message(arbitration_id=0x0C0, data=b"\x07", is_extended_id=False))
+        got = []
+        deadline = time.monotonic() + REPORT_WITHIN_S
+        while time.monotonic() < deadline and not any(m.arbitration_id == 0x0C0 for m in got):
+            m = y.recv(0.1)
+            if m is not None:
+                got.append(m)
+        assert [m.arbitration_id for m in got] == [0x0C0]  # none of the five held ones
+        x.shutdown()
+        y.shutdown()
+        b._proc.terminate()  # read its stderr before the handle closes it
+        assert b._proc.wait(REPORT_WITHIN_S) == 0
+        err = b._proc.stderr.read()
+        assert "5 stale frames dropped" in err, err
 
 
 @pytest.mark.hil

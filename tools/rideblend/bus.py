@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import select
 import signal
+import socket
 
 import rideblend_vbus as vbus
 
@@ -16,44 +19,76 @@ log = logging.getLogger(__name__)
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
-def wait_stop_signal(alive, poll_s: float = 1.0, wait=signal.sigtimedwait) -> int | None:
-    """Block until a stop signal (SIGINT/SIGTERM, blocked by the caller) arrives and return its number,
-    or None as soon as ``alive()`` is false (checked every *poll_s*; a signal wakes it at once).
+def wait_stop_signal(alive, wake: socket.socket, poll_s: float = 1.0) -> int | None:
+    """Block until a stop signal (SIGINT/SIGTERM) arrives and return its number, or None as soon
+    as ``alive()`` is false (checked every *poll_s*; a signal wakes it at once).
 
-    ``sigtimedwait`` may return a siginfo that names no signal we asked for: after SIGSTOP/SIGCONT
-    Python retries the interrupted call and, when the timeout has meanwhile run out, hands back an
-    uninitialised siginfo (a random si_signo). Only a signal of the set counts; anything else is
-    a timeout. *wait* is ``signal.sigtimedwait`` (a parameter for tests).
+    *wake* is the reading end of the socket pair given to :func:`signal.set_wakeup_fd`: Python's
+    C-level handler writes the number of each signal there, so the number read is the signal that
+    really came (``sigtimedwait``, used before, could hand back an uninitialised siginfo after
+    SIGSTOP/SIGCONT); ``select`` retries by itself when a signal interrupts it. Numbers of other
+    signals are ignored.
     """
     while True:
-        info = wait(_STOP_SIGNALS, poll_s)
-        if info is not None and info.si_signo in _STOP_SIGNALS:
-            return info.si_signo
-        if not alive():
+        readable, _, _ = select.select([wake], [], [], poll_s)
+        if readable:
+            try:
+                data = wake.recv(64)
+            except BlockingIOError:
+                data = b""
+            for signo in data:
+                if signo in _STOP_SIGNALS:
+                    return signo
+        elif not alive():
             return None
 
 
+def _ignore(signo: int, frame: object) -> None:
+    """The Python-level handler: nothing to do here, the wakeup fd carries the signal."""
+
+
 def run(args: argparse.Namespace) -> int:
-    # Block the stop signals before the broker thread starts (threads inherit the mask),
-    # so they are taken synchronously by sigtimedwait below, never inside the proxy.
+    max_age_ms = args.max_frame_age_ms
+    if not (math.isfinite(max_age_ms) and max_age_ms >= 0):
+        raise ValueError(f"--max-frame-age-ms: must be >= 0 (0: never drop), got {max_age_ms!r}")
+    # Block the stop signals while the broker thread starts (threads inherit the mask), so they
+    # are only ever delivered to this thread, never inside the proxy's poll.
     old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    wake_r, wake_w = socket.socketpair()
+    old_handlers = {}
+    old_fd = None
     try:
-        broker = vbus.Broker(args.host, args.port, allow_remote=args.allow_remote).start()
+        for sock in (wake_r, wake_w):
+            sock.setblocking(False)
+        broker = vbus.Broker(args.host, args.port, allow_remote=args.allow_remote,
+                             max_frame_age_s=max_age_ms * 1e-3 if max_age_ms > 0 else None).start()
         try:
+            old_fd = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
+            for s in _STOP_SIGNALS:
+                old_handlers[s] = signal.signal(s, _ignore)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # pending ones arrive now
             print(
                 f"rideblend bus: channel {broker.channel} "
                 f"(buses publish to {broker.pub_endpoint}, subscribe at {broker.sub_endpoint}); Ctrl-C stops",
                 flush=True,
             )
-            signo = wait_stop_signal(lambda: broker.alive)
+            signo = wait_stop_signal(lambda: broker.alive, wake_r)
             if signo is None:
                 raise RuntimeError(f"rideblend bus broker on {broker.channel} stopped unexpectedly")
             log.info("rideblend bus: %s received, stopping", signal.Signals(signo).name)
         finally:
             broker.close()
+            if broker.frames_dropped_stale:
+                log.warning("rideblend bus: %d stale frames dropped", broker.frames_dropped_stale)
         print("rideblend bus: stopped", flush=True)
         return 0
     finally:
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+        if old_fd is not None:
+            signal.set_wakeup_fd(old_fd)
+        wake_r.close()
+        wake_w.close()
         signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
 
 
@@ -70,6 +105,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=vbus.DEFAULT_PORT,
                    help=f"publish port; PORT+1 is the subscribe port; 0 picks a free pair (default {vbus.DEFAULT_PORT})")
     p.add_argument("--allow-remote", action="store_true", help="allow binding a non-loopback address (exposes the bus)")
+    p.add_argument("--max-frame-age-ms", type=float, default=vbus.MAX_FRAME_AGE_S * 1e3,
+                   help=("drop frames older than this by their sender's clock (default %(default)g; 0: never). "
+                         "With --allow-remote the machines' clocks must agree to well within it"))
     p.set_defaults(func=run)
 
 

@@ -5,7 +5,8 @@ There is no SocketCAN in this kernel, so the team's HIL runs on a ZeroMQ broker 
 * the **broker** (``rideblend bus`` or :func:`start_broker`, :mod:`rideblend_vbus.broker`) is a
   ZeroMQ XSUB/XPUB forwarder bound to 127.0.0.1 by default and to loopback only unless
   ``allow_remote``; it stamps every frame with its own clock as it forwards it (the broker is the
-  wire: every log is in time order) and sends a heartbeat, so buses notice a dead broker;
+  wire: every log is in time order), drops frames older than :data:`MAX_FRAME_AGE_S` by their
+  sender's clock, and sends a heartbeat, so buses notice a dead broker;
 * every **bus** (:class:`RideblendBus`, :mod:`rideblend_vbus.interface`, an ordinary python-can
   interface) publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame
   any bus sends reaches every bus, in the broker's one order, like on a real CAN wire; its
@@ -28,7 +29,7 @@ and imports nothing of the rest of rideblend.
 """
 from __future__ import annotations
 
-from .broker import HEARTBEAT_PERIOD_S, Broker, BrokerBindError, start_broker
+from .broker import HEARTBEAT_PERIOD_S, MAX_FRAME_AGE_S, Broker, BrokerBindError, start_broker
 from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, NonLoopbackHostError, parse_channel
 from .framing import DecodedFrame, decode_frame, encode_frame
 from .interface import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_FLUSH_TIMEOUT_S, DEFAULT_SILENCE_TIMEOUT_S, RideblendBus
@@ -42,6 +43,7 @@ __all__ = [
     "DEFAULT_SILENCE_TIMEOUT_S",
     "HEARTBEAT_PERIOD_S",
     "HWM_MSGS",
+    "MAX_FRAME_AGE_S",
     "Broker",
     "BrokerBindError",
     "DecodedFrame",

@@ -10,7 +10,15 @@ XSUB, as ``zmq.proxy`` would, and in addition
   a time, so, as on a real bus that serialises frames, every log is in time order whatever the
   senders' clocks or the order their frames arrived in;
 * sends a **heartbeat** every :data:`HEARTBEAT_PERIOD_S`, so a bus notices a dead or stopped
-  broker (:attr:`rideblend_vbus.RideblendBus.state`).
+  broker (:attr:`rideblend_vbus.RideblendBus.state`);
+* **drops stale frames**: a CAN frame whose sender time (the header's time field as the sender
+  wrote it, before the broker restamps it) is more than ``max_frame_age_s`` (default
+  :data:`MAX_FRAME_AGE_S`) behind the broker's ``time.time()`` is not forwarded but counted
+  (:attr:`Broker.frames_dropped_stale`). Frames held while the broker was stopped (SIGSTOP), or
+  queued behind a flood, would otherwise leave it restamped as fresh. The sender's clock and the
+  broker's are the same on loopback; with ``allow_remote`` they are two machines' clocks, which
+  must agree to well within the bound (NTP: milliseconds): a sender whose clock is behind by more
+  than it loses every frame (counted, and logged), one ahead is never judged stale.
 
 Both ports bind loopback only unless ``allow_remote``. ``rideblend bus`` runs one in the
 foreground; :func:`start_broker` starts one in a thread of the calling process.
@@ -25,9 +33,9 @@ import time
 import zmq
 
 from .channel import DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, check_port, endpoint, normalise_host
-from .framing import encode_heartbeat, is_kind_frame, restamp
+from .framing import encode_heartbeat, is_kind_frame, restamp, time_of
 
-__all__ = ["HEARTBEAT_PERIOD_S", "Broker", "BrokerBindError", "start_broker"]
+__all__ = ["HEARTBEAT_PERIOD_S", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +45,13 @@ HEARTBEAT_PERIOD_S = 0.2
 #: Messages forwarded per wake-up at most, so subscriptions and the heartbeat are never starved
 #: by a flood on the publish side.
 _BATCH = 256
+#: Oldest sender time [s] a frame may have when the broker forwards it: 100 ms, the longest
+#: receive timeout any node on the bus has (the controller's and the inverters' request, IMU and
+#: status timeouts are 10..100 ms): a frame older than that is one every receiver would already
+#: have given up waiting for, so forwarding it can only make a dead or stalled sender look alive.
+#: Well above the one-way latency under load (a few ms; HIL p99 below 10 ms beside two CPU-bound
+#: processes), so a live sender never loses a frame to it.
+MAX_FRAME_AGE_S = 0.1
 _TERMINATE = b"TERMINATE"
 
 
@@ -49,11 +64,19 @@ class Broker:
 
     ``port=0`` picks a free adjacent pair (publish N, subscribe N+1). Use :meth:`start` /
     :meth:`close`, or ``with Broker(...) as b:``. :attr:`channel` is the channel string.
+    ``max_frame_age_s``: frames older than this by their sender time are dropped (module
+    docstring; > 0, finite; None: never). ``clock_s``: the broker's ``time.time()`` (for tests).
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False) -> None:
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
+                 max_frame_age_s: float | None = MAX_FRAME_AGE_S, clock_s=time.time) -> None:
+        if max_frame_age_s is not None and not (isinstance(max_frame_age_s, (int, float))
+                                                and 0 < max_frame_age_s < float("inf")):
+            raise ValueError(f"max_frame_age_s: must be a finite number of seconds > 0 (or None), got {max_frame_age_s!r}")
         self.host = normalise_host(host, allow_remote)
         self.port = check_port(port, allow_zero=True)
+        self.max_frame_age_s = max_frame_age_s
+        self._clock_s = clock_s
         self._ctx: zmq.Context | None = None
         self._thread: threading.Thread | None = None
         self._control_ep = f"inproc://rideblend-broker-{os.urandom(6).hex()}"
@@ -61,6 +84,9 @@ class Broker:
         self._id = os.urandom(8)
         #: frames forwarded so far (CAN frames only, not probes or subscriptions)
         self.frames_forwarded = 0
+        #: CAN frames not forwarded because their sender time was older than max_frame_age_s
+        self.frames_dropped_stale = 0
+        self._last_stale_log_s = -1e9
 
     @property
     def channel(self) -> str:
@@ -164,10 +190,12 @@ class Broker:
         period_ns = round(HEARTBEAT_PERIOD_S * 1e9)
         next_beat_ns = time.monotonic_ns()
         last_stamp = 0.0
+        clock_s = self._clock_s
+        max_age = self.max_frame_age_s
         while True:
             now_ns = time.monotonic_ns()
             if now_ns >= next_beat_ns:
-                xpub.send(encode_heartbeat(self._id, max(time.time(), last_stamp)), zmq.NOBLOCK)
+                xpub.send(encode_heartbeat(self._id, max(clock_s(), last_stamp)), zmq.NOBLOCK)
                 # a deadline already past (the process was stopped) is skipped, not caught up
                 next_beat_ns += period_ns * max(1, (now_ns - next_beat_ns) // period_ns + 1)
             wait_ms = max(0, (next_beat_ns - now_ns + 999_999) // 1_000_000)
@@ -187,10 +215,22 @@ class Broker:
                     except zmq.Again:
                         break
                     if is_kind_frame(raw):
-                        last_stamp = max(time.time(), last_stamp)
+                        now_s = clock_s()
+                        if max_age is not None and now_s - time_of(raw) > max_age:
+                            self._stale(now_s - time_of(raw))
+                            continue
+                        last_stamp = max(now_s, last_stamp)
                         raw = restamp(raw, last_stamp)
                         self.frames_forwarded += 1
                     xpub.send(raw, zmq.NOBLOCK)
+
+    def _stale(self, age_s: float) -> None:
+        self.frames_dropped_stale += 1
+        now = time.monotonic()
+        if now - self._last_stale_log_s > 1.0:  # rate-limited: a backlog must not flood the log
+            self._last_stale_log_s = now
+            log.warning("rideblend bus broker on %s: dropped a frame %.0f ms old by its sender's time (bound %.0f ms; "
+                        "%d so far)", self.channel, age_s * 1e3, self.max_frame_age_s * 1e3, self.frames_dropped_stale)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop the proxy and release both ports."""
@@ -216,8 +256,9 @@ class Broker:
         self.close()
 
 
-def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False) -> Broker:
+def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
+                 max_frame_age_s: float | None = MAX_FRAME_AGE_S) -> Broker:
     """Start a broker in a background thread; returns the started :class:`Broker` (``.channel``,
     ``.port``, ``.close()``, usable as a context manager). ``port=0``: any free pair.
     """
-    return Broker(host, port, allow_remote=allow_remote).start()
+    return Broker(host, port, allow_remote=allow_remote, max_frame_age_s=max_frame_age_s).start()

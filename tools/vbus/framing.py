@@ -1,35 +1,50 @@
 """The transport framing: how one CAN frame (or a probe) travels between a bus and the broker.
 
-A transport frame is a fixed little-endian header — magic, kind, sender id (8 bytes), flags,
-dlc, arbitration id, a ``time.time()`` — followed by the CAN data bytes. Three kinds:
+A transport frame is a fixed little-endian header — magic, kind, sender id (8 bytes), sequence
+number and echo tag (8 bytes each), flags, dlc, arbitration id, a ``time.time()`` — followed by
+the CAN data bytes. Three kinds:
 :data:`KIND_FRAME` carries a CAN message; :data:`KIND_PROBE` (a hello or flush marker) carries an
 8-byte nonce and matters only to the bus that sent it; :data:`KIND_HEARTBEAT` is the broker's
 "I am alive", sent to every bus. The time field is the sender's when a bus encodes a frame and
 the broker's once the broker has forwarded it (:func:`restamp`): the broker is the wire, so its
 time is when the frame was on the bus. The header layout (``struct``) lives in this module only.
 
+**Echo tag.** The sender id is not authenticated: anyone on the broker can read it off the wire
+and send with it. So a bus marks each frame it sends with a sequence number and a tag, a keyed
+hash of that number (:func:`echo_tag`, key known only to that bus), and takes a frame with its
+own id for its own echo only if the tag is right and the number is one it sent and has not seen
+come back yet (:class:`rideblend_vbus.interface.RideblendBus`). Version 2 of the framing
+(magic 0xB2); a version-1 frame is malformed to a version-2 bus.
+
 This is *not* a CAN payload: CAN payloads are still built from the DBC by signal name elsewhere.
 """
 from __future__ import annotations
 
+import hashlib
 import struct
 from dataclasses import dataclass
 
 from can import Message
 
 __all__ = [
-    "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "DecodedFrame", "decode_frame", "encode_frame", "encode_heartbeat",
-    "encode_probe", "is_frame_from", "is_kind_frame", "restamp", "time_of",
+    "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "NO_TAG", "DecodedFrame", "decode_frame", "echo_of", "echo_tag",
+    "encode_frame", "encode_heartbeat", "encode_probe", "is_frame_from", "is_kind_frame", "restamp", "time_of",
 ]
 
-# Transport header (little-endian): magic, kind, sender id (8 bytes), flags, dlc,
-# arbitration id, time.time() (sender's, then the broker's); the CAN data bytes follow.
-_HEADER = struct.Struct("<BB8sBBId")
+# Transport header (little-endian): magic, kind, sender id (8 bytes), sequence number, echo tag
+# (8 bytes), flags, dlc, arbitration id, time.time() (sender's, then the broker's); the CAN data
+# bytes follow.
+_HEADER = struct.Struct("<BB8sQ8sBBId")
 _TIME = struct.Struct("<d")
 _TIME_OFFSET = _HEADER.size - _TIME.size  # the time field ends the header
-_MAGIC = 0xB1  # version 1 of this framing
+_MAGIC = 0xB2  # version 2 of this framing (1 had no sequence number and tag)
 #: where the sender id sits in a transport frame (after magic and kind)
 _SENDER = slice(2, 10)
+#: sequence number and tag, right after the sender id
+_ECHO = struct.Struct("<Q8s")
+_ECHO_OFFSET = 10
+#: The tag of a frame that claims no echo (probes, heartbeats, tools that never check echoes).
+NO_TAG = bytes(8)
 #: Kind of a transport frame that carries a CAN message.
 KIND_FRAME = 0
 #: Kind of a hello / flush marker: data = 8-byte nonce, seen only by its sender.
@@ -41,8 +56,20 @@ _MAX_ID_EXT = 0x1FFFFFFF
 _MAX_ID_STD = 0x7FF
 
 
-def encode_frame(msg: Message, sender_id: bytes, sent_time_s: float) -> bytes:
-    """Serialise *msg* for the transport; raises ValueError for a frame no CAN bus could carry."""
+def echo_tag(key: bytes, seq: int) -> bytes:
+    """The 8-byte tag of sequence number *seq* under *key*: keyed BLAKE2b, so a node that sees
+    tags on the wire cannot make the tag of another number."""
+    return hashlib.blake2b(seq.to_bytes(8, "little"), key=key, digest_size=8).digest()
+
+
+def echo_of(raw: bytes) -> tuple[int, bytes]:
+    """(sequence number, tag) of a transport frame (its header must be complete)."""
+    return _ECHO.unpack_from(raw, _ECHO_OFFSET)
+
+
+def encode_frame(msg: Message, sender_id: bytes, sent_time_s: float, seq: int = 0, tag: bytes = NO_TAG) -> bytes:
+    """Serialise *msg* for the transport (*seq*, *tag*: the sender's echo mark, module docstring);
+    raises ValueError for a frame no CAN bus could carry."""
     data = bytes(msg.data or b"")
     max_len = 64 if msg.is_fd else 8
     if len(data) > max_len:
@@ -61,17 +88,17 @@ def encode_frame(msg: Message, sender_id: bytes, sent_time_s: float) -> bytes:
         | (_F_BRS if msg.bitrate_switch else 0)
         | (_F_ESI if msg.error_state_indicator else 0)
     )
-    return _HEADER.pack(_MAGIC, KIND_FRAME, sender_id, flags, dlc, msg.arbitration_id, sent_time_s) + data
+    return _HEADER.pack(_MAGIC, KIND_FRAME, sender_id, seq, tag, flags, dlc, msg.arbitration_id, sent_time_s) + data
 
 
 def encode_probe(sender_id: bytes, nonce: bytes, sent_time_s: float) -> bytes:
     """A probe (hello / flush marker) from *sender_id* carrying *nonce*."""
-    return _HEADER.pack(_MAGIC, KIND_PROBE, sender_id, 0, 0, 0, sent_time_s) + nonce
+    return _HEADER.pack(_MAGIC, KIND_PROBE, sender_id, 0, NO_TAG, 0, 0, 0, sent_time_s) + nonce
 
 
 def encode_heartbeat(broker_id: bytes, sent_time_s: float) -> bytes:
     """The broker's heartbeat, stamped with its ``time.time()``."""
-    return _HEADER.pack(_MAGIC, KIND_HEARTBEAT, broker_id, 0, 0, 0, sent_time_s)
+    return _HEADER.pack(_MAGIC, KIND_HEARTBEAT, broker_id, 0, NO_TAG, 0, 0, 0, sent_time_s)
 
 
 def is_kind_frame(raw: bytes) -> bool:
@@ -90,7 +117,8 @@ def time_of(raw: bytes) -> float:
 
 
 def is_frame_from(raw: bytes, sender_id: bytes) -> bool:
-    """True if *raw* is a CAN-message frame sent by *sender_id*, read off the header without decoding."""
+    """True if *raw* is a CAN-message frame that claims *sender_id*, read off the header without
+    decoding (a claim only: the echo tag tells whether that sender really sent it)."""
     return len(raw) >= _HEADER.size and raw[_SENDER] == sender_id and raw[1] == KIND_FRAME
 
 
@@ -107,10 +135,11 @@ class DecodedFrame:
 
 
 def decode_frame(raw: bytes, *, receive_time_s: float, channel: str, own_id: bytes) -> DecodedFrame:
-    """Parse one transport frame; raises ValueError on a malformed one."""
+    """Parse one transport frame; raises ValueError on a malformed one. ``is_rx`` is False for a
+    frame that claims *own_id*; the bus sets it True again for one whose echo tag is not its own."""
     if len(raw) < _HEADER.size:
         raise ValueError(f"transport frame too short ({len(raw)} bytes)")
-    magic, kind, sender, flags, dlc, arb_id, sent = _HEADER.unpack_from(raw)
+    magic, kind, sender, _seq, _tag, flags, dlc, arb_id, sent = _HEADER.unpack_from(raw)
     if magic != _MAGIC:
         raise ValueError(f"transport frame: bad magic 0x{magic:02X}")
     payload = raw[_HEADER.size:]

@@ -14,6 +14,17 @@ the broker. While the broker is silent (no heartbeat, no frame) for longer than 
 ``silence_timeout`` the bus logs one warning and its :attr:`RideblendBus.state` is ERROR; when a
 broker is heard again on the same channel (ZeroMQ reconnects by itself) it is ACTIVE again. The
 frames themselves are encoded by :mod:`rideblend_vbus.framing`.
+
+**Own echoes.** Every frame a bus sends comes back to it through the broker. The sender id in
+the header is only a claim (any node can read it off the wire and send with it), so a bus takes
+a frame with its id for its own echo only if its sequence number is one it sent and has not yet
+seen back, and its echo tag is that number's keyed hash under the bus's secret key
+(:func:`rideblend_vbus.framing.echo_tag`). One sender's frames pass the broker in order, so the
+echoes come back in sequence order: a lost echo (a receive queue full) just leaves a gap, and a
+later genuine echo is still recognised (no search, no ring: one "last echoed" number). A replay
+of an echo already seen, a guessed number or a wrong tag is a foreign frame: it is delivered as
+received (``is_rx=True``) even though it carries this bus's id, and counted in
+:attr:`RideblendBus.frames_with_own_id_not_sent`.
 """
 from __future__ import annotations
 
@@ -32,7 +43,8 @@ from can import BusABC, BusState, CanInitializationError, CanOperationError, Mes
 from can.bus import CanProtocol
 
 from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, endpoint, parse_channel
-from .framing import KIND_FRAME, KIND_PROBE, DecodedFrame, decode_frame, encode_frame, encode_probe, is_frame_from, time_of
+from .framing import (KIND_FRAME, KIND_PROBE, DecodedFrame, decode_frame, echo_of, echo_tag, encode_frame, encode_probe,
+                      is_frame_from, time_of)
 
 __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_SILENCE_TIMEOUT_S", "RideblendBus"]
 
@@ -71,7 +83,9 @@ class RideblendBus(BusABC):
         the frame was taken off the socket.
 
     The bus time of the latest received frame is also kept in :attr:`last_sent_time_s`
-    (one-way latency: broker to this receiver).
+    (one-way latency: broker to this receiver). :attr:`frames_with_own_id_not_sent` counts the
+    frames that claimed this bus's id but were not its own echoes (module docstring: delivered
+    as received).
     ``send`` is thread-safe (periodic tasks may send concurrently); receive from one thread.
     """
 
@@ -100,6 +114,12 @@ class RideblendBus(BusABC):
         self.channel_info = f"rideblend bus {self.channel} (pub {endpoint(host, port)}, sub {endpoint(host, port + 1)})"
         self._receive_own = bool(receive_own_messages)
         self._id = os.urandom(8)
+        self._echo_key = os.urandom(16)  # secret: the echo tags of our frames (module docstring)
+        self._next_seq = 0  # sequence number of the next frame we send (under _send_lock)
+        self._echoed_seq = -1  # the last of our frames seen back through the broker
+        #: frames that claimed this bus's sender id but that it did not send (delivered, is_rx=True)
+        self.frames_with_own_id_not_sent = 0
+        self._last_forged_log_s = -1e9
         self._pending: collections.deque[Message] = collections.deque()
         self._send_lock = threading.Lock()
         self._recv_lock = threading.RLock()
@@ -164,14 +184,12 @@ class RideblendBus(BusABC):
                         raw = self._sub.recv(zmq.NOBLOCK)
                     except zmq.Again:
                         break
-                    frame = self._heard(raw)
-                    if frame is None:
-                        continue
-                    if frame.kind == KIND_PROBE:
+                    frame, msg = self._take(raw)
+                    if msg is not None:
+                        self._pending.append(msg)
+                    elif frame is not None and frame.kind == KIND_PROBE:
                         if frame.sender_id == self._id and frame.nonce == nonce:
                             return True
-                    elif (msg := self._message_of(frame)) is not None:
-                        self._pending.append(msg)
 
     def _decode(self, raw: bytes) -> DecodedFrame | None:
         try:
@@ -184,8 +202,40 @@ class RideblendBus(BusABC):
                 log.warning("%s: dropped malformed transport frame (%s); %d so far", self.channel, exc, self._bad_frames)
             return None
 
-    def _wanted(self, frame: DecodedFrame) -> bool:
-        return self._receive_own or frame.sender_id != self._id
+    def _own_echo(self, raw: bytes) -> bool:
+        """True if *raw* (a frame that claims our id) is one we sent and have not seen back yet:
+        its sequence number is after the last echo and before the next one we send, its tag is
+        that number's (module docstring). Earlier numbers are lost echoes, never asked for again."""
+        seq, tag = echo_of(raw)
+        if self._echoed_seq < seq < self._next_seq and tag == echo_tag(self._echo_key, seq):
+            self._echoed_seq = seq
+            return True
+        return False
+
+    def _not_sent(self) -> None:
+        self.frames_with_own_id_not_sent += 1
+        now = time.monotonic()
+        if now - self._last_forged_log_s > 1.0:  # rate-limited: a flood must not flood the log
+            self._last_forged_log_s = now
+            log.warning("%s: received a frame with this bus's sender id that it did not send (delivered as "
+                        "received); %d so far", self.channel, self.frames_with_own_id_not_sent)
+
+    def _take(self, raw: bytes) -> tuple[DecodedFrame | None, Message | None]:
+        """One message off the socket: (the decoded frame or None, the CAN message this bus's
+        user gets or None). Our own echo is dropped before decoding unless receive_own_messages
+        (then ``is_rx=False``); a frame with our id that we did not send is delivered, ``is_rx=True``."""
+        claims_own = is_frame_from(raw, self._id)
+        own = claims_own and self._own_echo(raw)
+        if own and not self._receive_own:
+            self._note_heard(time_of(raw))  # our own frame back: the broker is alive; nothing to decode
+            return None, None
+        frame = self._heard(raw)
+        if frame is None or frame.kind != KIND_FRAME or frame.message is None:
+            return frame, None
+        if claims_own and not own:
+            self._not_sent()
+        frame.message.is_rx = not own
+        return frame, self._message_of(frame)
 
     def _note_heard(self, stamp_s: float | None) -> None:
         """The broker spoke: it was alive when it stamped the message (*stamp_s*, its time.time()).
@@ -206,10 +256,9 @@ class RideblendBus(BusABC):
         self._note_heard(None if frame is None else frame.sent_time_s)
         return frame
 
-    def _message_of(self, frame: DecodedFrame) -> Message | None:
-        """The CAN message this bus's user gets from *frame*, or None (not a frame, or our own)."""
-        if frame.kind != KIND_FRAME or frame.message is None or not self._wanted(frame):
-            return None
+    def _message_of(self, frame: DecodedFrame) -> Message:
+        """The CAN message this bus's user gets from *frame* (a CAN-message frame it wants)."""
+        assert frame.message is not None
         self.last_sent_time_s = frame.sent_time_s
         if self._bus_timestamps:
             frame.message.timestamp = frame.sent_time_s
@@ -231,11 +280,8 @@ class RideblendBus(BusABC):
                 raw = self._sub.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            if not self._receive_own and is_frame_from(raw, self._id):
-                self._note_heard(time_of(raw))  # our own frame back: the broker is alive; nothing to decode
-                continue
-            frame = self._heard(raw)
-            if frame is not None and (msg := self._message_of(frame)) is not None:
+            msg = self._take(raw)[1]
+            if msg is not None:
                 self._pending.append(msg)
 
     # -- python-can API
@@ -244,8 +290,10 @@ class RideblendBus(BusABC):
         """Publish *msg* to every bus on the broker (never blocks: queues up to HWM_MSGS)."""
         if self._is_shutdown:
             raise CanOperationError(f"{self.channel}: bus is shut down")
-        raw = encode_frame(msg, self._id, time.time())
-        with self._send_lock:
+        with self._send_lock:  # numbers in the order the frames go out (their echoes come back so)
+            seq = self._next_seq
+            raw = encode_frame(msg, self._id, time.time(), seq, echo_tag(self._echo_key, seq))
+            self._next_seq = seq + 1
             try:
                 self._pub.send(raw, zmq.NOBLOCK)
             except zmq.Again:
@@ -281,11 +329,8 @@ class RideblendBus(BusABC):
                         self._check_silence()
                         return None, False
                     continue
-                if not self._receive_own and is_frame_from(raw, self._id):
-                    self._note_heard(time_of(raw))  # our own frame back: the broker is alive; drop it before building a Message
-                    continue
-                frame = self._heard(raw)
-                if frame is not None and (msg := self._message_of(frame)) is not None:
+                msg = self._take(raw)[1]
+                if msg is not None:
                     return msg, False
 
     def flush_tx_buffer(self, timeout: float = DEFAULT_FLUSH_TIMEOUT_S) -> None:
