@@ -271,10 +271,16 @@ def test_shutdown_flushes_everything_sent(broker):
         tx.send(sent[0])
 
 
-def test_60_s_of_traffic_queued_without_loss(broker):
-    """1500 frames/s x 60 s = 90 000 frames sent while nobody reads: the high-water marks hold them all."""
+def test_60_s_of_traffic_queued_without_loss():
+    """1500 frames/s x 60 s = 90 000 frames sent while nobody reads: the high-water marks hold them all.
+
+    Sent as one burst (half a second) from the process that runs the broker's thread, so under
+    load frames can wait in the broker's input longer than MAX_FRAME_AGE_S and would be dropped
+    as stale (seen beside two CPU-bound processes): this test is about the queues, so the age
+    bound is off here."""
     n = 90_000
-    with RideblendBus(broker.channel) as rx, RideblendBus(broker.channel) as tx:
+    with start_broker(port=0, max_frame_age_s=None) as broker, RideblendBus(broker.channel) as rx, \
+            RideblendBus(broker.channel) as tx:
         msg = can.Message(arbitration_id=0x0A0, data=bytes(6), is_extended_id=False)
         for i in range(n):
             msg.data[0:4] = i.to_bytes(4, "little")
