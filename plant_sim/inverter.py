@@ -155,11 +155,14 @@ class Inverter:
         self.req_enable = False  # the request in effect may be the intruder's
         self.req_torque_nm = 0.0
 
-    def receive(self, d: Decoded, now_ns: int) -> bool:
+    def receive(self, d: Decoded, now_ns: int, use: bool = True) -> bool:
         """Check one decoded RB_TorqueReq_x frame; True if accepted. Rejections are counted.
 
         Order: DLC/CRC/range (codec), counter and sender conflict, SNA, conflict hold. A frame
         that reveals a conflict is rejected as ``sna`` if it is one, else as ``conflict``.
+        ``use=False`` (a frame too old to act on, judged by the caller): checked and tracked like
+        any other -- so the counter sequence has no gap and a second sender is still seen -- but
+        never accepted and not counted as valid (the request timeout runs on); returns False.
         """
         if d.fault is not None:
             reason = {DecodeFault.CRC: "crc", DecodeFault.RANGE: "range"}.get(d.fault, "dlc")
@@ -200,6 +203,8 @@ class Inverter:
         en = d.signals.get(self.sig_enable, math.nan)
         if tq != tq or en != en:
             return self._reject("sna", now_ns)
+        if not use:
+            return False
         self.last_valid_ns = now_ns
         if self.conflict_held(now_ns):
             self.rejected["conflict"] += 1

@@ -27,9 +27,11 @@ decoded. Neither paces lockstep.
 
 **Age (realtime only).** A torque request whose bus timestamp (``msg.timestamp``, the broker's
 ``time.time()`` as it forwarded the frame) is older than the inverters' ``request_timeout_ms``
-when the plant takes it is counted (summary ``stale_requests``) and not given to the inverters:
-a request that old would have timed out on a real inverter, and frames held back by a stalled
-bus or a stalled plant must not arrive as fresh ones. A timestamp of 0.0 means "none" and is not
+when the plant takes it is counted (summary ``stale_requests``) and never used: a request that
+old would have timed out on a real inverter, and frames held back by a stalled bus or a stalled
+plant must not arrive as fresh ones. The inverters still see its counter (``receive(...,
+use=False)``): dropping it outright would leave a gap in the sequence after a stall of the plant,
+and the next fresh frame would then look like a second sender's. A timestamp of 0.0 means "none" and is not
 judged; lockstep runs on simulated time, where the wall-clock age means nothing, and never judges.
 
 SIGTERM/SIGINT set a flag: the current step finishes, the record is written (FILE.tmp, then
@@ -248,8 +250,8 @@ class PlantProcess:
 
         Only a classic data frame with a request's 11-bit ID, a DLC field equal to its data
         length and the DBC's DLC goes to the inverters (a wrong DLC is counted by both as
-        ``dlc``), and in realtime only if it is not older than ``request_timeout_ms`` by its
-        bus timestamp (else counted in ``stale_requests``). Other kinds on the request IDs and
+        ``dlc``); in realtime one older than ``request_timeout_ms`` by its bus timestamp is
+        counted in ``stale_requests`` and only tracked, never used (module docstring: Age). Other kinds on the request IDs and
         error frames are counted in ``ignored_frames``; other IDs are other nodes' traffic.
         """
         kind = self._ignored_kind(msg)
@@ -271,12 +273,13 @@ class PlantProcess:
             pair[1].reject("dlc", now)
             return False
         max_age = self._max_age_s
-        if max_age is not None and msg.timestamp and self.wall_s() - msg.timestamp > max_age:
+        use = not (max_age is not None and msg.timestamp and self.wall_s() - msg.timestamp > max_age)
+        d = self.codec.decode(fid, data)
+        pair[0].receive(d, now, use)
+        pair[1].receive(d, now, use)
+        if not use:
             self.stale_requests += 1
             return False
-        d = self.codec.decode(fid, data)
-        pair[0].receive(d, now)
-        pair[1].receive(d, now)
         if fid == self.id_req_f:
             self._got_f = True
         else:

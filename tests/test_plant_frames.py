@@ -274,7 +274,8 @@ def test_a_request_older_than_the_request_timeout_is_not_used_in_realtime(mode):
     used = [proc.handle(m) for m in old]
     if mode == "realtime":
         assert used == [False, False] and proc.stale_requests == 2 and fl.accepted == 0
-        assert fl.prev_counter is None  # never reached the inverter's checks either
+        assert fl.last_valid_ns is None and fl.last_accept_ns is None  # never a valid request
+        assert fl.prev_counter == 2  # but its counter is tracked (no gap in the sequence)
     else:  # simulated time: the wall-clock age means nothing
         assert used == [True, True] and proc.stale_requests == 0 and fl.accepted == 2
     # fresh enough (just inside the timeout), and no timestamp at all (0.0: not judged)
@@ -282,3 +283,38 @@ def test_a_request_older_than_the_request_timeout_is_not_used_in_realtime(mode):
     assert proc.handle(req(3, timeout_s - 5e-4)) and proc.handle(req(4, None))
     assert fl.accepted == n0 + 2
     assert proc.summary()["stale_requests"] == proc.stale_requests
+
+
+def test_a_stalled_plant_drops_the_old_requests_of_its_backlog_without_a_false_conflict():
+    """Realtime, the plant stalls 40 ms (its process was not scheduled): 20 requests wait, stamped
+    2 ms apart. Those older than request_timeout_ms are not used, the fresh ones are, and the
+    sequence the inverters see has no gap, so the controller alone is no sender conflict."""
+    clock, wall = Clock(), Wall(1.7e9)
+    opts = process.PlantOptions(mode="realtime", seconds=1.0, seed=1)
+    plant = process.make_plant(opts)
+    proc = process.PlantProcess(plant, ScriptedBus(clock, lambda n: []), opts, clock_ns=clock.now,
+                                sleep_s=lambda s: None, wall_s=wall)
+    period_s = plant.cfg.sim.period_s
+    timeout_s = plant.cfg.inverter.request_timeout_ms * 1e-3
+
+    def pair(counter, ts):
+        return [can.Message(arbitration_id=fid, data=request(ax, 30.0, counter), is_extended_id=False, timestamp=ts)
+                for fid, ax in ((ID_F, "F"), (ID_R, "R"))]
+
+    counter = 0
+    for _ in range(20):  # on time: each pair taken 0.3 ms after it was on the bus
+        for m in pair(counter, wall.t_s):
+            wall.t_s += 3e-4
+            assert proc.handle(m)
+        counter += 1
+        plant.step()
+        wall.t_s += period_s - 6e-4
+    stamps = [wall.t_s + k * period_s for k in range(20)]  # the backlog of a 40 ms stall
+    wall.t_s = stamps[-1] + 5e-4
+    used = [proc.handle(m) for k, ts in enumerate(stamps) for m in pair(counter + k, ts)]
+    plant.step()
+    n_old = sum(wall.t_s - ts > timeout_s for ts in stamps)
+    assert n_old >= 14 and proc.stale_requests == 2 * n_old
+    assert used == [False] * (2 * n_old) + [True] * (2 * (20 - n_old))
+    assert all(inv.conflicts == 0 and inv.rejected["counter"] == 0 for inv in plant.inverters)
+    assert all(inv.accepted == 20 + 20 - n_old for inv in plant.inverters)
