@@ -293,10 +293,12 @@ def test_heartbeat_period_leaves_margin_in_the_silence_timeout():
 def test_flood_bench_carries_far_more_than_a_hil_run_in_bus_time_order():
     """The bench's flood (two senders back to back, one logger): no loss, no out-of-order stamp, and
     a rate well above a HIL run's ~2800 frames/s (measured 47 000-61 000 frames/s here with other
-    work on both cores; 10 000 frames/s asserted leaves a factor of ~5 for a loaded machine)."""
+    work on both cores; 10 000 frames/s asserted leaves a factor of ~5 for a loaded machine).
+    Capacity, not age: senders that outrun the broker make frames wait longer than its stale
+    bound (MAX_FRAME_AGE_S; seen in the 200 000-frame bench beside other work), so it is off."""
     from rideblend.bench.bus import _bench_flood
 
-    with start_broker(port=0) as b:
+    with start_broker(port=0, max_frame_age_s=None) as b:
         res = _bench_flood("rideblend", b.channel, 10_000)
     assert res["frames_lost"] == 0 and res["out_of_order_stamps"] == 0
     assert res["frames_per_s"] > 10_000

@@ -296,7 +296,9 @@ def bus_bench(quick: bool) -> dict[str, Any]:
     duration_s = 3.0 if quick else 20.0
     with Broker(port=0) as broker:
         result = _bench_run("rideblend", broker.channel, duration_s)
-    with Broker(port=0) as broker:
+    # the flood measures capacity: its frames queue longer than the broker's stale-frame bound
+    # (MAX_FRAME_AGE_S) whenever the senders outrun it, so the bound is off for it
+    with Broker(port=0, max_frame_age_s=None) as broker:
         flood = _bench_flood("rideblend", broker.channel, 20_000 if quick else 100_000)
     result["transport"] = ("rideblend vbus: ZeroMQ XSUB/XPUB on 127.0.0.1, a Python forwarding loop that stamps each "
                            "frame with the broker's time")
