@@ -219,3 +219,102 @@ def test_the_issues_attack_through_the_shell_is_a_conflict_on_the_bus(tmp_path):
     # the status frames on the bus say so: FAULT with the sender-conflict bit
     sent = [CODEC.decode(fid, d) for fid, d in bus.sent if fid == CODEC.spec("INV_FL_Status").frame_id]
     assert sent[-1].signals["INV_FL_Status_State"] == 4 and sent[-1].signals["INV_FL_Status_Faults"] & (1 << 5)
+
+
+def test_a_request_whose_dlc_field_is_not_the_dbcs_never_reaches_the_inverters():
+    # the review's phase 5: a valid 1500 N m payload of the DBC's length, but the DLC field says
+    # 8; and the DLC field right but the data one byte short or long. Each is counted as dlc by
+    # both inverters of its axle and never decoded (accepted stays 0, no counter is tracked)
+    clock = Clock()
+    proc = make(process.PlantOptions(mode="realtime", seconds=0.1, seed=1), ScriptedBus(clock, lambda n: []), clock)
+    dbc_dlc = CODEC.spec("RB_TorqueReq_F").dlc
+    good = request("F", 1500.0, 1)
+    assert len(good) == dbc_dlc != 8
+    bad = [can.Message(arbitration_id=ID_F, data=good, dlc=8, is_extended_id=False, check=False),
+           can.Message(arbitration_id=ID_F, data=good, dlc=dbc_dlc - 1, is_extended_id=False, check=False),
+           can.Message(arbitration_id=ID_F, data=good + b"\0", is_extended_id=False)]
+    for m in bad:
+        assert proc.handle(m) is False
+    fl, fr, rl, rr = proc.plant.inverters
+    assert [i.rejected["dlc"] for i in proc.plant.inverters] == [3, 3, 0, 0]
+    assert fl.accepted == fr.accepted == 0 and fl.prev_counter is None and not proc._got_f
+    # the same payload with the right DLC field is a request
+    assert proc.handle(can.Message(arbitration_id=ID_F, data=good, is_extended_id=False))
+    assert fl.accepted == fr.accepted == 1
+
+
+class Wall:
+    """Fake time.time() for the age of a bus timestamp."""
+
+    def __init__(self, t_s):
+        self.t_s = t_s
+
+    def __call__(self):
+        return self.t_s
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_a_request_older_than_the_request_timeout_is_not_used_in_realtime(mode):
+    clock, wall = Clock(), Wall(1.7e9)
+    opts = process.PlantOptions(mode=mode, seconds=0.1, seed=1)
+    plant = process.make_plant(opts)
+    proc = process.PlantProcess(plant, ScriptedBus(clock, lambda n: []), opts, clock_ns=clock.now,
+                                sleep_s=lambda s: None, wall_s=wall)
+    timeout_s = plant.cfg.inverter.request_timeout_ms * 1e-3
+    fl = plant.inverters[0]
+
+    def req(counter, age_s, torque_nm=-255.0):
+        ts = 0.0 if age_s is None else wall.t_s - age_s
+        return can.Message(arbitration_id=ID_F, data=request("F", torque_nm, counter), is_extended_id=False,
+                           timestamp=ts)
+
+    # held in a stalled broker for 2 s (the review), and just beyond the timeout (0.5 ms over:
+    # the check is strict, floats of this size resolve ~1e-7 s)
+    old = [req(1, 2.0), req(2, timeout_s + 5e-4)]
+    used = [proc.handle(m) for m in old]
+    if mode == "realtime":
+        assert used == [False, False] and proc.stale_requests == 2 and fl.accepted == 0
+        assert fl.last_valid_ns is None and fl.last_accept_ns is None  # never a valid request
+        assert fl.prev_counter == 2  # but its counter is tracked (no gap in the sequence)
+    else:  # simulated time: the wall-clock age means nothing
+        assert used == [True, True] and proc.stale_requests == 0 and fl.accepted == 2
+    # fresh enough (just inside the timeout), and no timestamp at all (0.0: not judged)
+    n0 = fl.accepted
+    assert proc.handle(req(3, timeout_s - 5e-4)) and proc.handle(req(4, None))
+    assert fl.accepted == n0 + 2
+    assert proc.summary()["stale_requests"] == proc.stale_requests
+
+
+def test_a_stalled_plant_drops_the_old_requests_of_its_backlog_without_a_false_conflict():
+    """Realtime, the plant stalls 40 ms (its process was not scheduled): 20 requests wait, stamped
+    2 ms apart. Those older than request_timeout_ms are not used, the fresh ones are, and the
+    sequence the inverters see has no gap, so the controller alone is no sender conflict."""
+    clock, wall = Clock(), Wall(1.7e9)
+    opts = process.PlantOptions(mode="realtime", seconds=1.0, seed=1)
+    plant = process.make_plant(opts)
+    proc = process.PlantProcess(plant, ScriptedBus(clock, lambda n: []), opts, clock_ns=clock.now,
+                                sleep_s=lambda s: None, wall_s=wall)
+    period_s = plant.cfg.sim.period_s
+    timeout_s = plant.cfg.inverter.request_timeout_ms * 1e-3
+
+    def pair(counter, ts):
+        return [can.Message(arbitration_id=fid, data=request(ax, 30.0, counter), is_extended_id=False, timestamp=ts)
+                for fid, ax in ((ID_F, "F"), (ID_R, "R"))]
+
+    counter = 0
+    for _ in range(20):  # on time: each pair taken 0.3 ms after it was on the bus
+        for m in pair(counter, wall.t_s):
+            wall.t_s += 3e-4
+            assert proc.handle(m)
+        counter += 1
+        plant.step()
+        wall.t_s += period_s - 6e-4
+    stamps = [wall.t_s + k * period_s for k in range(20)]  # the backlog of a 40 ms stall
+    wall.t_s = stamps[-1] + 5e-4
+    used = [proc.handle(m) for k, ts in enumerate(stamps) for m in pair(counter + k, ts)]
+    plant.step()
+    n_old = sum(wall.t_s - ts > timeout_s for ts in stamps)
+    assert n_old >= 14 and proc.stale_requests == 2 * n_old
+    assert used == [False] * (2 * n_old) + [True] * (2 * (20 - n_old))
+    assert all(inv.conflicts == 0 and inv.rejected["counter"] == 0 for inv in plant.inverters)
+    assert all(inv.accepted == 20 + 20 - n_old for inv in plant.inverters)
