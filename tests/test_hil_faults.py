@@ -614,7 +614,10 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     assert rej["dlc"] == 2 * n_each
     assert rej["range"] == 2 * n_each
     assert rej["sna"] == 2 * n_each
-    assert rej["counter"] >= 2 * n_each  # the replays (+ resynchronisation after the SNA frames)
+    # the replays: a stale repeat ("counter") when it follows the frame it repeats, a step back behind a
+    # newer frame ("conflict": one sender never steps back) when the controller's next frame came first,
+    # which depends on scheduling
+    assert rej["counter"] + rej["conflict"] >= 2 * n_each
     print(f"controller rejects per kind (sent {n_each} each): {observed}; totals {dict(end)} (before {dict(base)})")
     print(f"flood: {2 * n_flood} frames in {flood_s:.3f} s ({2 * n_flood / flood_s:.0f} frames/s), counted "
           f"{counted_s:.3f} s after its start, ACTIVE {waited:.3f} s later; plant rejected {rej}, "
