@@ -8,6 +8,8 @@ It builds on the bus contract (``rideblend_dbc``) and nothing else of ours:
   allow-list;
 * :mod:`~firmware_py.estimator`, :mod:`~firmware_py.gain`, :mod:`~firmware_py.lookup` -- the road
   estimate, the gain schedule, table look-up;
+* :mod:`~firmware_py.filters` -- cascaded biquads and a slew limit in time (shared by the laws, the
+  estimator and the gain schedule);
 * :mod:`~firmware_py.calibration` -- every tunable, from ``calibration.toml``, validated at load;
 * :mod:`~firmware_py.frames` -- frames to Inputs, Outputs to frames;
 * :mod:`~firmware_py.runner` -- the shell: the loops on a python-can bus, zero torque on every exit.

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 from firmware_py.calibration import Calibration
+from firmware_py.filters import Biquads
 from firmware_py.lookup import bilinear
 from rideblend_dbc.enums import RoadClass
 
@@ -49,16 +50,14 @@ def classify(k: float, prev: int, boundaries: tuple[float, ...], hysteresis: flo
 class RoadEstimator:
     """Sliding-window band-pass RMS and k_hat (see module docstring)."""
 
-    __slots__ = ("sos", "zs", "ring", "n", "idx", "count", "sum_sq", "fresh_sum", "min_count",
+    __slots__ = ("band", "ring", "n", "idx", "count", "sum_sq", "fresh_sum", "min_count",
                  "speed_bp", "kp_bp", "table", "k_min", "k_max", "k_hat", "valid", "clamped",
                  "rms_mps2", "road_class", "boundaries", "hysteresis")
 
     def __init__(self, cal: Calibration) -> None:
         est = cal.estimator
         design = est.design_for(cal.control.period_ms)
-        self.sos = tuple(tuple(s) for s in design.sos)
-        # Direct form II transposed: two state values per section.
-        self.zs = [0.0] * (2 * len(self.sos))
+        self.band = Biquads(design.sos)
         period_s = cal.control.period_s
         self.n = max(1, int(round(est.window_s / period_s)))
         self.ring = [0.0] * self.n
@@ -82,15 +81,7 @@ class RoadEstimator:
 
     def push(self, zb_ddot_mps2: float) -> None:
         """Add one accepted (finite, plausible) body-acceleration sample (m/s^2)."""
-        y = zb_ddot_mps2
-        zs = self.zs
-        j = 0
-        for b0, b1, b2, a1, a2 in self.sos:
-            out = b0 * y + zs[j]
-            zs[j] = b1 * y - a1 * out + zs[j + 1]
-            zs[j + 1] = b2 * y - a2 * out
-            y = out
-            j += 2
+        y = self.band.step(zb_ddot_mps2)
         sq = y * y
         idx = self.idx
         ring = self.ring

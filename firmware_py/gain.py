@@ -16,6 +16,7 @@ schedule itself (the one the loop runs and the tests check against Table 9).
 from __future__ import annotations
 
 from firmware_py.calibration import Calibration
+from firmware_py.filters import slew_toward
 from firmware_py.lookup import interp1
 from rideblend_dbc.enums import GainMode
 
@@ -62,15 +63,5 @@ class GainSchedule:
         estimate holds the last target (``kp_initial`` at start)."""
         if valid:
             self.target = self.target_for(k_hat)
-        target = self.target
-        kp = self.kp
-        span = dt_s if dt_s < self.period_s else self.period_s
-        step = self.rate_kg_per_s * span if span > 0.0 else 0.0
-        if target > kp + step:
-            kp += step
-        elif target < kp - step:
-            kp -= step
-        else:
-            kp = target
-        self.kp = kp
+        kp = self.kp = slew_toward(self.kp, self.target, self.rate_kg_per_s, dt_s, self.period_s)
         return kp

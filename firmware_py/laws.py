@@ -39,38 +39,11 @@ from __future__ import annotations
 import math
 
 from firmware_py.calibration import Calibration, preview_buffer_len
+from firmware_py.filters import Biquads, slew_toward
 from rideblend_dbc.enums import ControlLaw
 
 #: A law output beyond this (N) is not a number a law can mean: the law state is reset.
 _FORCE_SANE_N = 1e9
-
-
-class Biquads:
-    """Cascaded second-order sections [b0, b1, b2, a1, a2] (a0 = 1), direct form II transposed
-    (the form and the state layout of ``scipy.signal.sosfilt``), two state values per section."""
-
-    __slots__ = ("sos", "zs")
-
-    def __init__(self, sos) -> None:
-        self.sos = tuple(tuple(float(c) for c in s) for s in sos)
-        self.zs = [0.0] * (2 * len(self.sos))
-
-    def reset(self) -> None:
-        zs = self.zs
-        for i in range(len(zs)):
-            zs[i] = 0.0
-
-    def step(self, x: float) -> float:
-        """The filter's output for the next input sample ``x``."""
-        zs = self.zs
-        j = 0
-        for b0, b1, b2, a1, a2 in self.sos:
-            y = b0 * x + zs[j]
-            zs[j] = b1 * x - a1 * y + zs[j + 1]
-            zs[j + 1] = b2 * x - a2 * y
-            x = y
-            j += 2
-        return x
 
 
 class RoadScale:
@@ -104,17 +77,7 @@ class RoadScale:
         """Advance one cycle ``dt_s`` after the previous one; returns the applied scale."""
         if valid:
             self.target = self.target_for(k_hat)
-        target = self.target
-        s = self.value
-        span = dt_s if dt_s < self.period_s else self.period_s
-        step = self.rate_per_s * span if span > 0.0 else 0.0
-        if target > s + step:
-            s += step
-        elif target < s - step:
-            s -= step
-        else:
-            s = target
-        self.value = s
+        s = self.value = slew_toward(self.value, self.target, self.rate_per_s, dt_s, self.period_s)
         return s
 
 
@@ -297,4 +260,4 @@ def make_law(cal: Calibration):
     return LAWS[cal.law.name](cal)
 
 
-__all__ = ["LAWS", "Biquads", "FilterLaw", "PLaw", "PreviewLaw", "RoadScale", "SkyhookLaw", "make_law"]
+__all__ = ["LAWS", "FilterLaw", "PLaw", "PreviewLaw", "RoadScale", "SkyhookLaw", "make_law"]
