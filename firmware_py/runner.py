@@ -31,7 +31,9 @@ Outside lockstep every received frame is judged by its bus timestamp against the
 (``wall_s``): a frame older than its source's receive timeout is stale and discarded, never replayed,
 so after a stall (SIGSTOP, a starved process) the backlog is dropped and the first cycle sees the
 timeout before anything is sent (the core also restarts its torque from 0 Nm after a gap longer than
-the IMU timeout).
+the IMU timeout). A cycle stalled between taking its data and sending (stopped inside the step)
+sends zero torque instead of the request it computed (``tx_stale``), so no request older than the
+IMU timeout leaves the controller.
 
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
@@ -121,6 +123,10 @@ class Runner:
         self.overruns = 0
         self.tx_errors = 0
         self.tx_blocked = 0
+        #: torque requests replaced by zero torque because the cycle was stalled before it could send
+        self.tx_stale = 0
+        self._cycle_start_ns = 0
+        self._stale_tx_ns = int(round(cal.monitor.imu_timeout_ms * 1e6))
         self.step_ns_last = 0
         self.step_ns_max_window = 0
         self.step_ns_max = 0
@@ -179,6 +185,11 @@ class Runner:
 
     def _send_outputs(self, out: core.Outputs, now_ns: int) -> None:
         front, rear = self.writer.torque(out)
+        if not self.lockstep and self.clock_ns() - self._cycle_start_ns > self._stale_tx_ns:
+            # stopped or starved between taking the data and sending (longer than the IMU timeout):
+            # the request was computed from data that is stale by now, so zero torque goes out instead
+            front, rear = self.writer.zero_torque()
+            self.tx_stale += 1
         # Timer/IMU trigger: torque first (least latency). Lockstep: torque last, because the plant
         # steps on the second torque frame; anything sent after it would race the plant's next
         # frames and the log order would differ from run to run.
@@ -248,6 +259,7 @@ class Runner:
     # -- one cycle --------------------------------------------------------------------------
     def cycle(self, now_ns: int, lateness_ns: int = 0) -> core.Outputs:
         """Step the core with the Inputs gathered so far and send the outputs."""
+        self._cycle_start_ns = self.clock_ns()
         inp = self.inputs
         inp.overrun = self._overrun_flag
         self._overrun_flag = False
@@ -404,7 +416,7 @@ class Runner:
             "RB_DiagRejects2_UnknownId": d.unknown_id, "RB_DiagRejects2_Sna": d.sna,
             "RB_DiagRejects3_Stale": d.stale, "RB_DiagRejects3_Foreign": d.foreign,
             "RB_DiagRejects3_FrameKind": d.frame_kind, "RB_DiagRejects3_Mismatch": d.mismatch,
-            "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked,
+            "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked, "tx_stale": self.tx_stale,
             "watchdog_cycles": self.watchdog_cycles,
             "step_us": self.step_percentiles_us(),
         }

@@ -454,3 +454,32 @@ def test_after_a_stall_the_backlog_is_discarded_and_nothing_is_enabled_before_th
     # re-armed only after the full recovery window of fresh data
     assert enabled[0] - t_first >= cal.monitor.recovery_ms * 1e6
     assert all(s["RB_TorqueReq_F_Left"] == 0.0 for t, s in after if t < enabled[0])
+
+
+def test_a_cycle_stalled_between_its_data_and_its_send_sends_zero_torque(monkeypatch):
+    # the attack test found it: a controller stopped inside its step sent, after SIGCONT, the request it
+    # had computed before the stop (Enable = 1, fresh on the bus)
+    from firmware_py import core as core_mod
+
+    clock = FakeClock()
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    plant = ScriptedPlant(clock, t_end_ns=clock.t + 2_000_000_000)
+    real_step = core_mod.step
+    stall = {"at": clock.t + 1_000_000_000, "done": False}
+
+    def step(state, inp, now_ns):
+        out = real_step(state, inp, now_ns)
+        if not stall["done"] and clock.t >= stall["at"]:
+            stall["done"] = True
+            clock.t += 20_000_000  # stopped for 20 ms right after computing, before sending
+        return out
+
+    monkeypatch.setattr(core_mod, "step", step)
+    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+        r.run(duration_s=1.2)
+        snap = r.snapshot()
+    assert snap["tx_stale"] == 1
+    stalled = [s for t, s in plant.sent if stall["at"] + 20_000_000 <= t < stall["at"] + 21_000_000]
+    assert stalled and stalled[0]["RB_TorqueReq_F_Enable"] == 0 and stalled[0]["RB_TorqueReq_F_Left"] == 0.0
+    before = [s for t, s in plant.sent if t < stall["at"]]
+    assert before[-1]["RB_TorqueReq_F_Enable"] == 1  # it was actuating just before
