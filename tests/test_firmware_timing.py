@@ -508,3 +508,20 @@ def test_a_sensor_that_holds_a_large_value_with_a_dither_is_implausible():
     for i in range(1, 1000):
         out = g.at(g.t_ns + PERIOD_NS, 6.0 + 20.0 * math.sin(i * 0.3))
     assert out.state == ACTIVE
+
+
+def test_two_overruns_around_one_long_stall_do_not_latch_a_loop_that_misses_its_period_does():
+    # the hog CI found it: a starved controller (plant restarting beside two CPU-bound processes) had two
+    # overrun cycles 30 ms apart and latched FAULT; that is a stall (the timeouts handle it), not a loop
+    # that cannot keep its period
+    f = armed()
+    t = f.t_ns
+    out = f.at(t + 30 * MS, wiggle(1), overrun=True)
+    out = f.at(t + 60 * MS, wiggle(2), overrun=True)
+    assert out.state != FAULT
+    g = armed()
+    t = g.t_ns
+    n = math.ceil(MON.overrun_latch_ms / CAL.control.period_ms)
+    for i in range(1, n + 1):  # every cycle more than a period late, for the whole window
+        out = g.at(t + i * 2 * PERIOD_NS + PERIOD_NS // 2, wiggle(i), overrun=True)
+    assert out.state == FAULT and g.state.monitor.latch_reason == "consecutive overruns"

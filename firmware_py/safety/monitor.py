@@ -21,7 +21,7 @@ available torque; then the fault bits and the state machine (RB_Status_State)::
   mismatch: not "speed low" and never a timeout) comes again after ``fault_latch_ms`` during which
   it never stopped for ``fault_latch_ms`` (a peer that keeps talking nonsense, even with short
   recoveries in between), or (b) overruns come back to
-  back for ``overrun_latch_ms``; and from any state (INIT included) when (c) the IMU reports
+  back for ``overrun_latch_ms`` (and as many as that window has periods); and from any state (INIT included) when (c) the IMU reports
   Status = FAULT. Torque ramps to zero. Silence is never bad data: a source that times out stops
   counting towards (a), whatever its last frame said (an inverter whose last status was FAULT and
   that then falls silent is a timeout, not a FAULT that goes on).
@@ -102,6 +102,7 @@ class Monitor:
         "speed_mps", "speed_low", "speed_lo_mps", "speed_hi_mps",
         "inv_state", "inv_avail_nm", "avail_nm", "history", "last_mismatch_ns", "mismatch_active", "inv_sign",
         "started", "period_ns", "clean_since_ns", "latch_clean_ns", "overrun_clean_ns", "last_overrun_ns",
+        "overrun_run", "overrun_latch_cycles",
         "drop_torque", "latch_sticky", "last_latch_ns",
         "recovery_ns", "fault_latch_ns", "overrun_latch_ns", "frozen_ns", "imu_timeout_ns",
         "mismatch_window_ns", "mismatch_ns", "mismatch_tol_nm",
@@ -120,6 +121,8 @@ class Monitor:
         self.recovery_ns = _ns(m.recovery_ms)
         self.fault_latch_ns = _ns(m.fault_latch_ms)
         self.overrun_latch_ns = _ns(m.overrun_latch_ms)
+        # the periods of that window: an overrun cycle is late by more than one, so they take at least as long
+        self.overrun_latch_cycles = max(1, math.ceil(m.overrun_latch_ms / cal.control.period_ms - 1e-9))
         self.frozen_ns = _ns(m.frozen_ms)
         self.imu_timeout_ns = _ns(m.imu_timeout_ms)
         # the mean over the last zb_ddot_mean_window_ms of samples: a ring and its running sum
@@ -162,6 +165,7 @@ class Monitor:
         self.latch_clean_ns = 0
         self.overrun_clean_ns = 0
         self.last_overrun_ns: int | None = None
+        self.overrun_run = 0
         self.latch_sticky = 0
         self.last_latch_ns = 0
 
@@ -361,13 +365,19 @@ class Monitor:
         if self.speed_low:
             now |= F_SPEED_LOW
 
-        # Overruns: a warning, latching only when they come back to back for overrun_latch_ms.
+        # Overruns: a warning, latching only when the loop keeps missing its deadline: overrun cycles back
+        # to back for overrun_latch_ms, and as many of them as that window has periods (two overruns
+        # around one long stall of a starved process are a stall, which the timeouts handle, not a
+        # loop that cannot keep its period).
         overrun_latched = False
         if inp.overrun:
             self.last_overrun_ns = now_ns
-            overrun_latched = now_ns - self.overrun_clean_ns >= self.overrun_latch_ns
+            self.overrun_run += 1
+            overrun_latched = (self.overrun_run >= self.overrun_latch_cycles
+                               and now_ns - self.overrun_clean_ns >= self.overrun_latch_ns)
         else:
             self.overrun_clean_ns = now_ns
+            self.overrun_run = 0
         warn = 0
         if self.last_overrun_ns is not None and now_ns - self.last_overrun_ns < self.recovery_ns:
             warn |= F_OVERRUN
