@@ -100,10 +100,10 @@ def test_broker_stamps_frames_with_its_own_time_whatever_the_sender_clock():
         assert b.frames_forwarded >= len(got)
 
 
-def test_broker_drops_frames_older_than_the_bound_by_their_sender_time():
-    """Sender time 0.5 s behind the broker's clock (5x the bound): dropped and counted; 50 ms
-    behind (half the bound: the sender-to-broker latency under load is a few ms) and 100 s
-    ahead: forwarded, restamped with the broker's time."""
+def test_a_broker_that_did_not_stall_forwards_late_frames_whole_restamped():
+    """A broker that is merely late (a flood, a sender 0.5 s behind) drops nothing: a logger must lose no
+    frame, and only a stall of the broker itself makes what it holds a stale backlog (the SIGSTOP test
+    below). Every frame leaves restamped with the broker's time."""
     assert MAX_FRAME_AGE_S == pytest.approx(0.1)
     with start_broker(port=0) as b, RideblendBus(b.channel) as rx:
         ctx = zmq.Context.instance()
@@ -114,7 +114,7 @@ def test_broker_drops_frames_older_than_the_bound_by_their_sender_time():
             deadline = time.monotonic() + REPORT_WITHIN_S
             got = []
             k = 0
-            while len(got) < 20 and time.monotonic() < deadline:  # PUB joins late: resend until heard
+            while len(got) < 30 and time.monotonic() < deadline:  # PUB joins late: resend until heard
                 for age_s, arb in ((0.5, 0x1AA), (0.05, 0x100), (-100.0, 0x101)):
                     pub.send(encode_frame(can.Message(arbitration_id=arb, data=bytes([k % 256]), is_extended_id=False),
                                           b"F" * 8, time.time() - age_s))
@@ -125,8 +125,8 @@ def test_broker_drops_frames_older_than_the_bound_by_their_sender_time():
                     m = rx.recv(0.0)
         finally:
             pub.close(0)
-        assert len(got) >= 20 and {m.arbitration_id for m in got} == {0x100, 0x101}
-        assert b.frames_dropped_stale >= len(got) // 2 and b.frames_dropped_stale <= k
+        assert len(got) >= 30 and {m.arbitration_id for m in got} == {0x1AA, 0x100, 0x101}
+        assert b.frames_dropped_stale == 0
         assert all(abs(m.timestamp - time.time()) < REPORT_WITHIN_S for m in got)
     with pytest.raises(ValueError, match="max_frame_age_s"):
         start_broker(port=0, max_frame_age_s=0.0)

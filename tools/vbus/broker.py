@@ -11,14 +11,15 @@ XSUB, as ``zmq.proxy`` would, and in addition
   senders' clocks or the order their frames arrived in;
 * sends a **heartbeat** every :data:`HEARTBEAT_PERIOD_S`, so a bus notices a dead or stopped
   broker (:attr:`rideblend_vbus.RideblendBus.state`);
-* **drops stale frames**: a CAN frame whose sender time (the header's time field as the sender
-  wrote it, before the broker restamps it) is more than ``max_frame_age_s`` (default
-  :data:`MAX_FRAME_AGE_S`) behind the broker's ``time.time()`` is not forwarded but counted
-  (:attr:`Broker.frames_dropped_stale`). Frames held while the broker was stopped (SIGSTOP), or
-  queued behind a flood, would otherwise leave it restamped as fresh. The sender's clock and the
-  broker's are the same on loopback; with ``allow_remote`` they are two machines' clocks, which
-  must agree to well within the bound (NTP: milliseconds): a sender whose clock is behind by more
-  than it loses every frame (counted, and logged), one ahead is never judged stale.
+* **drops stale frames after its own stall**: once the broker itself was stopped or not scheduled
+  for longer than ``max_frame_age_s`` (default :data:`MAX_FRAME_AGE_S`), a CAN frame whose sender
+  time (the header's time field as the sender wrote it, before the broker restamps it) is more than
+  that behind the broker's ``time.time()`` at the end of the stall is not forwarded but counted
+  (:attr:`Broker.frames_dropped_stale`): frames held while the broker was stopped (SIGSTOP) would
+  otherwise leave it restamped as fresh. A broker that is merely busy (a flood) forwards everything,
+  late but whole, so a logger loses nothing. The sender's clock and the broker's are the same on
+  loopback; with ``allow_remote`` they are two machines' clocks, which must agree to well within the
+  bound (NTP: milliseconds).
 
 Both ports bind loopback only unless ``allow_remote``. ``rideblend bus`` runs one in the
 foreground; :func:`start_broker` starts one in a thread of the calling process.
@@ -192,6 +193,13 @@ class Broker:
         last_stamp = 0.0
         clock_s = self._clock_s
         max_age = self.max_frame_age_s
+        bound_ns = None if max_age is None else int(max_age * 1e9)
+        # Frames are judged by age only after the broker itself stalled (stopped, or not scheduled) for
+        # longer than the bound: what it then holds is a backlog from before the stall, which it must not
+        # stamp as fresh. A broker that is merely busy (a flood) forwards everything, late but whole, so
+        # a logger loses nothing.
+        stale_before_s = float("-inf")
+        t_prev = time.monotonic_ns()
         while True:
             now_ns = time.monotonic_ns()
             if now_ns >= next_beat_ns:
@@ -200,6 +208,10 @@ class Broker:
                 next_beat_ns += period_ns * max(1, (now_ns - next_beat_ns) // period_ns + 1)
             wait_ms = max(0, (next_beat_ns - now_ns + 999_999) // 1_000_000)
             events = dict(poller.poll(wait_ms))
+            t_woke = time.monotonic_ns()
+            if bound_ns is not None and t_woke - now_ns > wait_ms * 1_000_000 + bound_ns:
+                stale_before_s = clock_s() - max_age  # stopped inside the wait
+            t_prev = t_woke
             if control in events and control.recv() == _TERMINATE:
                 return
             if xpub in events:  # subscriptions (and unsubscriptions) go upstream
@@ -216,9 +228,14 @@ class Broker:
                         break
                     if is_kind_frame(raw):
                         now_s = clock_s()
-                        if max_age is not None and now_s - time_of(raw) > max_age:
-                            self._stale(now_s - time_of(raw))
-                            continue
+                        if bound_ns is not None:
+                            t = time.monotonic_ns()
+                            if t - t_prev > bound_ns:
+                                stale_before_s = now_s - max_age  # stopped between two frames
+                            t_prev = t
+                            if time_of(raw) < stale_before_s:
+                                self._stale(now_s - time_of(raw))
+                                continue
                         last_stamp = max(now_s, last_stamp)
                         raw = restamp(raw, last_stamp)
                         self.frames_forwarded += 1
