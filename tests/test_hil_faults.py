@@ -497,6 +497,14 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     start = m.mark()
     base = m.rejects()
     rearm_s = _arming_time_s() + 0.2 + SCHED_SLACK_S  # 0.2 s: the injection's own fault first clears
+    latch_s = CAL.monitor.fault_latch_ms * 1e-3
+
+    def latch_forgotten() -> None:
+        # bad data that comes back within fault_latch_ms latches FAULT even across recoveries: let the
+        # latch forget one kind's injection before the next kind (each kind alone must not latch)
+        t_last = time.monotonic()
+        m.wait_until(lambda: time.monotonic() - t_last >= latch_s + SCHED_SLACK_S, latch_s + 1.0, s.group,
+                     "the fault latch to forget the last injection")
 
     n_each = 10
     imu = lambda f, c, **over: inj.good("RB_IMU", _imu_signals(f, **over), c)  # noqa: E731
@@ -533,6 +541,7 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
             m.wait_until(lambda: m.rejects().get(counter_name, 0) - before[counter_name] >= want, 1.0, s.group,
                          f"{counter_name} to count {want} for {n_each} x {kind}")
         s.wait_active(rearm_s, m.mark())
+        latch_forgotten()
         observed[kind] = m.rejects()[counter_name] - before[counter_name]
         if counter_name in ("Dlc", "UnknownId"):
             # counted by the shell for every received frame: exact
@@ -568,7 +577,8 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     for kind, build in inv_plan:
         for _ in range(n_each):
             inj.send(kind, id_f, build(_next_frame(s, "RB_TorqueReq_F")))
-    s.wait_active(rearm_s, m.mark())
+        s.wait_active(rearm_s, m.mark())
+        latch_forgotten()
 
     # Flood: as fast as this process can send (far above a real 500 kbit/s bus), two kinds. (A flood
     # on the controller's own IDs is another sender: tests/test_attacks.py.)
