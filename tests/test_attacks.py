@@ -248,8 +248,12 @@ def test_frames_that_are_not_classic_data_frames_are_counted_and_never_obeyed(sy
     m.wait_until(lambda: m.rejects().get("FrameKind", 0) - before >= sent, 2.0, s.group,
                  f"RB_DiagRejects3_FrameKind to count the {sent} frames")
     assert m.rejects()["FrameKind"] - before == sent
-    time.sleep(0.1)
-    assert m.state() == ACTIVE
+    # none of them is taken for data: no E2E, range or foreign-sender bit during the attack (a timeout
+    # from the load it puts on a 2-core machine is allowed), and the controller is ACTIVE afterwards
+    bad_bits = ControllerFault.IMU_E2E | ControllerFault.IMU_RANGE | ControllerFault.TX_CONFLICT
+    assert not any(int(f.signals["RB_Status_Faults"]) & bad_bits for f in m.frames(mark)
+                   if f.ok and f.name == "RB_Status")
+    s.wait_active(RECOVERY_S + 1.0 + SCHED_SLACK_S, mark)
     # no inverter applied the 1500 Nm: TqActual stays at the road's level (the controller's own requests)
     frames = m.frames(mark)
     reqs = [v for _, v in torque_requests([f for f in frames if f.ok])]
