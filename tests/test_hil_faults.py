@@ -46,9 +46,6 @@ TQ_LSB_NM = 0.1
 #: 2-core machine running the rest of the suite (observed tens of ms at worst); generous enough
 #: that a pass is not luck, small next to the timeouts under test being broken (seconds).
 SCHED_SLACK_S = 0.15
-#: A frame's way through the broker to the monitor under load: the plant's wait for the controller's
-#: reply measured p99 6.3 ms, max 16 ms beside two CPU-bound processes (plant summary lockstep_wait_us).
-REPLY_SLACK_S = 0.016
 #: Process start-up (Python + numpy/scipy imports, road precomputation, bus hello) on a busy box.
 START_TIMEOUT_S = 20.0
 #: The plant runs this long unless stopped (each test takes well under it); precomputed at start.
@@ -497,14 +494,6 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     start = m.mark()
     base = m.rejects()
     rearm_s = _arming_time_s() + 0.2 + SCHED_SLACK_S  # 0.2 s: the injection's own fault first clears
-    latch_s = CAL.monitor.fault_latch_ms * 1e-3
-
-    def latch_forgotten() -> None:
-        # bad data that comes back within fault_latch_ms latches FAULT even across recoveries: let the
-        # latch forget one kind's injection before the next kind (each kind alone must not latch)
-        t_last = time.monotonic()
-        m.wait_until(lambda: time.monotonic() - t_last >= latch_s + SCHED_SLACK_S, latch_s + 1.0, s.group,
-                     "the fault latch to forget the last injection")
 
     n_each = 10
     imu = lambda f, c, **over: inj.good("RB_IMU", _imu_signals(f, **over), c)  # noqa: E731
@@ -541,7 +530,6 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
             m.wait_until(lambda: m.rejects().get(counter_name, 0) - before[counter_name] >= want, 1.0, s.group,
                          f"{counter_name} to count {want} for {n_each} x {kind}")
         s.wait_active(rearm_s, m.mark())
-        latch_forgotten()
         observed[kind] = m.rejects()[counter_name] - before[counter_name]
         if counter_name in ("Dlc", "UnknownId"):
             # counted by the shell for every received frame: exact
@@ -577,8 +565,7 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     for kind, build in inv_plan:
         for _ in range(n_each):
             inj.send(kind, id_f, build(_next_frame(s, "RB_TorqueReq_F")))
-        s.wait_active(rearm_s, m.mark())
-        latch_forgotten()
+    s.wait_active(rearm_s, m.mark())
 
     # Flood: as fast as this process can send (far above a real 500 kbit/s bus), two kinds. (A flood
     # on the controller's own IDs is another sender: tests/test_attacks.py.)
@@ -613,16 +600,13 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     # bound leaves room for that and for realtime jitter.
     assert max(reqs) <= 2.0 * clean_req_nm and max(acts) <= 2.0 * clean_act_nm
     # Sharper: no enabled request is larger than the control law on the plant's own data, looking
-    # back at most two IMU timeouts in time (the controller uses the latest, or the one
+    # back at most imu_timeout_ms / period plant frames (the controller uses the latest, or the one
     # before when one arrives between its drain and its send, or holds one over a rejected
     # frame; anything older would be a timeout, which disables). An injected value used by the
     # controller would break this.
-    # (in time, by bus stamps: frames the broker forwarded in a burst under load are fewer ms apart than
-    # their count says; the bound is the IMU timeout (the controller drops older frames) plus the IMU
-    # timeout again (a cycle stalled longer before its send sends zero torque instead) plus the request's
-    # own way through the broker, REPLY_SLACK_S)
     need = _law_lookback(frames)
-    assert need and max(need) <= 2 * CAL.monitor.imu_timeout_ms * 1e-3 + REPLY_SLACK_S, max(need)
+    # (+ 1: a burst the broker forwarded late under load puts one frame more between them)
+    assert need and max(need) <= CAL.monitor.imu_timeout_ms / CAL.control.period_ms + 1, max(need)
 
     summary = s.stop_plant_summary()
     rej = summary["rejected"]
@@ -640,28 +624,28 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
           f"{counted_s:.3f} s after its start, ACTIVE {waited:.3f} s later; plant rejected {rej}, "
           f"deadline misses {summary['deadline_misses']}")
     print(f"torque: clean max request {clean_req_nm:.1f} Nm / actual {clean_act_nm:.1f} Nm; during injection "
-          f"{max(reqs):.1f} / {max(acts):.1f} Nm; law lookback max {1e3 * max(need):.1f} ms")
+          f"{max(reqs):.1f} / {max(acts):.1f} Nm; law lookback max {max(need)}")
     if not_rearmed is not None:
         raise not_rearmed
 
 
-def _law_lookback(frames: list[Frame]) -> list[float]:
-    """For each enabled controller request: how far back in time (s, bus stamps) one must look among the
-    plant's RB_IMU frames to find one whose control-law torque is at least as large."""
+def _law_lookback(frames: list[Frame]) -> list[int]:
+    """For each enabled controller request: how many of the plant's latest RB_IMU frames (in
+    bus order) one must look back to find one whose control-law torque is at least as large."""
     gain_nm = KP_KG * CAL.control.wheel_radius_m / 2  # Nm per m/s^2, per motor (Eq. 28, T = F R_w / 2)
     tol_nm = 0.1 / 2 + gain_nm * 0.002 / 2  # half an LSB of the request and of the IMU sample
-    laws: list[tuple[float, float]] = []  # (bus time, |law torque|) of each plant RB_IMU frame
+    laws: list[float] = []
     need = []
     for f in frames:
         if not f.ok:
             continue
         if f.name == "RB_IMU":
-            laws.append((f.t_s, abs(gain_nm * f.signals["RB_IMU_ZbDdot"])))
+            laws.append(abs(gain_nm * f.signals["RB_IMU_ZbDdot"]))
         elif f.name == "RB_TorqueReq_F" and f.signals["RB_TorqueReq_F_Enable"] == 1 \
                 and len(laws) >= CAL.monitor.imu_timeout_ms / CAL.control.period_ms:  # the first ones used frames before the window
             v = abs(f.signals["RB_TorqueReq_F_Left"])
-            back = next((f.t_s - t for t, law in reversed(laws) if law + tol_nm >= v), math.inf)
-            need.append(back)
+            k = next((i for i in range(1, len(laws) + 1) if laws[-i] + tol_nm >= v), 10 ** 6)
+            need.append(k)
     return need
 
 
