@@ -132,6 +132,14 @@ class FrameWriter:
         self.rejects = {n: 0 for n in codec.signal_names("RB_DiagRejects")}
         self.rejects2 = {n: 0 for n in codec.signal_names("RB_DiagRejects2")}
         self.rejects3 = {n: 0 for n in codec.signal_names("RB_DiagRejects3")}
+        # which Diagnostics counter each rejection signal carries (a table, not a line per signal)
+        self._reject_table = tuple((frame, tuple((sig, counter) for sig, counter in pairs)) for frame, pairs in (
+            (self.rejects, (("RB_DiagRejects_Crc", "crc"), ("RB_DiagRejects_Counter", "counter"),
+                            ("RB_DiagRejects_Timeout", "timeout"), ("RB_DiagRejects_Range", "range"))),
+            (self.rejects2, (("RB_DiagRejects2_Dlc", "dlc"), ("RB_DiagRejects2_Frozen", "frozen"),
+                             ("RB_DiagRejects2_UnknownId", "unknown_id"), ("RB_DiagRejects2_Sna", "sna"))),
+            (self.rejects3, (("RB_DiagRejects3_Stale", "stale"), ("RB_DiagRejects3_Foreign", "foreign"),
+                             ("RB_DiagRejects3_FrameKind", "frame_kind"), ("RB_DiagRejects3_Mismatch", "mismatch")))))
         # counters wrap at the signal's raw range (uint16: 65536), as the DBC comments say
         self._wrap = codec.signal("RB_DiagRejects_Crc").raw_max
         self._faults_mask = codec.signal("RB_Status_Faults").raw_max
@@ -182,17 +190,8 @@ class FrameWriter:
     def reject_signals(self, d: Diagnostics) -> tuple[dict, dict, dict]:
         """RB_DiagRejects, RB_DiagRejects2 and RB_DiagRejects3: the rejection counters, wrapping."""
         w = self._wrap
+        for frame, pairs in self._reject_table:
+            for signal, counter in pairs:
+                frame[signal] = getattr(d, counter) & w
         a, b, c = self.rejects, self.rejects2, self.rejects3
-        a["RB_DiagRejects_Crc"] = d.crc & w
-        a["RB_DiagRejects_Counter"] = d.counter & w
-        a["RB_DiagRejects_Timeout"] = d.timeout & w
-        a["RB_DiagRejects_Range"] = d.range & w
-        b["RB_DiagRejects2_Dlc"] = d.dlc & w
-        b["RB_DiagRejects2_Frozen"] = d.frozen & w
-        b["RB_DiagRejects2_UnknownId"] = d.unknown_id & w
-        b["RB_DiagRejects2_Sna"] = d.sna & w
-        c["RB_DiagRejects3_Stale"] = d.stale & w
-        c["RB_DiagRejects3_Foreign"] = d.foreign & w
-        c["RB_DiagRejects3_FrameKind"] = d.frame_kind & w
-        c["RB_DiagRejects3_Mismatch"] = d.mismatch & w
         return a, b, c
