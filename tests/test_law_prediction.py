@@ -5,15 +5,15 @@ road (seed 1, 20 s, a_w after the 2 s settle), for each law with a design's coef
 30 m/s, rate limit at the motor's 2e5 Nm/s; the road scale pinned to 1: the comparison is of the law and
 the chain, not of the road estimator).
 
-Measured over seeds 1-8 (SIL minus the HIL's prediction, pp): p (Kp 800) mean -0.51 sd 0.06; skyhook -0.50
-sd 0.21; filter -0.70 sd 0.35; preview -0.81 sd 0.26 (seed 1: -0.54, -0.31, -0.76, -0.82). The bias is the
-a_w metric, not the model: the prediction weighs one-third-octave band powers (0.5-80 Hz, the paper's way),
-SIL filters the time signal with the analytic W_k (0.4-100 Hz band limits); the same closed loop weighed with
-the analytic W_k (``aw_decrease_analytic_wk``, a second computation here) is 0.36, 0.33, 0.53, 0.68 pp lower,
-and SIL then differs from it by -0.13 .. -0.18 pp on average (sd as above). So: within 1 pp of the HIL's
-number (the bias plus about one seed sd; SIL is deterministic per seed), and within 0.5 pp of the same model
-weighed as SIL weighs (3 seed sd of the best-behaved law, 1.4 of the worst): a model or chain wrong by 0.5 pp
-fails (one period of extra loop delay costs ~2 pp at these forces).
+Measured over seeds 1-8 against the paper's metric (``third_octave``: one-third-octave band powers 0.5-80 Hz,
+SIL minus it, pp): p (Kp 800) mean -0.51 sd 0.06; skyhook -0.50 sd 0.21; filter -0.70 sd 0.35; preview -0.81
+sd 0.26 (seed 1: -0.54, -0.31, -0.76, -0.82). That bias is the a_w metric, not the model: SIL filters the time
+signal with the analytic W_k (0.4-100 Hz band limits), and the same closed loop weighed so (the HIL's headline
+``aw_decrease_pct``, and ``aw_decrease_analytic_wk`` here, a second computation without the slew limit's model)
+is 0.36, 0.33, 0.53, 0.68 pp lower, SIL then differing from it by -0.13 .. -0.18 pp on average (sd as above).
+So: within 1 pp of the paper's metric (the bias plus about one seed sd; SIL is deterministic per seed), and
+within 0.5 pp of the run's metric (3 seed sd of the best-behaved law, 1.4 of the worst): a model or chain wrong
+by 0.5 pp fails (one period of extra loop delay costs ~2 pp at these forces).
 """
 from __future__ import annotations
 
@@ -149,11 +149,42 @@ def test_sil_gives_the_predicted_decrease_for_every_law(cal_dir, law):
     assert pred["aw_decrease_pct"] > 14.0
     if law != "p":
         assert abs(pred["force_rms_n"] - 1140.0) < 30.0  # the design's budget (1140 N, its model)
-    assert abs(got - pred["aw_decrease_pct"]) <= TOL_PP, (law, got, pred["aw_decrease_pct"])
+    assert abs(got - pred["aw_decrease_pct"]) <= TOL_SAME_METRIC_PP, (law, got, pred["aw_decrease_pct"])
+    assert abs(got - pred["third_octave"]["aw_decrease_pct"]) <= TOL_PP, law  # the paper's metric: its bias
     assert abs(got - aw_decrease_analytic_wk(path, law, pred["delay_s"])) <= TOL_SAME_METRIC_PP, law
     # the limits stayed out of the way (a linear model cannot predict a saturated loop)
     tq = run.torque_front_nm[int(2.0 / 0.002):]
     assert np.abs(tq).max() < load_calibration(path).limits.torque_peak_nm
+
+
+#: The P law at the motor's force budget on the rigid plant: its request meets the slew limit (2e5 N m/s) on
+#: a quarter of the cycles (the l1500 design, Kp ~1700).
+KP_RATE_LIMITED = 1700.0
+#: |SIL - prediction| with the slew limit modelled. Measured (seeds 1-3): -0.48, -0.73, -0.70 pp without the
+#: remnant, -0.20, -0.45, -0.42 with it; without the limit's model -1.7 .. -1.9 pp. 0.75 pp: the remnant model
+#: wrong by half its effect (0.3 pp) fails on seed 2.
+TOL_RATE_LIMITED_PP = 0.75
+
+
+def test_the_slew_limit_is_in_the_prediction_where_it_binds(cal_dir):
+    """The P law at Kp 1700 through SIL (seed 2, 20 s): the prediction with the slew limit's equivalent gain and
+    remnant is within TOL_RATE_LIMITED_PP, the linear loop is off by more than 1.5 pp (issue 9's bound), and the
+    share of cycles at the limit is the model's within 1.5 pp (26.1 % measured, 26.6 % predicted)."""
+    path = design_calibration(cal_dir, "p")
+    cfg = HilConfig(road_k=3.0, speed_mps=30.0, seconds=SECONDS, seed=2, gain_mode="fixed", kp=KP_RATE_LIMITED,
+                    calibration=str(path))
+    pred = predicted_decrease(cfg, KP_RATE_LIMITED, [])
+    closed = run_sil(3.0, 30.0, SECONDS, 2, gain_mode="fixed", kp=KP_RATE_LIMITED, calibration=str(path))
+    passive = run_sil(3.0, 30.0, SECONDS, 2, gain_mode="fixed", kp=0.0, law="p")
+    got = 100.0 * (1.0 - sil_aw(closed) / sil_aw(passive))
+    assert abs(got - pred["aw_decrease_pct"]) <= TOL_RATE_LIMITED_PP, (got, pred["aw_decrease_pct"])
+    assert abs(got - pred["aw_decrease_linear_pct"]) > 1.5, (got, pred["aw_decrease_linear_pct"])
+    cal = load_calibration(path)
+    step_nm = cal.limits.max_torque_rate_nm_per_s * cal.control.period_s
+    tq = closed.torque_front_nm[int(2.0 / 0.002):]
+    frac = float(np.mean(np.abs(np.diff(tq)) >= step_nm - 1e-6))
+    assert frac == pytest.approx(pred["rate_limit"]["limited_frac"], abs=0.015)
+    assert 0.15 < frac < 0.4  # the case binds as described
 
 
 def test_the_p_laws_prediction_is_the_one_before_the_laws():
@@ -165,8 +196,18 @@ def test_the_p_laws_prediction_is_the_one_before_the_laws():
         got = predicted_decrease(cfg, 293.1, lat)
         want = predicted_hil_decrease(pcfg, cfg.road_k, cfg.speed_mps, 293.1, cfg.period_ms * 1e-3, lat,
                                       realtime=mode == "realtime")
-        assert {k: got[k] for k in want} == want  # the same numbers, bit for bit
+        third = ("aw_open_mps2", "aw_closed_mps2", "aw_decrease_pct")
+        # the paper's metric beside the headline: law_model's P law is the P-law prediction's plant model
+        # (one code path since the laws; the two sums differ in rounding only)
+        for k in third:
+            assert got["third_octave"][k] == pytest.approx(want[k], rel=1e-12, abs=1e-12)
+        assert {k: got[k] for k in ("delay_s", "kp", "frac_replies_late")} == {k: want[k] for k in ("delay_s", "kp", "frac_replies_late")}
         assert got["law"] == "p" and got["force_rms_n"] > 0.0
+        # the headline is the run's metric: below the third-octave number on the rigid plant (content above
+        # 89 Hz, module doc), and at Table 9's force the slew limit (1e5 N m/s shipped) hardly binds
+        assert got["rate_limit"]["gain"] > 0.999 and got["rate_limit"]["limited_frac"] < 1e-3
+        assert got["aw_decrease_pct"] == pytest.approx(got["aw_decrease_linear_pct"], abs=0.01)
+        assert 0.05 < want["aw_decrease_pct"] - got["aw_decrease_pct"] < 0.3
 
 
 def test_a_law_the_calibration_names_is_predicted_at_the_scale_the_run_applied(cal_dir):
@@ -183,7 +224,9 @@ def test_a_law_the_calibration_names_is_predicted_at_the_scale_the_run_applied(c
     # (the loop closes around the scaled law: half the scale asks less force and buys less, not half of each)
     assert at_half["force_rms_n"] < at_1["force_rms_n"] and at_half["aw_decrease_pct"] < at_1["aw_decrease_pct"]
     direct = law_model.predict(load_plant_config(), load_calibration(p2), 3.0, 30.0, at_half["delay_s"], scale=0.5)
-    assert at_half["aw_decrease_pct"] == direct["aw_decrease_pct"]
+    assert at_half["third_octave"]["aw_decrease_pct"] == direct["aw_decrease_pct"]
+    assert at_half["aw_decrease_linear_pct"] == law_model.full_band_decrease(
+        load_plant_config(), load_calibration(p2), 3.0, 30.0, at_half["delay_s"], scale=0.5)
     # no estimator gain: the scale the road adaptation settles to on this road
     none = predicted_decrease(HilConfig(calibration=str(path)), 0.0, [], status_kp_kg=None)
     assert none["scale"] == 1.0 and "k_hat = road_k" in none["scale_source"]

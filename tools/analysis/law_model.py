@@ -30,6 +30,7 @@ from firmware_py.calibration import Calibration, LawCal
 from plant_sim import iso2631, iso8608
 from plant_sim.body import road_band_hz
 from plant_sim.model import continuous_model
+from rideblend_analysis import rate_limit as rl
 from rideblend_analysis.study import Grids, rms_grid_hz
 
 #: Law names whose output carries the road scale 2^(k_ref - k_hat) (all but ``p``).
@@ -150,23 +151,57 @@ def plant_responses(pcfg, f_hz, speed_mps: float) -> PlantResponse:
     return PlantResponse(f, float(speed_mps), acc_road, acc_force, g_road[:, idx], g_force[:, idx], motor)
 
 
-def closed_loop_from(pr: PlantResponse, cz: np.ndarray, cq: np.ndarray, delay_s: float) -> dict:
-    """Close the law (Cz, Cq) on precomputed plant responses: see :func:`closed_loop`."""
+def closed_loop_from(pr: PlantResponse, cz: np.ndarray, cq: np.ndarray, delay_s: float, rate_gain: float = 1.0,
+                     period_s: float | None = None) -> dict:
+    """Close the law (Cz, Cq) on precomputed plant responses: see :func:`closed_loop`. ``rate_gain`` < 1: the
+    slew limit's equivalent gain N in the actuator path (:func:`rideblend_analysis.rate_limit.limiter_response`
+    at the law's period ``period_s``), and the responses of F_xf and z_b_ddot to its remnant d
+    (``remnant_force_xf``, ``remnant_acc``, per N of d)."""
     s = 2j * np.pi * pr.f_hz
     act = np.exp(-delay_s * s) * pr.motor
+    remnant = None
+    if rate_gain != 1.0:
+        if period_s is None:
+            raise ValueError("closed_loop_from: a rate_gain below 1 needs the law's period_s")
+        lim = rl.limiter_response(rate_gain, np.exp(-period_s * s))
+        remnant = act * lim / rate_gain  # the remnant d enters as y += d / (1 - (1 - N) z^-1)
+        act = act * lim
     loop = act * (cz * pr.imu_force[:, 0] + cq * pr.imu_force[:, 1])
-    drive = act * (cz * pr.imu_road[:, 0] + cq * pr.imu_road[:, 1])
+    law_road = cz * pr.imu_road[:, 0] + cq * pr.imu_road[:, 1]
+    drive = act * law_road
     force = -drive / (1.0 + loop)
-    return {"f_hz": pr.f_hz, "acc_open": pr.acc_road, "acc_closed": pr.acc_road + pr.acc_force * force,
-            "force_xf": force, "loop_gain": loop}
+    out = {"f_hz": pr.f_hz, "acc_open": pr.acc_road, "acc_closed": pr.acc_road + pr.acc_force * force,
+           "force_xf": force, "loop_gain": loop, "command_xf": -law_road / (1.0 + loop)}
+    if remnant is not None:
+        out["remnant_force_xf"] = remnant / (1.0 + loop)
+        out["remnant_acc"] = pr.acc_force * out["remnant_force_xf"]
+    return out
 
 
-def closed_loop(pcfg, f_hz, speed_mps: float, cz, cq, delay_s: float) -> dict:
+def fit_rate_limit(pr: PlantResponse, cz: np.ndarray, cq: np.ndarray, delay_s: float, period_s: float,
+                   step_n: float, road_psd: np.ndarray) -> rl.RateLimitFit:
+    """The slew limit's equivalent gain N in this loop (:func:`rideblend_analysis.rate_limit.equivalent_gain`):
+    sigma_e over ``pr``'s grid (the force band, 0..the road band) with the road's temporal PSD ``road_psd``
+    (per unit front road height, as ``pr``). ``step_n``: the bound per period, front-axle force."""
+    f = pr.f_hz
+    zinv = np.exp(-2j * np.pi * f * period_s)
+
+    def error_rms_n(n: float) -> float:
+        e = closed_loop_from(pr, cz, cq, delay_s, n, period_s)["command_xf"] * rl.error_response(n, zinv)
+        return math.sqrt(float(np.trapezoid(np.abs(e) ** 2 * road_psd, f)))
+
+    return rl.equivalent_gain(step_n, error_rms_n)
+
+
+def closed_loop(pcfg, f_hz, speed_mps: float, cz, cq, delay_s: float, rate_gain: float = 1.0,
+                period_s: float | None = None) -> dict:
     """Road (front height, rear = front delayed by wheelbase / v) -> z_b_ddot open (``acc_open``) and closed
-    (``acc_closed``), -> front axle force F_xf (``force_xf``, N/m), and the loop gain ``loop_gain`` L:
+    (``acc_closed``), -> front axle force F_xf (``force_xf``, N/m), -> the law's command before the slew limit,
+    delay and motor lag (``command_xf``), and the loop gain ``loop_gain`` L:
     F_xf = -exp(-delay s)/(1 + tau s) (Cz imu_z + Cq imu_p), closed loop 1/(1 + L), modulus margin
-    min |1 + L|."""
-    return closed_loop_from(plant_responses(pcfg, f_hz, speed_mps), np.asarray(cz), np.asarray(cq), delay_s)
+    min |1 + L|. ``rate_gain``, ``period_s``: see :func:`closed_loop_from`."""
+    return closed_loop_from(plant_responses(pcfg, f_hz, speed_mps), np.asarray(cz), np.asarray(cq), delay_s,
+                            rate_gain, period_s)
 
 
 def road_scale(law: LawCal, road_k: float) -> float:
@@ -197,9 +232,21 @@ def _rms(f: np.ndarray, h: np.ndarray, psd: np.ndarray) -> float:
     return math.sqrt(float(np.trapezoid(np.abs(h) ** 2 * psd, f)))
 
 
+def remnant_psd_on(cl: dict, key: str, fit: "rl.RateLimitFit | None", period_s: float) -> np.ndarray | float:
+    """The slew limit's remnant through the loop's response ``cl[key]`` as a PSD on cl's lines (0 without)."""
+    if fit is None or key not in cl or fit.remnant_rms_n == 0.0:
+        return 0.0
+    return np.abs(cl[key]) ** 2 * rl.remnant_psd(fit.remnant_rms_n, period_s)
+
+
+def _remnant_rms(cl: dict, key: str, fit: "rl.RateLimitFit | None", period_s: float) -> float:
+    p = remnant_psd_on(cl, key, fit, period_s)
+    return 0.0 if np.isscalar(p) else math.sqrt(float(np.trapezoid(p, cl["f_hz"])))
+
+
 def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, kp: float | None = None,
             scale: float | None = None, grids: PredictionGrids | None = None,
-            law_speed_mps: float | None = None) -> dict:
+            law_speed_mps: float | None = None, rate_limit_step_n: float | None = None) -> dict:
     """What the calibrated law ``cal.law.name`` does on road ``road_k`` at ``speed_mps`` on the plant ``pcfg``.
 
     Returns ``aw_open_mps2``, ``aw_closed_mps2``, ``aw_decrease_pct`` (ISO 2631-1 W_k, physical PSD, as
@@ -208,6 +255,12 @@ def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: fl
     (min |1 + L| up to the law's Nyquist), ``law``, ``scale`` (the road scale used: 1 for ``p``, else
     ``scale`` or 2^(k_ref - k) clamped), ``kp`` (``p`` only), ``delay_s``. ``law_speed_mps``: the speed the
     law is scheduled on (the preview delay), if not the true one (a speed-measurement error).
+
+    ``rate_limit_step_n``: model the torque slew limit (:mod:`rideblend_analysis.rate_limit`, the bound as
+    front-axle force per period, :func:`rideblend_analysis.rate_limit.step_of`): its equivalent gain is fitted
+    on the force band and every number but the modulus margin is of the loop with it; ``rate_limit`` then holds
+    the fit (:meth:`~rideblend_analysis.rate_limit.RateLimitFit.as_dict`), else None. The margin stays the linear
+    loop's (the design's robustness constraint; the limiter only lowers the loop gain).
     """
     law = cal.law
     t_s = cal.control.period_s
@@ -220,24 +273,75 @@ def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: fl
         used = road_scale(law, road_k) if scale is None else float(scale)
     out = {"law": law.name, "scale": used, "kp": float(kp) if law.name == "p" else None, "delay_s": float(delay_s)}
 
-    def loop_on(f):
-        cz, cq = law_response(cal, f, speed_mps if law_speed_mps is None else law_speed_mps, used, kp=kp)
-        return closed_loop(pcfg, f, speed_mps, cz, cq, delay_s)
+    law_v = speed_mps if law_speed_mps is None else law_speed_mps
+    fit = None
 
+    def loop_on(f, linear=False):
+        cz, cq = law_response(cal, f, law_v, used, kp=kp)
+        n = 1.0 if (linear or fit is None) else fit.gain
+        return closed_loop(pcfg, f, speed_mps, cz, cq, delay_s, n, t_s)
+
+    fr = grids.force_f_hz
+    road_r = iso8608.road_psd_temporal(fr, road_k, speed_mps)
+    if rate_limit_step_n is not None:
+        cz_r, cq_r = law_response(cal, fr, law_v, used, kp=kp)
+        fit = fit_rate_limit(plant_responses(pcfg, fr, speed_mps), cz_r, cq_r, delay_s, t_s, rate_limit_step_n,
+                             road_r)
     f = grids.aw_f_hz
     road = iso8608.road_psd_temporal(f, road_k, speed_mps)
     cl = loop_on(f)
     aw_o = iso2631.aw_from_psd(f, np.abs(cl["acc_open"]) ** 2 * road)
-    aw_c = iso2631.aw_from_psd(f, np.abs(cl["acc_closed"]) ** 2 * road)
-    fr = grids.force_f_hz
-    road_r = iso8608.road_psd_temporal(fr, road_k, speed_mps)
-    cf = loop_on(fr)["force_xf"]
+    aw_c = iso2631.aw_from_psd(f, np.abs(cl["acc_closed"]) ** 2 * road + remnant_psd_on(cl, "remnant_acc", fit, t_s))
+    cf = loop_on(fr)
     fm = grids.margin_f_hz
-    lm = loop_on(fm)["loop_gain"]
+    lm = loop_on(fm, linear=True)["loop_gain"]
+    out["rate_limit"] = None if fit is None else fit.as_dict()
     out.update(aw_open_mps2=float(aw_o), aw_closed_mps2=float(aw_c), aw_decrease_pct=100.0 * (1.0 - aw_c / aw_o),
-               force_rms_n=_rms(fr, cf, road_r), force_rate_rms_n_per_s=_rms(fr, 2j * np.pi * fr * cf, road_r),
+               force_rms_n=math.hypot(_rms(fr, cf["force_xf"], road_r), _remnant_rms(cf, "remnant_force_xf", fit, t_s)),
+               force_rate_rms_n_per_s=_rms(fr, 2j * np.pi * fr * cf["force_xf"], road_r),
                modulus_margin=float(np.min(np.abs(1.0 + lm))))
     return out
+
+
+def predict_run(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, *, kp: float | None = None,
+                scale: float | None = None, law_speed_mps: float | None = None) -> dict:
+    """What a run of the calibrated law on the plant ``pcfg`` measures (HIL and SIL, whose a_w is the time
+    signal filtered by W_k), from the model: the loop with the torque slew limit's equivalent gain and remnant
+    (:mod:`rideblend_analysis.rate_limit`, the bound from the calibration and the plant's inverter), in the
+    run's metric (:func:`full_band_aw`).
+
+    ``aw_open_mps2``, ``aw_closed_mps2``, ``aw_decrease_pct``: that prediction; ``aw_decrease_linear_pct``: the
+    same metric without the slew limit; ``third_octave``: the linear loop in the paper's metric (:func:`predict`:
+    one-third-octave bands 0.5-80 Hz); ``rate_limit``: the fit (``limited_frac``: the share of cycles at the
+    limit); ``force_rms_n`` (front-axle F_xf over the road band, with the limit), ``force_rms_linear_n``;
+    ``modulus_margin`` (the linear loop's); ``rms_open_mps2``, ``rms_closed_mps2``, ``rms_change_pct`` (z_b_ddot
+    over the road band); ``law``, ``scale``, ``kp``, ``delay_s``, ``law_speed_mps``. Arguments as :func:`predict`.
+    """
+    law_v = speed_mps if law_speed_mps is None else law_speed_mps
+    linear = predict(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=scale, law_speed_mps=law_v)
+    used = linear["scale"]
+    limited = predict(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used, law_speed_mps=law_v,
+                      rate_limit_step_n=rl.step_of(cal, pcfg))
+    fit = limited["rate_limit"]
+    ao, ac = full_band_aw(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used, law_speed_mps=law_v, rate_limit=fit)
+    t_s = cal.control.period_s
+    fr = rms_grid_hz(road_band_hz(pcfg))
+    road = iso8608.road_psd_temporal(fr, road_k, speed_mps)
+    cz, cq = law_response(cal, fr, law_v, used, kp=kp)
+    cl = closed_loop(pcfg, fr, speed_mps, cz, cq, delay_s, fit["gain"], t_s)
+    r_o = math.sqrt(float(np.trapezoid(np.abs(cl["acc_open"]) ** 2 * road, fr)))
+    r_c = math.sqrt(float(np.trapezoid(np.abs(cl["acc_closed"]) ** 2 * road
+                                       + remnant_psd_on(cl, "remnant_acc", rl.RateLimitFit(**fit), t_s), fr)))
+    return {
+        "law": linear["law"], "scale": used, "kp": linear["kp"], "delay_s": float(delay_s), "law_speed_mps": law_v,
+        "aw_open_mps2": ao, "aw_closed_mps2": ac, "aw_decrease_pct": 100.0 * (1.0 - ac / ao),
+        "aw_decrease_linear_pct": full_band_decrease(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used,
+                                                     law_speed_mps=law_v),
+        "third_octave": {k: linear[k] for k in ("aw_open_mps2", "aw_closed_mps2", "aw_decrease_pct")},
+        "rate_limit": fit, "force_rms_n": limited["force_rms_n"], "force_rms_linear_n": linear["force_rms_n"],
+        "modulus_margin": linear["modulus_margin"],
+        "rms_open_mps2": r_o, "rms_closed_mps2": r_c, "rms_change_pct": 100.0 * (r_c / r_o - 1.0),
+    }
 
 
 #: Lowest frequency and points of :func:`full_band_decrease`'s log-spaced grid (~0.25 % spacing: the body
@@ -247,21 +351,38 @@ FULL_BAND_POINTS = 4000
 
 
 def full_band_decrease(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, *,
-                       kp: float | None = None, scale: float = 1.0, law_speed_mps: float | None = None) -> float:
+                       kp: float | None = None, scale: float = 1.0, law_speed_mps: float | None = None,
+                       rate_limit: dict | None = None) -> float:
     """a_w decrease (%) weighed as a time-domain W_k filter weighs it (:func:`plant_sim.iso2631.aw_from_time`,
     the HIL's and the SIL's measurement): |W_k(f)|^2 with its band limits, integrated over
     ``FULL_BAND_F_MIN_HZ`` .. the plant's road band, instead of :func:`predict`'s third-octave bands 0.5-80 Hz.
     The two differ where the body acceleration has content above ~89 Hz, which W_k's 100 Hz band limit still
     passes: on the rigid plant (the damper passes the road's white velocity) by ~0.6-1 pp for the designed
-    laws; on the unsprung plant (the tyre filters it) by < 0.1 pp."""
-    f = np.geomspace(FULL_BAND_F_MIN_HZ, road_band_hz(pcfg), FULL_BAND_POINTS)
-    cz, cq = law_response(cal, f, speed_mps if law_speed_mps is None else law_speed_mps, scale, kp=kp)
-    cl = closed_loop(pcfg, f, speed_mps, cz, cq, delay_s)
-    w = np.abs(iso2631.wk_response(f)) ** 2 * iso8608.road_psd_temporal(f, road_k, speed_mps)
-    ao, ac = (math.sqrt(float(np.trapezoid(w * np.abs(cl[k]) ** 2, f))) for k in ("acc_open", "acc_closed"))
+    laws; on the unsprung plant (the tyre filters it) by < 0.1 pp. ``rate_limit``: the slew limit's fit
+    (:func:`predict`'s ``rate_limit``: its gain and remnant), None for the linear loop."""
+    ao, ac = full_band_aw(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=scale, law_speed_mps=law_speed_mps,
+                          rate_limit=rate_limit)
     return 100.0 * (1.0 - ac / ao)
 
 
-__all__ = ["FULL_BAND_F_MIN_HZ", "FULL_BAND_POINTS", "PlantResponse", "PredictionGrids", "SCALED_LAWS", "closed_loop", "closed_loop_from", "fractional_delay", "full_band_decrease",
+def full_band_aw(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, *,
+                 kp: float | None = None, scale: float = 1.0, law_speed_mps: float | None = None,
+                 rate_limit: dict | None = None) -> tuple[float, float]:
+    """(a_w open, a_w closed) in m/s^2 in :func:`full_band_decrease`'s metric (the same arguments). The slew
+    limit's remnant, white up to the Nyquist frequency, is counted over the same lines (to the road band)."""
+    f = np.geomspace(FULL_BAND_F_MIN_HZ, road_band_hz(pcfg), FULL_BAND_POINTS)
+    cz, cq = law_response(cal, f, speed_mps if law_speed_mps is None else law_speed_mps, scale, kp=kp)
+    fit = rl.RateLimitFit(**rate_limit) if rate_limit else None
+    t_s = cal.control.period_s
+    cl = closed_loop(pcfg, f, speed_mps, cz, cq, delay_s, 1.0 if fit is None else fit.gain, t_s)
+    wk2 = np.abs(iso2631.wk_response(f)) ** 2
+    w = wk2 * iso8608.road_psd_temporal(f, road_k, speed_mps)
+    ao = math.sqrt(float(np.trapezoid(w * np.abs(cl["acc_open"]) ** 2, f)))
+    ac = math.sqrt(float(np.trapezoid(w * np.abs(cl["acc_closed"]) ** 2 + wk2 * remnant_psd_on(cl, "remnant_acc", fit, t_s), f)))
+    return ao, ac
+
+
+__all__ = ["FULL_BAND_F_MIN_HZ", "FULL_BAND_POINTS", "PlantResponse", "PredictionGrids", "SCALED_LAWS", "closed_loop", "closed_loop_from", "fit_rate_limit", "fractional_delay",
+           "full_band_aw", "full_band_decrease", "predict_run", "remnant_psd_on",
            "law_response", "margin_grid_hz", "plant_responses", "predict", "preview_delay_samples", "road_scale",
            "sos_response"]
