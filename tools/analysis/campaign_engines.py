@@ -6,9 +6,9 @@
 * ``sil``: :func:`rideblend_analysis.sil.run_sil` closed loop (the point's calibration file, law and
   gain: Kp, or a law's fixed output scale) and its passive twin (``p``, Kp = 0, the packaged
   calibration, same road and noise) on the point's plant (rigid/unsprung, load case), figures after ``settle_s``;
-  ``predicted_aw_decrease_pct`` is the HIL prediction through the chain
-  (:func:`rideblend_analysis.prediction.predicted_hil_decrease` for ``p``; another law:
-  :func:`rideblend_analysis.law_model.predict` at its scale).
+  ``predicted_aw_decrease_pct`` is the HIL's prediction through the chain
+  (:func:`rideblend_analysis.law_model.predict_run`: ``p`` at the Kp the run applied, another law at its
+  scale; the slew limit modelled, a_w in the run's metric).
 
 The ``hil`` engine runs processes and lives in the CLI package (:mod:`rideblend.campaign.hil_engine`).
 Every figure is a float (NaN where the engine has none). The force a motor-limit check looks at is
@@ -134,7 +134,6 @@ def sil_point(pt: Point) -> dict:
     """Figures of a ``sil`` point: the closed loop against its passive twin on the same road and noise."""
     from plant_sim import iso2631
     from plant_sim.config import load_plant_config
-    from rideblend_analysis.prediction import predicted_hil_decrease
     from rideblend_analysis.sil import run_sil
 
     p = vehicle_for(pt.mass_scale)
@@ -163,18 +162,16 @@ def sil_point(pt: Point) -> dict:
         err = kh[valid] - pt.road_k
         out.update(k_hat_err_mean=float(np.mean(err)), k_hat_err_rms=float(np.sqrt(np.mean(err ** 2))),
                    k_hat_err_max=float(np.max(np.abs(err))))
-    if pt.law == "p":
-        kp_eff = float(np.median(closed.kp[keep])) if keep.any() else pt.kp
-        pred = predicted_hil_decrease(pcfg, pt.road_k, pt.speed_mps, kp_eff, pcfg.sim.period_s)
-        out["predicted_aw_decrease_pct"] = float(pred["aw_decrease_pct"])
-    else:  # the law's own model through the same chain, at its fixed scale (or 2^(k_ref - k) clamped)
-        from firmware_py.calibration import load_calibration
-        from rideblend_analysis import law_model
-        from rideblend_analysis.prediction import loop_delay_s
-        cal = load_calibration(cal_path).with_overrides(law=pt.law, law_scale=fixed_law_scale(pt))
-        pred = law_model.predict(pcfg, cal, pt.road_k, pt.speed_mps, loop_delay_s(pcfg.sim.period_s)[0],
+    # the HIL's prediction (the law's model through the same chain, the slew limit modelled, the run's metric):
+    # ``p`` at the Kp the run applied, another law at its fixed scale (or 2^(k_ref - k) clamped)
+    from firmware_py.calibration import load_calibration
+    from rideblend_analysis import law_model
+    from rideblend_analysis.prediction import loop_delay_s
+    cal = load_calibration(cal_path).with_overrides(law=pt.law, law_scale=fixed_law_scale(pt))
+    kp_eff = (float(np.median(closed.kp[keep])) if keep.any() else pt.kp) if pt.law == "p" else None
+    pred = law_model.predict_run(pcfg, cal, pt.road_k, pt.speed_mps, loop_delay_s(pcfg.sim.period_s)[0], kp=kp_eff,
                                  scale=fixed_law_scale(pt))
-        out["predicted_aw_decrease_pct"] = float(pred["aw_decrease_pct"])
+    out["predicted_aw_decrease_pct"] = float(pred["aw_decrease_pct"])
     out["deadline_misses"] = 0.0  # one process, simulated time: no deadline to miss
     return out
 

@@ -8,10 +8,11 @@ RB_Status over time); :func:`report_markdown` formats the numbers as Markdown ta
 ``saturates at`` signals, e.g. RB_DiagTiming_LatenessMax at 65535 µs) is shown as ``>= 65535 µs
 (saturated)``, never as a value (:func:`counter_text`).
 
-The PSD figure overlays the model's prediction through a response function per law
-(:data:`RESPONSE_MODELS`): the P law's is the plant model's own closed loop
-(:func:`rideblend_analysis.prediction.plant_closed_loop_accel_response`); for a law without an
-entry only the open loop (the same for every law) is drawn.
+The prediction (:func:`predicted_decrease`) is the law's closed loop on the plant's own model with the
+run's chain, the torque slew limit as its equivalent gain, in the run's own a_w metric; the paper's
+one-third-octave number is kept beside it. The PSD figure overlays that model through a response function
+per law (:data:`RESPONSE_MODELS`); for a law without an entry only the open loop (the same for every law)
+is drawn.
 
 A log that lost frames is never reported as if it were whole: ``report["log_loss"]`` holds each
 phase's :func:`loss_summary` (frames lost per E2E source, frames a sender sent that the log lacks),
@@ -22,15 +23,13 @@ fail (:class:`IncompleteLogError`).
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from firmware_py.calibration import load_calibration
-from plant_sim import iso2631, iso8608
-from plant_sim.body import road_band_hz
+from plant_sim import iso2631
 from plant_sim.config import load_plant_config
 from plant_sim.vehicle import load_vehicle_params
 from rideblend.hil.config import SETTLE_S, HilConfig
@@ -39,8 +38,7 @@ from rideblend.hil.phases import PhaseResult
 from rideblend.hil.timeline import status_timeline
 from rideblend_analysis import law_model
 from rideblend_analysis.limits import axle_force_limits_n
-from rideblend_analysis.prediction import loop_delay_s, plant_closed_loop_accel_response, predicted_hil_decrease
-from rideblend_analysis.study import rms_grid_hz
+from rideblend_analysis.prediction import loop_delay_s, plant_closed_loop_accel_response
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.enums import LAW_NAMES, RoadClass, road_class_of_k, road_class_text
 from rideblend_dbc.hardware import motor
@@ -130,44 +128,32 @@ def _step_us(ctrl_summary: dict, st: "LogStats") -> dict:
 
 def predicted_decrease(cfg: HilConfig, kp: float, latency_us: list[float], status_kp_kg: float | None = None) -> dict:
     """The frequency-domain model with the same chain for the closed phase's law: the plant's own continuous
-    model (rigid or unsprung, its pitch convention, its IMU filter), closed through the loop delay and the
-    motor lag (:mod:`rideblend_analysis.law_model`, the model ``rideblend design`` designs with).
+    model (rigid or unsprung, its pitch convention, its IMU filter), closed through the loop delay, the torque
+    slew limit and the motor lag, in the metric the run measures: :func:`rideblend_analysis.law_model.predict_run`
+    (the model ``rideblend design`` designs with; its keys), plus ``scale_source`` and ``frac_replies_late``.
 
-    ``p``: :func:`rideblend_analysis.prediction.predicted_hil_decrease` at ``kp`` (the numbers of the P law's
-    prediction before the other laws existed), plus the predicted force. Another law: its calibrated
-    coefficients at the road scale the run applied -- ``status_kp_kg`` / ``law.estimator_kp_kg`` (RB_Status_Kp
-    carries estimator_kp x scale) when the calibration sets ``estimator_kp_kg``, else the scale
-    :class:`firmware_py.laws.RoadScale` settles to with k_hat = road_k (``scale_source`` says which).
-    Every law: ``law``, ``force_rms_n`` (the front axle's F_xf RMS over the plant's road band, the budget).
+    The loop delay: :func:`rideblend_analysis.prediction.loop_delay_s` (the hold's T/2, plus a period for the
+    share of late replies in real time). ``p`` runs at ``kp``. Another law's road scale: ``status_kp_kg`` /
+    ``law.estimator_kp_kg`` (RB_Status_Kp carries estimator_kp x scale) when the calibration sets
+    ``estimator_kp_kg``, else the scale :class:`firmware_py.laws.RoadScale` settles to with k_hat = road_k
+    (``scale_source`` says which). The law is scheduled on the ESC speed the plant sends.
     """
     pcfg = load_plant_config(cfg.plant_config, sim__model=cfg.model)
     cal = load_calibration(cfg.calibration).with_overrides(period_ms=cfg.period_ms, law=cfg.law)
     law = cal.law.name
-    period_s = cfg.period_ms * 1e-3
-    realtime = cfg.mode == "realtime"
-    if law == "p":
-        pred = predicted_hil_decrease(pcfg, cfg.road_k, cfg.speed_mps, kp, period_s, latency_us, realtime=realtime)
-        model = law_model.predict(pcfg, cal, cfg.road_k, cfg.speed_mps, pred["delay_s"], kp=kp)
-        pred.update(law=law, scale=1.0, scale_source=None, force_rms_n=model["force_rms_n"],
-                    modulus_margin=model["modulus_margin"])
-        return pred
-    delay_s, frac_late = loop_delay_s(period_s, latency_us, realtime)
-    est_kp = cal.law.estimator_kp_kg
-    if est_kp > 0.0 and status_kp_kg is not None and status_kp_kg > 0.0:
-        scale, source = status_kp_kg / est_kp, "RB_Status_Kp / law.estimator_kp_kg (the scale the run applied)"
-    else:
-        scale, source = None, "2^(k_ref - road_k) clamped (the scale with k_hat = road_k)"
+    delay_s, frac_late = loop_delay_s(cfg.period_ms * 1e-3, latency_us, cfg.mode == "realtime")
+    scale, source = None, None
+    if law != "p":
+        est_kp = cal.law.estimator_kp_kg
+        if est_kp > 0.0 and status_kp_kg is not None and status_kp_kg > 0.0:
+            scale, source = status_kp_kg / est_kp, "RB_Status_Kp / law.estimator_kp_kg (the scale the run applied)"
+        else:
+            source = "2^(k_ref - road_k) clamped (the scale with k_hat = road_k)"
     # the law is scheduled on the ESC speed the plant sends, (1 + sensor.speed_error_frac) x the true one
     law_speed = cfg.speed_mps * (1.0 + pcfg.sensor.speed_error_frac)
-    pred = law_model.predict(pcfg, cal, cfg.road_k, cfg.speed_mps, delay_s, scale=scale, law_speed_mps=law_speed)
-    # the body acceleration's RMS over the plant's road band, as the P law's prediction gives it
-    fr = rms_grid_hz(road_band_hz(pcfg))
-    road = iso8608.road_psd_temporal(fr, cfg.road_k, cfg.speed_mps)
-    cz, cq = law_model.law_response(cal, fr, law_speed, pred["scale"])
-    cl = law_model.closed_loop(pcfg, fr, cfg.speed_mps, cz, cq, delay_s)
-    r_o, r_c = (math.sqrt(float(np.trapezoid(np.abs(cl[k]) ** 2 * road, fr))) for k in ("acc_open", "acc_closed"))
-    pred.update(scale_source=source, law_speed_mps=law_speed, frac_replies_late=frac_late, rms_open_mps2=r_o, rms_closed_mps2=r_c,
-                rms_change_pct=100.0 * (r_c / r_o - 1.0))
+    pred = law_model.predict_run(pcfg, cal, cfg.road_k, cfg.speed_mps, delay_s, kp=kp if law == "p" else None,
+                                 scale=scale, law_speed_mps=law_speed)
+    pred.update(scale_source=source, frac_replies_late=frac_late)
     return pred
 
 
@@ -194,28 +180,25 @@ def _prediction_text(report: dict) -> str:
 Response = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
 
-def _p_law_response(cfg: HilConfig, pcfg, pred: dict) -> Response:
-    kp, delay_s = pred["kp"], pred["delay_s"]
-    return lambda f_hz: plant_closed_loop_accel_response(pcfg, f_hz, cfg.speed_mps, kp, delay_s)
-
-
 def _law_model_response(cfg: HilConfig, pcfg, pred: dict) -> Response:
-    """Any calibrated law through :mod:`rideblend_analysis.law_model` at the scale the prediction used."""
+    """The calibrated law through :mod:`rideblend_analysis.law_model` at the prediction's scale (``p``: its Kp)
+    and slew-limit gain: the model behind the prediction's number."""
     cal = load_calibration(cfg.calibration).with_overrides(period_ms=cfg.period_ms, law=cfg.law)
-    scale, delay_s = pred["scale"], pred["delay_s"]
+    scale, delay_s, kp = pred.get("scale", 1.0), pred["delay_s"], pred.get("kp")
     law_speed = pred.get("law_speed_mps", cfg.speed_mps)
+    gain = (pred.get("rate_limit") or {}).get("gain", 1.0)
 
     def response(f_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        cz, cq = law_model.law_response(cal, f_hz, law_speed, scale)
-        cl = law_model.closed_loop(pcfg, f_hz, cfg.speed_mps, cz, cq, delay_s)
+        cz, cq = law_model.law_response(cal, f_hz, law_speed, scale, kp=kp)
+        cl = law_model.closed_loop(pcfg, f_hz, cfg.speed_mps, cz, cq, delay_s, gain, cal.control.period_s)
         return cl["acc_open"], cl["acc_closed"]
     return response
 
 
 #: Law name -> ``(cfg, plant config, prediction dict) -> Response``: the model behind the closed-loop
 #: PSD of the report's figure (the same model as the prediction's number).
-RESPONSE_MODELS: dict[str, Callable[[HilConfig, object, dict], Response]] = {
-    law: (_p_law_response if law == "p" else _law_model_response) for law in LAW_NAMES}
+RESPONSE_MODELS: dict[str, Callable[[HilConfig, object, dict], Response]] = {law: _law_model_response
+                                                                              for law in LAW_NAMES}
 
 
 def prediction_response(cfg: HilConfig, law: str, pred: dict) -> Response:
