@@ -54,8 +54,11 @@ def _design(pred):
             "max_torque_rate_nm_per_s": 2e5}
 
 
-def _hil(meas, pred, step_max=400.0, tq=900.0):
-    return {"aw_decrease_pct": meas, "predicted_aw_decrease_pct": pred, "seconds": 30.0,
+def _hil(meas, pred, step_max=400.0, tq=900.0, linear=None):
+    prediction = {"aw_decrease_pct": pred, "aw_decrease_linear_pct": pred if linear is None else linear,
+                  "third_octave": {"aw_decrease_pct": pred + 0.7}, "force_rms_n": 1140.0,
+                  "rate_limit": {"gain": 0.99, "limited_frac": 0.012}}
+    return {"aw_decrease_pct": meas, "predicted_aw_decrease_pct": pred, "seconds": 30.0, "prediction": prediction,
             "closed_loop": {"force_front_rms_n": 1150.0, "force_front_max_n": 4400.0, "torque_cmd_max_nm": tq,
                             "frac_force_above_cont": 0.0, "frac_force_above_peak": 0.0, "rate_limit_step_nm": 400.0,
                             "torque_req_step_max_nm": step_max, "frac_rate_limited": 0.01}}
@@ -64,21 +67,29 @@ def _hil(meas, pred, step_max=400.0, tq=900.0):
 def test_rows_and_targets_from_stored_results(tmp_path):
     case = next(c for c in dc.CASES if c.name == "r1140_preview")
     at, off = case.runs[0], case.runs[1]
-    _store(tmp_path, case, at, _design(36.4), _hil(35.0, 36.0))
+    _store(tmp_path, case, at, _design(36.4), _hil(35.0, 36.0, linear=37.0))
     (tmp_path / case.name / f"hil_{off.name}").mkdir()
     (tmp_path / case.name / f"hil_{off.name}" / "error.txt").write_text("error: closed phase: a peer stalled\n")
     rs = dc.rows(tmp_path, (case,))
     assert len(rs) == len(case.runs)
     r0 = next(r for r in rs if r["run"] == at.name)
     assert r0["diff_pp"] == pytest.approx(-1.0) and r0["limits_held"]
+    assert r0["diff_linear_pp"] == pytest.approx(-2.0) and r0["predicted_frac_rate_limited"] == 0.012
+    assert r0["predicted_third_octave_pct"] == pytest.approx(36.7)
     r1 = next(r for r in rs if r["run"] == off.name)
     assert r1["error"] == "hil: error: closed phase: a peer stalled" and "measured_pct" not in r1
     checks = {c["what"]: c for c in dc.target_checks(rs)}
     assert checks["rigid, 1140 N: preview a_w decrease (%)"]["met"] is True
     assert checks["rigid, 1140 N: preview / LQ preview limit"]["value"] == pytest.approx(35.0 / 37.0)
     assert checks["rigid, --budget l1500: preview a_w decrease (%)"]["met"] is None  # not run: no verdict
+    # the prediction is judged; the linear loop's miss (2 pp here) is shown beside it, not judged
+    judged = [c for k, c in checks.items() if k.startswith("largest |measured - predicted| over 1 runs on")]
+    shown = [c for k, c in checks.items() if "without the slew limit's model" in k]
+    assert judged and all(c["met"] is True for c in judged)
+    assert shown and all(c["met"] is None and c["value"] == pytest.approx(2.0) for c in shown)
     md = dc.report_markdown(rs, dc.target_checks(rs), None, "cmd")
     assert "not measured (hil: error: closed phase: a peer stalled)" in md
+    assert "| 1.20 % |" in md  # the predicted share of cycles at the rate limit, beside the measured 1.00 %
     # a step beyond the rate limit (more than one bus bit) or a torque above the peak is a limit not held
     for hil in (_hil(35.0, 36.0, step_max=400.2), _hil(35.0, 36.0, tq=1500.2)):
         (tmp_path / case.name / f"hil_{at.name}" / "h.json").write_text(json.dumps(hil))

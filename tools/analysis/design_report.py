@@ -34,6 +34,7 @@ from plant_sim.config import load_plant_config
 from rideblend_analysis import design as dz
 from rideblend_analysis import design_ss as ss
 from rideblend_analysis import law_model as lm
+from rideblend_analysis import rate_limit as rl
 from rideblend_analysis.limits import MOTORS_PER_AXLE, axle_force_limits_n
 from rideblend_analysis.study import Grids
 
@@ -265,6 +266,10 @@ def make_design(pcfg, base: Calibration, law: str, road_k: float, speed_mps: flo
     else:
         cal = _margin_scale_max(pcfg, cal, road_k, speed_mps, delay_s)
     pred = lm.predict(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0)
+    # what the HIL will predict for its run at the design point: the run's metric, the slew limit modelled
+    hil = lm.predict(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0, rate_limit_step_n=rl.step_of(cal, pcfg))
+    hil_aw = lm.full_band_decrease(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0,
+                                   rate_limit=hil["rate_limit"])
     real = force_realisation(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp)
     st = stability(pcfg, cal, speed_mps, delay_s, kp=spec.kp)
     rate_rms = prob.evaluate(*spec.responses(prob), margin=False)["request_rate_rms_n_per_s"]
@@ -287,6 +292,10 @@ def make_design(pcfg, base: Calibration, law: str, road_k: float, speed_mps: flo
         # keep it below RATE_EXCEED_PROB; where it is large the limiter cuts the comfort the prediction shows)
         "rate_exceed_prob": float(2.0 * stats.norm.sf(rate_limit / rate_rms)) if rate_rms > 0 else 0.0,
         "max_torque_rate_nm_per_s": base.limits.max_torque_rate_nm_per_s,
+        # the HIL's prediction at the design point (rideblend.hil.report.predicted_decrease): W_k over the road
+        # band as the run's time-domain filter weighs it, the slew limit as its equivalent gain
+        "hil_predicted_aw_decrease_pct": hil_aw, "rate_limit": hil["rate_limit"],
+        "force_rms_rate_limited_n": hil["force_rms_n"],
         "p_law_same_force": {"kp": p_law.kp, "aw_decrease_pct": p_pred["aw_decrease_pct"]},
         "estimator": est, "k_ref": k_ref if law != "p" else road_k + est["k_hat_bias"], "scale_max": cal.law.scale_max,
         "coefficients": _coefficients(spec),

@@ -269,9 +269,12 @@ def _run(args: argparse.Namespace) -> int:
           + (f"; LQ limit with preview -{lq:.1f} %" if lq is not None else "")
           + f"; 15-40 m/s >= {rb['sweep_min_ratio']:.2f} x design point; written {out}")
     if report["rate_exceed_prob"] > 2 * dz.RATE_EXCEED_PROB:
+        rl_fit = report["rate_limit"]
         print(f"note: the request's rate exceeds the torque rate limit on ~{100 * report['rate_exceed_prob']:.0f} % of "
-              f"cycles (Gaussian estimate; a {args.law} law has no shape to avoid it): the limiter will take "
-              "comfort off the prediction", file=sys.stderr)
+              f"cycles (Gaussian estimate; a {args.law} law has no shape to avoid it): with the limit modelled "
+              f"(equivalent gain {rl_fit['gain']:.2f}, ~{100 * rl_fit['limited_frac']:.0f} % of cycles at the limit) "
+              f"the HIL should measure a_w -{report['hil_predicted_aw_decrease_pct']:.1f} % at "
+              f"{report['force_rms_rate_limited_n']:.0f} N RMS", file=sys.stderr)
     if report.get("kp_cap_blocks"):
         print(f"note: Kp {report['kp']:.0f} kg is above the calibration's gain.kp_max ({report['kp_max']:g}): "
               "the firmware caps it", file=sys.stderr)

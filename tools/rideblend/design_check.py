@@ -207,9 +207,13 @@ def rows(root: Path, cases=CASES) -> list[dict]:
             step = c.get("rate_limit_step_nm")
             held = (c["torque_cmd_max_nm"] <= peak_nm + TORQUE_LSB_NM and c.get("frac_force_above_peak", 0.0) == 0.0
                     and (step is None or c.get("torque_req_step_max_nm", 0.0) <= step + TORQUE_LSB_NM))
-            full = full_band_prediction(d / "cal.toml", run, h.get("prediction"))
+            p = h.get("prediction") or {}
+            rl = p.get("rate_limit") or {}
             row.update(measured_pct=meas, predicted_pct=pred, diff_pp=None if pred is None else meas - pred,
-                       predicted_full_band_pct=full, diff_full_band_pp=None if full is None else meas - full,
+                       predicted_linear_pct=p.get("aw_decrease_linear_pct"),
+                       diff_linear_pp=None if p.get("aw_decrease_linear_pct") is None else meas - p["aw_decrease_linear_pct"],
+                       predicted_third_octave_pct=(p.get("third_octave") or {}).get("aw_decrease_pct"),
+                       predicted_force_rms_n=p.get("force_rms_n"), predicted_frac_rate_limited=rl.get("limited_frac"),
                        force_rms_n=c["force_front_rms_n"], force_max_n=c["force_front_max_n"],
                        torque_cmd_max_nm=c["torque_cmd_max_nm"], frac_above_cont=c.get("frac_force_above_cont"),
                        frac_rate_limited=c.get("frac_rate_limited"), limits_held=bool(held),
@@ -217,21 +221,6 @@ def rows(root: Path, cases=CASES) -> list[dict]:
                        seconds=h.get("seconds"))
             out.append(row)
     return out
-
-
-def full_band_prediction(cal_path: Path, run: Run, pred: dict) -> float | None:
-    """The HIL prediction of this run (its law, scale or Kp, loop delay, scheduling speed) weighed over the full
-    band as the HIL's time-domain W_k measures (:func:`rideblend_analysis.law_model.full_band_decrease`)."""
-    if not pred or pred.get("delay_s") is None or pred.get("aw_decrease_pct") is None:
-        return None
-    from firmware_py.calibration import load_calibration
-    from plant_sim.config import load_plant_config
-    from rideblend_analysis import law_model
-    cal = load_calibration(cal_path)
-    pcfg = load_plant_config(sim__model=run.model)
-    law_speed = pred.get("law_speed_mps", run.speed_mps * (1.0 + run.speed_error))
-    return law_model.full_band_decrease(pcfg, cal, run.road_k, run.speed_mps, pred["delay_s"], kp=pred.get("kp"),
-                                        scale=pred.get("scale") or 1.0, law_speed_mps=law_speed)
 
 
 def _find(rs: list[dict], case: str, run: str) -> dict | None:
@@ -290,13 +279,15 @@ def target_checks(rs: list[dict]) -> list[dict]:
     # the issue's list: at the design point and off it (other k, speeds, speed error) on the plant it was
     # designed for; a law on the other plant is only required not to be worse than passive
     own = [r for r in done if r["model"] == r["design_model"]]
-    for key, label in (("diff_pp", "predicted"), ("diff_full_band_pp", "full-band prediction (the measurement's metric)")):
+    for key, label in (("diff_pp", "predicted"), ("diff_linear_pp", "predicted without the slew limit's model")):
         for sel, where in ((own, "on its design's plant"), ([r for r in own if r["law"] != "p"], "on its design's plant, designed laws (not p)")):
             sel = [r for r in sel if r.get(key) is not None]
             if sel:
                 w = max(sel, key=lambda r: abs(r[key]))
                 add(f"largest |measured - {label}| over {len(sel)} runs {where} ({w['case']}/{w['run']}, pp)",
                     abs(w[key]), f"<= {DIFF_MAX_PP:g}", abs(w[key]) <= DIFF_MAX_PP)
+                if key == "diff_linear_pp":  # what the slew limit's model buys, shown; the prediction is judged
+                    checks[-1]["met"] = None
     base, _ = meas("r1140_preview", rigid)
     sweep = [meas("r1140_preview", Run(speed_mps=s).name)[0] for s in _SPEEDS]
     if base and all(s is not None for s in sweep):
@@ -321,6 +312,10 @@ def target_checks(rs: list[dict]) -> list[dict]:
 
 def _n(x, spec=".1f") -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def _pct(frac) -> str:
+    return "–" if frac is None else f"{100 * frac:.2f} %"
 
 
 def plot_check(rs: list[dict], out_dir: Path, name: str) -> str | None:
@@ -359,7 +354,12 @@ def report_markdown(rs: list[dict], checks: list[dict], png: str | None, command
              "for that run (the design's model and chain at the run's road, speed, speed error and the road scale "
              "the run applied); *designed* the design's number at its design point. Force: front-axle F_xf after "
              "the 2 s settling time; *limits held*: torque request <= 1500 N m, never above the peak axle force, "
-             "no step beyond the rate limit; *rate-limited*: cycles whose torque step is at the rate limit.", ""]
+             "no step beyond the rate limit; *rate-limited*: cycles whose torque step is at the rate limit. "
+             "The prediction is in the run's own metric (W_k over the road band, as the time-domain filter weighs "
+             "it) with the torque slew limit as its equivalent gain (`rideblend_analysis.rate_limit`: Booton's "
+             "gain for a Gaussian step, fitted in the closed loop); *no slew model* is the same without it, "
+             "*paper's metric, linear* the one-third-octave bands 0.5-80 Hz without it; *rate-limited, predicted* "
+             "the model's share of cycles at the limit.", ""]
     if notes.strip():  # DIR/NOTES.md: how this DIR's results came to be, where not all by one command
         lines += ["## Notes on these results", "", notes.strip(), ""]
     if png:
@@ -373,23 +373,23 @@ def report_markdown(rs: list[dict], checks: list[dict], png: str | None, command
                      f"{c['target']} | {met} |")
     lines += ["", "## Every run", "",
               "| design | budget | run on | k | v (m/s) | speed err | designed (%) | predicted (%) | measured (%) | "
-              "diff (pp) | predicted, full band (%) | diff to it (pp) | F RMS (N) | F peak (N) | T max (N m) | "
-              "limits held | rate-limited | LQ preview (%) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "diff (pp) | predicted, no slew model (%) | paper's metric, linear (%) | F RMS (N) | F RMS predicted (N) | "
+              "F peak (N) | T max (N m) | limits held | rate-limited | rate-limited, predicted | LQ preview (%) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         head = (f"| {r['law']} ({r['design_model']}) | {r['budget'] if r['budget'] == 'l1500' else r['budget'] + ' N'} | "
                 f"{r['model']} | {r['road_k']:g} | {r['speed_mps']:g} | {r['speed_error']:+.0%} | ")
         if r.get("measured_pct") is None:
             lines.append(head + f"{_n(r.get('design_predicted_pct'))} | – | not measured ({r['error']}) | – | – | – | – | "
-                         f"– | – | – | – | {_n(r.get('lq_preview_limit_pct'))} |")
+                         f"– | – | – | – | – | – | {_n(r.get('lq_preview_limit_pct'))} |")
             continue
         lines.append(head + f"{_n(r['design_predicted_pct'])} | {_n(r['predicted_pct'], '.2f')} | "
                      f"{_n(r['measured_pct'], '.2f')} | {_n(r['diff_pp'], '+.2f')} | "
-                     f"{_n(r.get('predicted_full_band_pct'), '.2f')} | {_n(r.get('diff_full_band_pp'), '+.2f')} | "
-                     f"{_n(r['force_rms_n'], '.0f')} | "
+                     f"{_n(r.get('predicted_linear_pct'), '.2f')} | {_n(r.get('predicted_third_octave_pct'), '.2f')} | "
+                     f"{_n(r['force_rms_n'], '.0f')} | {_n(r.get('predicted_force_rms_n'), '.0f')} | "
                      f"{_n(r['force_max_n'], '.0f')} | {_n(r['torque_cmd_max_nm'], '.0f')} | "
-                     f"{'yes' if r['limits_held'] else '**no**'} | {_n(100 * r['frac_rate_limited'] if r.get('frac_rate_limited') is not None else None, '.2f')} % | "
-                     f"{_n(r.get('lq_preview_limit_pct'))} |")
+                     f"{'yes' if r['limits_held'] else '**no**'} | {_pct(r.get('frac_rate_limited'))} | "
+                     f"{_pct(r.get('predicted_frac_rate_limited'))} | {_n(r.get('lq_preview_limit_pct'))} |")
     return "\n".join(lines) + "\n"
 
 
