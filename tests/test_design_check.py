@@ -146,3 +146,37 @@ def test_rate_limit_binding_counts_steps_at_the_limit_after_settling():
     assert got["frac_rate_limited"] == pytest.approx(want) and 0.09 < want < 0.11
     assert got["torque_req_step_max_nm"] == pytest.approx(400.0) and got["rate_limit_step_nm"] == pytest.approx(400.0)
     assert rate_limit_binding({"t_s": t}, 2e5, 0.002) == {}
+
+
+def test_a_killed_check_leaves_no_child_running():
+    """`design --hil-check` runs each design and HIL run as a child; SIGKILL of the check (a user's
+    `kill -9`, a CI timeout) must not orphan it: a `rideblend hil` left behind would hold a bus and a core
+    for minutes. The child here is `rideblend bus`, which runs until stopped, started through the check's
+    own `_cli`."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hil_runs_support import CHILDREN_START_S, children_of, none_left
+
+    parent = subprocess.Popen([sys.executable, "-c",
+                               "from rideblend import design_check; design_check._cli(['bus', '--port', '0'])"])
+    kids: dict[int, str] = {}
+    try:
+        t_end = time.monotonic() + CHILDREN_START_S
+        while time.monotonic() < t_end and not kids:
+            kids = {p: c for p, c in children_of(parent.pid).items() if " bus " in c}
+            time.sleep(0.1)
+        assert kids, "the check's child never started"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        assert none_left(kids) == [], f"children outlived the killed check: {kids}"
+    finally:
+        parent.kill()
+        for pid in kids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -103,9 +103,12 @@ QUICK_CASES: tuple[Case, ...] = (Case("quick_p", "p", "unsprung", "1140", (_at("
 # --- running -----------------------------------------------------------------------------------
 
 def _cli(args: list[str]) -> subprocess.CompletedProcess:
-    """``rideblend ARGS`` in a child process (the user's command line), output captured."""
+    """``rideblend ARGS`` in a child process (the user's command line), output captured; the child gets
+    SIGTERM if this check dies, so a stopped check leaves no ``rideblend hil`` running."""
+    from rideblend.hil.processes import die_with_parent
     env = dict(os.environ)
-    return subprocess.run([sys.executable, "-m", "rideblend.cli", *args], capture_output=True, text=True, env=env)
+    return subprocess.run([sys.executable, "-m", "rideblend.cli", *args], capture_output=True, text=True, env=env,
+                          preexec_fn=die_with_parent)
 
 
 def _last_line(text: str) -> str:

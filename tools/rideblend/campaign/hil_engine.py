@@ -22,21 +22,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from rideblend.hil.processes import die_with_parent
 from rideblend_analysis.campaign_engines import empty_figures
 from rideblend_analysis.campaign_spec import Point
 
 #: After SIGTERM, how long ``rideblend hil`` gets to stop its children before SIGKILL (s).
 TERM_GRACE_S = 15.0
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the worker that started it dies (Linux prctl
-    PR_SET_PDEATHSIG), so a stopped campaign leaves no ``rideblend hil`` behind (it stops its own children)."""
-    try:
-        import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # not Linux: the timeout still bounds the point
 
 
 class PointTimeout(TimeoutError):
@@ -117,7 +108,7 @@ def hil_point(pt: Point, timeout_s: float) -> dict:
         argv = hil_argv(pt, json_path, point_calibration(pt, Path(tmp)))
         proc = subprocess.Popen(argv, env=env, cwd=tmp, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True, process_group=0,
-                                preexec_fn=_die_with_parent)
+                                preexec_fn=die_with_parent)  # a stopped campaign leaves no hil behind
         # a process group of its own (killpg on a timeout), not a session: a new session is a new
         # scheduler autogroup on Linux (sched_autogroup_enabled), which beside CPU-bound processes left
         # a real-time child of one starved for whole seconds (tests/test_view_live.py measured 1-3.7 s)

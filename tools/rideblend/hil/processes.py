@@ -31,10 +31,13 @@ class HilError(RuntimeError):
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def die_with_parent() -> None:
+    """In a child between fork and exec (``preexec_fn``): SIGTERM when the process that started it dies
+    (Linux prctl PR_SET_PDEATHSIG), so a parent stopped by any signal, SIGKILL included, leaves no orphan
+    (a ``rideblend hil`` so stopped stops its own children in turn). No-op where there is no prctl."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
+    except (OSError, AttributeError):
         pass
 
 
@@ -62,7 +65,7 @@ def pick_cpus(spec: str) -> set[int] | None:
 
 
 def _child_setup(nice: int, cpus: set[int] | None) -> None:  # in the child, before exec
-    _die_with_parent()
+    die_with_parent()
     if nice:
         os.nice(nice)
     if cpus:
