@@ -187,7 +187,11 @@ def test_the_slew_limit_is_in_the_prediction_where_it_binds(cal_dir):
     assert 0.15 < frac < 0.4  # the case binds as described
 
 
-def test_the_p_laws_prediction_is_the_one_before_the_laws():
+def test_the_p_laws_prediction_holds_the_p_reference_in_the_papers_metric():
+    """The HIL's P-law prediction (law_model.predict_run) against the P law's own model
+    (prediction.predicted_hil_decrease, the reference before the laws existed): equal in the paper's metric,
+    and the headline, in the run's metric, 0.12-0.13 pp below it at Table 9's gain (measured, lockstep and
+    realtime; bounds 0.05-0.3 pp: the sign and the size of the content above 89 Hz, not its digits)."""
     cfg = HilConfig()
     pcfg = load_plant_config(None, sim__model=cfg.model)
     lat = [800.0, 900.0, 2500.0]
@@ -263,3 +267,21 @@ def test_a_designed_law_is_never_scaled_beyond_its_modulus_margin(cal_dir):
     sky = load_calibration(design_calibration(cal_dir, "skyhook"))
     sky = dataclasses.replace(sky, law=dataclasses.replace(sky.law, scale_max=2.0))
     assert dr._margin_scale_max(pcfg, sky, 3.0, 30.0, T_DELAY_S).law.scale_max == 2.0
+
+
+def test_a_slew_limit_that_dominates_the_loop_leaves_no_number_and_no_crash(tmp_path):
+    """A calibration may slew as slowly as it likes (> 0 N m/s): at 20 N m/s per motor the request can hardly
+    move, the describing function has no gain above GAIN_MIN, and the HIL's prediction must say so (None and a
+    note) instead of raising after the run, which would lose the run's report."""
+    text = DEFAULT_CALIBRATION_PATH.read_text()
+    assert text.count("max_torque_rate_nm_per_s = 100000.0") == 1
+    path = tmp_path / "slow.toml"
+    shutil.copy(DEFAULT_CALIBRATION_PATH.with_name("estimator_table.toml"), tmp_path / "estimator_table.toml")
+    path.write_text(text.replace("max_torque_rate_nm_per_s = 100000.0", "max_torque_rate_nm_per_s = 20.0"))
+    pred = predicted_decrease(HilConfig(calibration=str(path), kp=300.0), 300.0, [])
+    assert pred["aw_decrease_pct"] is None and pred["force_rms_n"] is None
+    assert "no prediction" in pred["note"] and "equivalent gain below" in pred["rate_limit"]["error"]
+    assert math.isfinite(pred["aw_decrease_linear_pct"]) and math.isfinite(pred["third_octave"]["aw_decrease_pct"])
+    text = _prediction_text({"predicted_aw_decrease_pct": None, "prediction": pred})
+    assert text.startswith("no prediction")
+

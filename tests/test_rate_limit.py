@@ -46,8 +46,9 @@ def _ar_fit(step: float) -> rl.RateLimitFit:
 @pytest.mark.parametrize("step", [0.8, 1.5, 3.0])
 def test_the_share_of_steps_at_the_limit_is_predicted(step):
     """Measured (seed 3, 2e5 samples): model/simulation 0.97, 0.96, 0.99 at 47 %, 18 %, 0.7 % of steps at the
-    limit. Tolerance 8 % relative: e is not exactly Gaussian behind a limiter (what the model assumes), and
-    a share of 0.7 % has a sampling sd of ~3 % relative here."""
+    limit. The 3-4 % low bias at the larger shares is the remnant's feedback into e, which the fit leaves out (the
+    module doc: counting it gives 1.00-1.01 here, but over-predicts the closed loop's share); tolerance 8 %
+    relative: that bias twice, and a share of 0.7 % has a sampling sd of ~3 % relative here."""
     u = signal.lfilter([1.0], [1.0, -AR_POLE], np.random.default_rng(3).standard_normal(N_SAMPLES))
     _, hits = _limited(u, step)
     fit = _ar_fit(step)
@@ -91,3 +92,11 @@ def test_the_axle_step_is_the_smaller_rate_over_the_wheel_radius():
     # two motors per axle: 2 x 2e5 N m/s x 2 ms / 0.364 m
     assert rl.axle_step_n(2e5, 3e5, 0.002, 0.364) == pytest.approx(2 * 2e5 * 0.002 / 0.364, rel=1e-12)
     assert rl.axle_step_n(4e5, 2e5, 0.002, 0.364) == rl.axle_step_n(2e5, 2e5, 0.002, 0.364)
+
+
+def test_a_loop_whose_error_is_not_finite_is_an_error_not_a_limit_that_never_binds():
+    """NaN compares false with everything: a NaN sigma_e must not read as "the bound never binds"."""
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ArithmeticError, match="not a finite number"):
+            rl.equivalent_gain(1.0, lambda n, bad=bad: bad)
+

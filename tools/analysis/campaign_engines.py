@@ -171,7 +171,8 @@ def sil_point(pt: Point) -> dict:
     kp_eff = (float(np.median(closed.kp[keep])) if keep.any() else pt.kp) if pt.law == "p" else None
     pred = law_model.predict_run(pcfg, cal, pt.road_k, pt.speed_mps, loop_delay_s(pcfg.sim.period_s)[0], kp=kp_eff,
                                  scale=fixed_law_scale(pt))
-    out["predicted_aw_decrease_pct"] = float(pred["aw_decrease_pct"])
+    # None where the slew limit's fit fails (law_model.predict_run): a missing figure, not an error of the run
+    out["predicted_aw_decrease_pct"] = math.nan if pred["aw_decrease_pct"] is None else float(pred["aw_decrease_pct"])
     out["deadline_misses"] = 0.0  # one process, simulated time: no deadline to miss
     return out
 

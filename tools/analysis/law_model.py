@@ -188,7 +188,7 @@ def fit_rate_limit(pr: PlantResponse, cz: np.ndarray, cq: np.ndarray, delay_s: f
 
     def error_rms_n(n: float) -> float:
         e = closed_loop_from(pr, cz, cq, delay_s, n, period_s)["command_xf"] * rl.error_response(n, zinv)
-        return math.sqrt(float(np.trapezoid(np.abs(e) ** 2 * road_psd, f)))
+        return _rms(f, e, road_psd)
 
     return rl.equivalent_gain(step_n, error_rms_n)
 
@@ -228,20 +228,27 @@ class PredictionGrids:
         return cls(Grids.default().aw_f_hz, rms_grid_hz(road_band_hz(pcfg)), margin_grid_hz(period_s))
 
 
+def _power_rms(f: np.ndarray, power: np.ndarray) -> float:
+    """sqrt of a PSD's integral over its lines ``f`` (trapezoid)."""
+    return math.sqrt(float(np.trapezoid(power, f)))
+
+
 def _rms(f: np.ndarray, h: np.ndarray, psd: np.ndarray) -> float:
-    return math.sqrt(float(np.trapezoid(np.abs(h) ** 2 * psd, f)))
+    return _power_rms(f, np.abs(h) ** 2 * psd)
 
 
 def remnant_psd_on(cl: dict, key: str, fit: "rl.RateLimitFit | None", period_s: float) -> np.ndarray | float:
-    """The slew limit's remnant through the loop's response ``cl[key]`` as a PSD on cl's lines (0 without)."""
+    """The slew limit's remnant through the loop's response ``cl[key]`` as a PSD on cl's lines (0 without): white
+    up to the law's Nyquist frequency 1 / (2 T), none above (a sampled sequence has no power there)."""
     if fit is None or key not in cl or fit.remnant_rms_n == 0.0:
         return 0.0
-    return np.abs(cl[key]) ** 2 * rl.remnant_psd(fit.remnant_rms_n, period_s)
+    inside = cl["f_hz"] <= 0.5 / period_s
+    return np.abs(cl[key]) ** 2 * rl.remnant_psd(fit.remnant_rms_n, period_s) * inside
 
 
 def _remnant_rms(cl: dict, key: str, fit: "rl.RateLimitFit | None", period_s: float) -> float:
     p = remnant_psd_on(cl, key, fit, period_s)
-    return 0.0 if np.isscalar(p) else math.sqrt(float(np.trapezoid(p, cl["f_hz"])))
+    return 0.0 if np.isscalar(p) else _power_rms(cl["f_hz"], p)
 
 
 def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, kp: float | None = None,
@@ -258,10 +265,18 @@ def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: fl
 
     ``rate_limit_step_n``: model the torque slew limit (:mod:`rideblend_analysis.rate_limit`, the bound as
     front-axle force per period, :func:`rideblend_analysis.rate_limit.step_of`): its equivalent gain is fitted
-    on the force band and every number but the modulus margin is of the loop with it; ``rate_limit`` then holds
-    the fit (:meth:`~rideblend_analysis.rate_limit.RateLimitFit.as_dict`), else None. The margin stays the linear
-    loop's (the design's robustness constraint; the limiter only lowers the loop gain).
+    on the force band and the a_w and force numbers are of the loop with it (its gain and remnant; the force's
+    rate with its gain only); ``rate_limit`` then holds the fit
+    (:meth:`~rideblend_analysis.rate_limit.RateLimitFit.as_dict`), else None. The margin stays the linear loop's
+    (the design's robustness constraint; the limiter only lowers the loop gain). Raises :class:`ArithmeticError`
+    where the fit fails (:func:`rideblend_analysis.rate_limit.equivalent_gain`).
     """
+    return _predict(pcfg, cal, road_k, speed_mps, delay_s, kp, scale, grids, law_speed_mps, rate_limit_step_n)[0]
+
+
+def _predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, kp, scale, grids,
+             law_speed_mps, rate_limit_step_n) -> tuple[dict, "rl.RateLimitFit | None"]:
+    """:func:`predict`, and its slew-limit fit (None without one)."""
     law = cal.law
     t_s = cal.control.period_s
     grids = grids or PredictionGrids.for_plant(pcfg, t_s)
@@ -300,7 +315,7 @@ def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: fl
                force_rms_n=math.hypot(_rms(fr, cf["force_xf"], road_r), _remnant_rms(cf, "remnant_force_xf", fit, t_s)),
                force_rate_rms_n_per_s=_rms(fr, 2j * np.pi * fr * cf["force_xf"], road_r),
                modulus_margin=float(np.min(np.abs(1.0 + lm))))
-    return out
+    return out, fit
 
 
 def predict_run(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, *, kp: float | None = None,
@@ -316,32 +331,35 @@ def predict_run(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s
     limit); ``force_rms_n`` (front-axle F_xf over the road band, with the limit), ``force_rms_linear_n``;
     ``modulus_margin`` (the linear loop's); ``rms_open_mps2``, ``rms_closed_mps2``, ``rms_change_pct`` (z_b_ddot
     over the road band); ``law``, ``scale``, ``kp``, ``delay_s``, ``law_speed_mps``. Arguments as :func:`predict`.
+
+    Where the slew limit's fit fails (it would dominate the loop, or the loop's error is not finite), the
+    prediction's numbers are None, ``rate_limit`` is ``{"error": ...}`` and ``note`` says why; the linear ones stay.
     """
     law_v = speed_mps if law_speed_mps is None else law_speed_mps
     linear = predict(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=scale, law_speed_mps=law_v)
     used = linear["scale"]
-    limited = predict(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used, law_speed_mps=law_v,
-                      rate_limit_step_n=rl.step_of(cal, pcfg))
-    fit = limited["rate_limit"]
+    out = {"law": linear["law"], "scale": used, "kp": linear["kp"], "delay_s": float(delay_s), "law_speed_mps": law_v,
+           "aw_decrease_linear_pct": full_band_decrease(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used,
+                                                        law_speed_mps=law_v),
+           "third_octave": {k: linear[k] for k in ("aw_open_mps2", "aw_closed_mps2", "aw_decrease_pct")},
+           "force_rms_linear_n": linear["force_rms_n"], "modulus_margin": linear["modulus_margin"]}
+    try:
+        limited, fit = _predict(pcfg, cal, road_k, speed_mps, delay_s, kp, used, None, law_v, rl.step_of(cal, pcfg))
+    except ArithmeticError as exc:  # the slew limit dominates the loop: no number rather than a wrong one
+        none = dict.fromkeys(("aw_open_mps2", "aw_closed_mps2", "aw_decrease_pct", "force_rms_n", "rms_open_mps2",
+                              "rms_closed_mps2", "rms_change_pct"))
+        return {**out, **none, "rate_limit": {"error": str(exc)}, "note": f"no prediction: {exc}"}
     ao, ac = full_band_aw(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used, law_speed_mps=law_v, rate_limit=fit)
     t_s = cal.control.period_s
     fr = rms_grid_hz(road_band_hz(pcfg))
     road = iso8608.road_psd_temporal(fr, road_k, speed_mps)
     cz, cq = law_response(cal, fr, law_v, used, kp=kp)
-    cl = closed_loop(pcfg, fr, speed_mps, cz, cq, delay_s, fit["gain"], t_s)
-    r_o = math.sqrt(float(np.trapezoid(np.abs(cl["acc_open"]) ** 2 * road, fr)))
-    r_c = math.sqrt(float(np.trapezoid(np.abs(cl["acc_closed"]) ** 2 * road
-                                       + remnant_psd_on(cl, "remnant_acc", rl.RateLimitFit(**fit), t_s), fr)))
-    return {
-        "law": linear["law"], "scale": used, "kp": linear["kp"], "delay_s": float(delay_s), "law_speed_mps": law_v,
-        "aw_open_mps2": ao, "aw_closed_mps2": ac, "aw_decrease_pct": 100.0 * (1.0 - ac / ao),
-        "aw_decrease_linear_pct": full_band_decrease(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=used,
-                                                     law_speed_mps=law_v),
-        "third_octave": {k: linear[k] for k in ("aw_open_mps2", "aw_closed_mps2", "aw_decrease_pct")},
-        "rate_limit": fit, "force_rms_n": limited["force_rms_n"], "force_rms_linear_n": linear["force_rms_n"],
-        "modulus_margin": linear["modulus_margin"],
-        "rms_open_mps2": r_o, "rms_closed_mps2": r_c, "rms_change_pct": 100.0 * (r_c / r_o - 1.0),
-    }
+    cl = closed_loop(pcfg, fr, speed_mps, cz, cq, delay_s, fit.gain, t_s)
+    r_o = _rms(fr, cl["acc_open"], road)
+    r_c = _power_rms(fr, np.abs(cl["acc_closed"]) ** 2 * road + remnant_psd_on(cl, "remnant_acc", fit, t_s))
+    return {**out, "aw_open_mps2": ao, "aw_closed_mps2": ac, "aw_decrease_pct": 100.0 * (1.0 - ac / ao),
+            "rate_limit": fit.as_dict(), "force_rms_n": limited["force_rms_n"],
+            "rms_open_mps2": r_o, "rms_closed_mps2": r_c, "rms_change_pct": 100.0 * (r_c / r_o - 1.0)}
 
 
 #: Lowest frequency and points of :func:`full_band_decrease`'s log-spaced grid (~0.25 % spacing: the body
@@ -352,14 +370,14 @@ FULL_BAND_POINTS = 4000
 
 def full_band_decrease(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, *,
                        kp: float | None = None, scale: float = 1.0, law_speed_mps: float | None = None,
-                       rate_limit: dict | None = None) -> float:
+                       rate_limit: "rl.RateLimitFit | None" = None) -> float:
     """a_w decrease (%) weighed as a time-domain W_k filter weighs it (:func:`plant_sim.iso2631.aw_from_time`,
     the HIL's and the SIL's measurement): |W_k(f)|^2 with its band limits, integrated over
     ``FULL_BAND_F_MIN_HZ`` .. the plant's road band, instead of :func:`predict`'s third-octave bands 0.5-80 Hz.
     The two differ where the body acceleration has content above ~89 Hz, which W_k's 100 Hz band limit still
     passes: on the rigid plant (the damper passes the road's white velocity) by ~0.6-1 pp for the designed
     laws; on the unsprung plant (the tyre filters it) by < 0.1 pp. ``rate_limit``: the slew limit's fit
-    (:func:`predict`'s ``rate_limit``: its gain and remnant), None for the linear loop."""
+    (:class:`rideblend_analysis.rate_limit.RateLimitFit`: its gain and remnant), None for the linear loop."""
     ao, ac = full_band_aw(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=scale, law_speed_mps=law_speed_mps,
                           rate_limit=rate_limit)
     return 100.0 * (1.0 - ac / ao)
@@ -367,18 +385,18 @@ def full_band_decrease(pcfg, cal: Calibration, road_k: float, speed_mps: float, 
 
 def full_band_aw(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, *,
                  kp: float | None = None, scale: float = 1.0, law_speed_mps: float | None = None,
-                 rate_limit: dict | None = None) -> tuple[float, float]:
+                 rate_limit: "rl.RateLimitFit | None" = None) -> tuple[float, float]:
     """(a_w open, a_w closed) in m/s^2 in :func:`full_band_decrease`'s metric (the same arguments). The slew
-    limit's remnant, white up to the Nyquist frequency, is counted over the same lines (to the road band)."""
+    limit's remnant, white up to the law's Nyquist frequency, is counted over the same lines."""
     f = np.geomspace(FULL_BAND_F_MIN_HZ, road_band_hz(pcfg), FULL_BAND_POINTS)
     cz, cq = law_response(cal, f, speed_mps if law_speed_mps is None else law_speed_mps, scale, kp=kp)
-    fit = rl.RateLimitFit(**rate_limit) if rate_limit else None
+    fit = rate_limit
     t_s = cal.control.period_s
     cl = closed_loop(pcfg, f, speed_mps, cz, cq, delay_s, 1.0 if fit is None else fit.gain, t_s)
     wk2 = np.abs(iso2631.wk_response(f)) ** 2
     w = wk2 * iso8608.road_psd_temporal(f, road_k, speed_mps)
-    ao = math.sqrt(float(np.trapezoid(w * np.abs(cl["acc_open"]) ** 2, f)))
-    ac = math.sqrt(float(np.trapezoid(w * np.abs(cl["acc_closed"]) ** 2 + wk2 * remnant_psd_on(cl, "remnant_acc", fit, t_s), f)))
+    ao = _power_rms(f, w * np.abs(cl["acc_open"]) ** 2)
+    ac = _power_rms(f, w * np.abs(cl["acc_closed"]) ** 2 + wk2 * remnant_psd_on(cl, "remnant_acc", fit, t_s))
     return ao, ac
 
 

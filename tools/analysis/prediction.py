@@ -4,8 +4,10 @@ The paper's loop F_xf = -Kp z_b_ddot with what lies between the body and the axl
 HIL: the IMU's anti-alias filter, sampling and the loop delay, the inverters' torque lag. Two
 models, both in the frequency domain: the paper's half-car with a :class:`LoopChain`
 (:func:`predicted_aw_decrease_pct`), and the plant simulator's own continuous model, rigid or
-unsprung, with its IMU filter (:func:`predicted_plant_decrease`, what ``rideblend hil`` reports as
-``predicted_aw_decrease_pct``). For rigid wheels the two agree to 1e-9 (tests/test_sil.py).
+unsprung, with its IMU filter (:func:`predicted_plant_decrease`). For rigid wheels the two agree to 1e-9
+(tests/test_sil.py). Both are linear P-law references: what ``rideblend hil`` reports as
+``predicted_aw_decrease_pct`` is :func:`rideblend_analysis.law_model.predict_run` (every law, the torque slew
+limit modelled, the run's metric), whose third-octave P-law loop the tests check against these.
 """
 from __future__ import annotations
 

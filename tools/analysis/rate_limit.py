@@ -15,18 +15,27 @@ square error of sat(e) ~ N e is ``N = erf(dF / (sqrt 2 sigma_e))``. With sat rep
     y = N / (1 - (1 - N) z^-1) u,     e = (1 - z^-1) / (1 - (1 - N) z^-1) u
 
 a first-order lag whose pole moves out as the limit binds harder. sigma_e depends on N through the closed
-loop (a slower request feeds back a larger error), so N is the fixed point N = erf(dF / (sqrt 2 sigma_e(N))):
-unique, since sigma_e falls as N rises, and found by Brent's method on (0, 1]. The fraction of periods at the
-bound, P(|e| > dF) = 1 - N for the Gaussian e, is the model's check against the HIL's count of rate-limited
-cycles (``closed_loop.frac_rate_limited``).
+loop, so N is a fixed point N = erf(dF / (sqrt 2 sigma_e(N))), found by Brent's method on [GAIN_MIN, 1]. Nothing
+makes it unique in general (sigma_e(N) is not monotone: for the rigid plant's P law at Kp 1700 it is 1967 N at
+N = 0.05, 2010 N at 0.4, 1908 N at 1); a 50-point scan of the rigid and unsprung plants' P law at Kp 800, 1700
+and 3000 found one sign change each, and Brent's method returns one root of the bracket. The fraction of
+periods at the bound, P(|e| > dF) = 1 - N for the Gaussian e, is the model's check against the HIL's count of
+rate-limited cycles (``closed_loop.frac_rate_limited``).
 
 The remnant d = sat(e) - N e is uncorrelated with e (that is what makes N the best gain) and carries the rest
 of sat(e)'s power: var d = E[sat(e)^2] - N^2 sigma_e^2, with, for r = dF / sigma_e,
 E[sat(e)^2] = sigma_e^2 (erf(r / sqrt 2) - sqrt(2 / pi) r exp(-r^2 / 2)) + dF^2 erfc(r / sqrt 2). It enters the
 request as y[n] = y[n-1] + N e[n] + d[n], modelled as white noise of that variance (one-sided PSD 2 var(d) T
-up to the Nyquist frequency): it is what a purely linear gain leaves out, and it takes comfort (checked against
-software in the loop, tests/test_rate_limit.py: the P law at 9-41 % of cycles at the limit, the gain alone
-0.2-1.2 pp optimistic, with the remnant 0.2-0.5 pp).
+up to the Nyquist frequency): it is what a purely linear gain leaves out, and it takes comfort.
+
+A modelling choice: sigma_e is fitted on the command's error through the linearised limiter only; the remnant
+also feeds back into e (through -z^-1 d / (1 - (1 - N) z^-1) and the loop), which the fit leaves out. On an
+open-loop AR(1) command that omission makes the predicted share at the bound 3-4 % (relative) low; in the closed
+loop of the rigid P law at Kp 1700 counting it moves the predicted share from 26.6 % to 28.1 %, against 26.1 %
+measured in software in the loop, so it is left out. Checked against software in the loop in
+tests/test_law_prediction.py (the P law at Kp 1700 on the rigid plant, ~26 % of cycles at the limit: a_w
+decrease within 0.6 pp with the model, 1.6 pp optimistic without it) and against 28 HIL runs in
+docs/design_report.md (up to 60 % of cycles at the limit, all within 0.9 pp).
 """
 from __future__ import annotations
 
@@ -41,7 +50,7 @@ from rideblend_analysis.limits import MOTORS_PER_AXLE
 
 #: N below this is a request that barely moves: the model no longer describes the loop (reported, not solved).
 GAIN_MIN = 1e-3
-#: Relative tolerance of the fixed point N (the a_w decrease moves < 1e-4 pp per 1e-6 of N).
+#: Absolute tolerance of the fixed point N (brentq's ``xtol``; the a_w decrease moves < 1e-4 pp per 1e-6 of N).
 GAIN_XTOL = 1e-9
 
 
@@ -99,6 +108,11 @@ def step_of(cal, pcfg) -> float:
                        cal.control.period_s, cal.control.wheel_radius_m)
 
 
+def axle_rate_n_per_s(cal, pcfg) -> float:
+    """The front-axle force rate (N/s) the firmware's and the inverter's slew limits allow together: dF / T."""
+    return step_of(cal, pcfg) / cal.control.period_s
+
+
 def limiter_response(gain: float, zinv: np.ndarray) -> np.ndarray:
     """y / u of the linearised limiter at z^-1 = ``zinv``: N / (1 - (1 - N) z^-1) (exactly 1 for N = 1)."""
     if gain == 1.0:
@@ -115,7 +129,7 @@ def equivalent_gain(step_n: float, error_rms_n: Callable[[float], float]) -> Rat
     """The fixed point N = erf(step_n / (sqrt 2 sigma_e(N))), ``error_rms_n(N)`` the closed loop's sigma_e.
 
     Raises :class:`ArithmeticError` when N would fall below ``GAIN_MIN`` (a request that can hardly move:
-    the loop is the limit's, not the law's)."""
+    the loop is the limit's, not the law's) or when sigma_e is not finite (a loop that is unstable or NaN)."""
     if not step_n > 0.0:
         raise ValueError(f"step_n must be > 0 N, got {step_n!r}")
     if math.isinf(step_n):
@@ -123,6 +137,8 @@ def equivalent_gain(step_n: float, error_rms_n: Callable[[float], float]) -> Rat
 
     def residual(n: float) -> float:
         se = error_rms_n(n)
+        if not math.isfinite(se):  # NaN would read as "never binds" below
+            raise ArithmeticError(f"rate limit: the error RMS at N = {n:.4g} is {se!r}, not a finite number")
         return (float(special.erf(step_n / (math.sqrt(2.0) * se))) if se > 0.0 else 1.0) - n
 
     if residual(1.0) >= 0.0:  # erf(.) rounds to 1: the bound never binds within double precision
@@ -137,5 +153,5 @@ def equivalent_gain(step_n: float, error_rms_n: Callable[[float], float]) -> Rat
     return RateLimitFit(float(step_n), float(n), float(se), frac, remnant_rms(step_n, se, n) if n < 1.0 else 0.0)
 
 
-__all__ = ["GAIN_MIN", "NO_LIMIT", "RateLimitFit", "axle_step_n", "equivalent_gain", "error_response",
+__all__ = ["GAIN_MIN", "NO_LIMIT", "RateLimitFit", "axle_rate_n_per_s", "axle_step_n", "equivalent_gain", "error_response",
            "limiter_response", "remnant_psd", "remnant_rms", "step_of"]

@@ -182,7 +182,8 @@ Response = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
 def _law_model_response(cfg: HilConfig, pcfg, pred: dict) -> Response:
     """The calibrated law through :mod:`rideblend_analysis.law_model` at the prediction's scale (``p``: its Kp)
-    and slew-limit gain: the model behind the prediction's number."""
+    and slew-limit gain: the model behind the prediction's number, but for the slew limit's remnant, which is
+    no response to the road (a PSD of its own) and is left out of the drawn curve."""
     cal = load_calibration(cfg.calibration).with_overrides(period_ms=cfg.period_ms, law=cfg.law)
     scale, delay_s, kp = pred.get("scale", 1.0), pred["delay_s"], pred.get("kp")
     law_speed = pred.get("law_speed_mps", cfg.speed_mps)
@@ -524,7 +525,8 @@ def console_summary(report: dict, report_path: Path | None = None) -> list[str]:
     pred = report.get("predicted_aw_decrease_pct")
     lines = [f"a_w open {_num(report.get('open_loop', {}).get('aw_mps2'), '.4f')} -> closed {_num(cl.get('aw_mps2'), '.4f')} "
              f"m/s^2: decrease {_num(report.get('aw_decrease_pct'), '.2f', '%')} (predicted "
-             f"{'none for this law' if pred is None else _num(pred, '.2f', '%')}, law {report.get('law')})"]
+             f"{(report.get('prediction') or {}).get('note', 'none for this law') if pred is None else _num(pred, '.2f', '%')}, "
+             f"law {report.get('law')})"]
     plant = (f"; plant deadline misses {_fraction_text(t.get('plant_deadline_misses'), t.get('plant_steps'))}"
              if report.get("mode") == "realtime" else "")
     lines.append(f"latency {pct_text(t.get('latency_us'))} us; controller deadline misses "
