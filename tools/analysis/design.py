@@ -17,7 +17,7 @@ Objective and constraints (``scipy.optimize.minimize``, SLSQP, several starts):
   0 (a constraint on its phase turn over 0..Nyquist), and a result is accepted only if the eigenvalues of the
   discrete closed loop in state space (:mod:`rideblend_analysis.design_ss`) lie inside the unit circle;
 * the torque request's rate: the firmware slews the request at ``limits.max_torque_rate_nm_per_s`` per
-  motor, i.e. 2 rate / R_w per axle; a Gaussian request rate exceeds it with probability
+  motor and the inverter its target at ``inverter.rate_limit_nm_per_s``, i.e. 2 min(rates) / R_w per axle; a Gaussian request rate exceeds it with probability
   P = 2 Q(limit / sigma), so sigma <= limit / z with z = ``norm.isf(RATE_EXCEED_PROB / 2)`` (2.58 for 1 %).
 
 Parameters: each filter is one biquad of :mod:`rideblend_analysis.design_params` (gain, zero and pole
@@ -39,7 +39,7 @@ from plant_sim.body import road_band_hz
 from rideblend_analysis import design_params as dp
 from rideblend_analysis import design_ss as dss
 from rideblend_analysis import law_model as lm
-from rideblend_analysis.limits import MOTORS_PER_AXLE
+from rideblend_analysis import rate_limit as rl
 from rideblend_analysis.study import Grids, rms_grid_hz
 
 #: Smallest modulus margin min |1 + L| a design may have (the issue's robustness constraint).
@@ -60,10 +60,10 @@ class DesignError(ValueError):
     """A design cannot be made (budget not reachable within the margin, bad argument)."""
 
 
-def rate_sigma_max(cal: Calibration) -> float:
-    """Largest RMS of the axle-force request's rate (N/s) with P(|rate| > limit) <= RATE_EXCEED_PROB."""
-    limit = MOTORS_PER_AXLE * cal.limits.max_torque_rate_nm_per_s / cal.control.wheel_radius_m
-    return limit / float(stats.norm.isf(RATE_EXCEED_PROB / 2.0))
+def rate_sigma_max(cal: Calibration, pcfg) -> float:
+    """Largest RMS of the axle-force request's rate (N/s) with P(|rate| > limit) <= RATE_EXCEED_PROB, the limit
+    the firmware's and the plant's inverter's slew rates allow together (:func:`rate_limit.axle_rate_n_per_s`)."""
+    return rl.axle_rate_n_per_s(cal, pcfg) / float(stats.norm.isf(RATE_EXCEED_PROB / 2.0))
 
 
 def _trapezoid_weights(f: np.ndarray) -> np.ndarray:
@@ -111,7 +111,7 @@ class Problem:
         self.aw_open = math.sqrt(float(self.w["aw"] @ np.abs(self.pr["aw"].acc_road) ** 2))
         zf = self.zinv["force"]
         self.w["request_rate"] = self.w["force"] * np.abs((1.0 - zf) / self.period_s) ** 2
-        self.rate_sigma_max = rate_sigma_max(self.cal)
+        self.rate_sigma_max = rate_sigma_max(self.cal, self.pcfg)
         # the sampled plant's exact response for Nyquist's criterion (whole periods of latency beyond T/2)
         self.delay_periods = max(int(round((self.delay_s - self.period_s / 2) / self.period_s)), 0)
         self.pd = dss.sampled_plant_response(self.pcfg, self.period_s, grids["margin"], self.delay_periods)

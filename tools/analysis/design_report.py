@@ -35,7 +35,7 @@ from rideblend_analysis import design as dz
 from rideblend_analysis import design_ss as ss
 from rideblend_analysis import law_model as lm
 from rideblend_analysis import rate_limit as rl
-from rideblend_analysis.limits import MOTORS_PER_AXLE, axle_force_limits_n
+from rideblend_analysis.limits import axle_force_limits_n
 from rideblend_analysis.study import Grids
 
 try:  # the "lq" engineer's module; the limits are None until it is there
@@ -161,24 +161,31 @@ def other_model(model: str) -> str:
 
 
 def robustness(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: float, kp=None) -> dict:
-    """The design off its point: a speed sweep (law scheduled on the true speed), +-5 % speed error (the law
-    sees the wrong speed), the other plant model."""
-    base = lm.predict(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=1.0)["aw_decrease_pct"]
-    sweep = [{"speed_mps": v, "aw_decrease_pct": lm.predict(pcfg, cal, road_k, v, delay_s, kp=kp, scale=1.0)["aw_decrease_pct"]}
-             for v in SWEEP_SPEEDS_MPS]
+    """The design off its point, as a run would measure it (:func:`law_model.predict_run`: the run's metric, the
+    torque slew limit modelled, which binds hardest off the design's plant): a speed sweep (law scheduled on
+    the true speed), +-5 % speed error (the law sees the wrong speed), the other plant model. A figure whose
+    slew-limit fit fails is None and counts as worse than passive."""
+    def run(pc, v, law_v=None) -> dict:
+        return lm.predict_run(pc, cal, road_k, v, delay_s, kp=kp, scale=1.0, law_speed_mps=law_v)
+
+    base = run(pcfg, speed_mps)["aw_decrease_pct"]
+    sweep = [{"speed_mps": v, "aw_decrease_pct": run(pcfg, v)["aw_decrease_pct"]} for v in SWEEP_SPEEDS_MPS]
     err = []
     for e in (-SPEED_ERROR, SPEED_ERROR):
-        p = lm.predict(pcfg, cal, road_k, speed_mps, delay_s, kp=kp, scale=1.0, law_speed_mps=speed_mps * (1 + e))
+        p = run(pcfg, speed_mps, speed_mps * (1 + e))
         err.append({"speed_error": e, "aw_decrease_pct": p["aw_decrease_pct"], "modulus_margin": p["modulus_margin"]})
     om = other_model(pcfg.sim.model)
-    p_other = lm.predict(load_plant_config(sim__model=om), cal, road_k, speed_mps, delay_s, kp=kp, scale=1.0)
-    st_other = stability(load_plant_config(sim__model=om), cal, speed_mps, delay_s, kp=kp)
-    ratio = min(s["aw_decrease_pct"] for s in sweep) / base if base > 0 else float("nan")
+    other_pcfg = load_plant_config(sim__model=om)
+    p_other = run(other_pcfg, speed_mps)
+    st_other = stability(other_pcfg, cal, speed_mps, delay_s, kp=kp)
+    values = [s["aw_decrease_pct"] for s in sweep]
+    ratio = (min(values) / base if base and base > 0 and None not in values else float("nan"))
+    worst = [e["aw_decrease_pct"] for e in err] + [p_other["aw_decrease_pct"]]
     return {"design_point_pct": base, "speed_sweep": sweep, "sweep_min_ratio": ratio, "speed_error": err,
             "other_model": {"model": om, "aw_decrease_pct": p_other["aw_decrease_pct"],
-                            "modulus_margin": p_other["modulus_margin"], "stable": st_other["stable"]},
-            "never_worse_than_passive": bool(min([e["aw_decrease_pct"] for e in err] + [p_other["aw_decrease_pct"]])
-                                             > 0 and st_other["stable"])}
+                            "modulus_margin": p_other["modulus_margin"], "stable": st_other["stable"],
+                            "rate_limited_frac": (p_other["rate_limit"] or {}).get("limited_frac")},
+            "never_worse_than_passive": bool(None not in worst and min(worst) > 0 and st_other["stable"])}
 
 
 def lq_limits(pcfg, road_k: float, speed_mps: float, force_rms_n: float, period_s: float, delay_s: float) -> dict:
@@ -267,13 +274,11 @@ def make_design(pcfg, base: Calibration, law: str, road_k: float, speed_mps: flo
         cal = _margin_scale_max(pcfg, cal, road_k, speed_mps, delay_s)
     pred = lm.predict(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0)
     # what the HIL will predict for its run at the design point: the run's metric, the slew limit modelled
-    hil = lm.predict(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0, rate_limit_step_n=rl.step_of(cal, pcfg))
-    hil_aw = lm.full_band_decrease(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0,
-                                   rate_limit=hil["rate_limit"])
+    hil = lm.predict_run(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp, scale=1.0)
     real = force_realisation(pcfg, cal, road_k, speed_mps, delay_s, kp=spec.kp)
     st = stability(pcfg, cal, speed_mps, delay_s, kp=spec.kp)
     rate_rms = prob.evaluate(*spec.responses(prob), margin=False)["request_rate_rms_n_per_s"]
-    rate_limit = MOTORS_PER_AXLE * base.limits.max_torque_rate_nm_per_s / base.control.wheel_radius_m
+    rate_limit = rl.axle_rate_n_per_s(base, pcfg)
     p_law = dz.solve_p(prob, pred["force_rms_n"])
     p_pred = lm.predict(pcfg, dz.LawSpec("p", kp=p_law.kp).to_calibration(base, road_k), road_k, speed_mps, delay_s,
                         kp=p_law.kp)
@@ -294,7 +299,7 @@ def make_design(pcfg, base: Calibration, law: str, road_k: float, speed_mps: flo
         "max_torque_rate_nm_per_s": base.limits.max_torque_rate_nm_per_s,
         # the HIL's prediction at the design point (rideblend.hil.report.predicted_decrease): W_k over the road
         # band as the run's time-domain filter weighs it, the slew limit as its equivalent gain
-        "hil_predicted_aw_decrease_pct": hil_aw, "rate_limit": hil["rate_limit"],
+        "hil_predicted_aw_decrease_pct": hil["aw_decrease_pct"], "rate_limit": hil["rate_limit"],
         "force_rms_rate_limited_n": hil["force_rms_n"],
         "p_law_same_force": {"kp": p_law.kp, "aw_decrease_pct": p_pred["aw_decrease_pct"]},
         "estimator": est, "k_ref": k_ref if law != "p" else road_k + est["k_hat_bias"], "scale_max": cal.law.scale_max,

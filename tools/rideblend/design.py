@@ -268,7 +268,11 @@ def _run(args: argparse.Namespace) -> int:
           f"P law at this force -{report['p_law_same_force']['aw_decrease_pct']:.1f} %"
           + (f"; LQ limit with preview -{lq:.1f} %" if lq is not None else "")
           + f"; 15-40 m/s >= {rb['sweep_min_ratio']:.2f} x design point; written {out}")
-    if report["rate_exceed_prob"] > 2 * dz.RATE_EXCEED_PROB:
+    if report["rate_exceed_prob"] > 2 * dz.RATE_EXCEED_PROB and report["hil_predicted_aw_decrease_pct"] is None:
+        print(f"note: the request's rate exceeds the torque rate limit on ~{100 * report['rate_exceed_prob']:.0f} % of "
+              f"cycles and the limit's model has no answer ({report['rate_limit'].get('error')}): expect the HIL to "
+              "measure far less than this design's number", file=sys.stderr)
+    elif report["rate_exceed_prob"] > 2 * dz.RATE_EXCEED_PROB:
         rl_fit = report["rate_limit"]
         print(f"note: the request's rate exceeds the torque rate limit on ~{100 * report['rate_exceed_prob']:.0f} % of "
               f"cycles (Gaussian estimate; a {args.law} law has no shape to avoid it): with the limit modelled "
