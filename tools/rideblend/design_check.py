@@ -108,7 +108,7 @@ def _cli(args: list[str]) -> subprocess.CompletedProcess:
     from rideblend.hil.processes import die_with_parent
     env = dict(os.environ)
     return subprocess.run([sys.executable, "-m", "rideblend.cli", *args], capture_output=True, text=True, env=env,
-                          preexec_fn=die_with_parent)
+                          preexec_fn=die_with_parent())
 
 
 def _last_line(text: str) -> str:
@@ -270,9 +270,13 @@ def target_checks(rs: list[dict]) -> list[dict]:
     v, r = meas("ul1500_preview", uns)
     add("unsprung, --budget l1500: preview a_w decrease (%)", v, ">= 32 (moonshot 36)", v is not None and v >= 32.0)
     done = [r for r in rs if r.get("diff_pp") is not None]
+    # a measured run without a prediction (the slew limit's fit failed) is a run the check cannot vouch for
+    unpredicted = [r for r in rs if r.get("measured_pct") is not None and r.get("diff_pp") is None]
     worst = max(done, key=lambda r: abs(r["diff_pp"])) if done else None
-    add(f"largest |measured - predicted| over {len(done)} runs (pp)" + (f", {worst['case']}/{worst['run']}" if worst else ""),
-        abs(worst["diff_pp"]) if worst else None, f"<= {DIFF_MAX_PP:g}", worst is not None and abs(worst["diff_pp"]) <= DIFF_MAX_PP)
+    add(f"largest |measured - predicted| over {len(done)} runs (pp)" + (f", {worst['case']}/{worst['run']}" if worst else "")
+        + (f"; {len(unpredicted)} measured runs have no prediction" if unpredicted else ""),
+        abs(worst["diff_pp"]) if worst else None, f"<= {DIFF_MAX_PP:g}",
+        worst is not None and abs(worst["diff_pp"]) <= DIFF_MAX_PP and not unpredicted)
     for case, run in (("rl1500_preview", rigid), ("ul1500_preview", uns)):
         v, r = meas(case, run)
         if r:

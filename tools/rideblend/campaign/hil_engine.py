@@ -108,7 +108,7 @@ def hil_point(pt: Point, timeout_s: float) -> dict:
         argv = hil_argv(pt, json_path, point_calibration(pt, Path(tmp)))
         proc = subprocess.Popen(argv, env=env, cwd=tmp, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True, process_group=0,
-                                preexec_fn=die_with_parent)  # a stopped campaign leaves no hil behind
+                                preexec_fn=die_with_parent())  # a stopped campaign leaves no hil behind
         # a process group of its own (killpg on a timeout), not a session: a new session is a new
         # scheduler autogroup on Linux (sched_autogroup_enabled), which beside CPU-bound processes left
         # a real-time child of one starved for whole seconds (tests/test_view_live.py measured 1-3.7 s)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import logging
 import os
 import signal
@@ -15,6 +16,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from rideblend.options import OptionError
 
@@ -31,14 +33,32 @@ class HilError(RuntimeError):
 _PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent() -> None:
-    """In a child between fork and exec (``preexec_fn``): SIGTERM when the process that started it dies
-    (Linux prctl PR_SET_PDEATHSIG), so a parent stopped by any signal, SIGKILL included, leaves no orphan
-    (a ``rideblend hil`` so stopped stops its own children in turn). No-op where there is no prctl."""
+def _find_prctl():
+    """libc's prctl, resolved here in the parent: a dlopen between fork and exec is not safe where the parent
+    has threads (a campaign worker has), since another thread may have held the loader's lock at the fork."""
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # not Linux / no prctl: timeouts still bound the children
+        return None
+
+
+_PRCTL = _find_prctl()
+
+
+def die_with_parent() -> Callable[[], None]:
+    """A ``preexec_fn`` for a child of this process: SIGTERM to the child when this process dies (Linux prctl
+    PR_SET_PDEATHSIG), so a parent stopped by any signal, SIGKILL included, leaves no orphan (a ``rideblend
+    hil`` so stopped stops its own children in turn). The child exits at once if this process died before the
+    prctl took effect (it would then never get the signal). Call it in the parent: ``preexec_fn=die_with_parent()``."""
+    parent = os.getpid()
+
+    def in_child() -> None:
+        if _PRCTL is None:
+            return
+        _PRCTL(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:
+            os._exit(1)
+    return in_child
 
 
 def pick_cpus(spec: str) -> set[int] | None:
@@ -64,8 +84,8 @@ def pick_cpus(spec: str) -> set[int] | None:
     return cpus
 
 
-def _child_setup(nice: int, cpus: set[int] | None) -> None:  # in the child, before exec
-    die_with_parent()
+def _child_setup(dies_with_parent: Callable[[], None], nice: int, cpus: set[int] | None) -> None:  # in the child
+    dies_with_parent()
     if nice:
         os.nice(nice)
     if cpus:
@@ -121,7 +141,7 @@ class ProcessGroup(contextlib.AbstractContextManager):
         with open(out, "wb") as fout, open(err, "wb") as ferr:  # the child keeps its own copies
             proc = subprocess.Popen(
                 argv, stdout=fout, stderr=ferr, stdin=subprocess.DEVNULL,
-                preexec_fn=lambda: _child_setup(nice, cpus), env=env,
+                preexec_fn=functools.partial(_child_setup, die_with_parent(), nice, cpus), env=env,
             )
         child = Child(name, proc, out, err)
         self.children.append(child)
