@@ -94,6 +94,13 @@ def test_rows_and_targets_from_stored_results(tmp_path):
     for hil in (_hil(35.0, 36.0, step_max=400.2), _hil(35.0, 36.0, tq=1500.2)):
         (tmp_path / case.name / f"hil_{at.name}" / "h.json").write_text(json.dumps(hil))
         assert not next(r for r in dc.rows(tmp_path, (case,)) if r["run"] == at.name)["limits_held"]
+    # a run measured without a prediction (the slew limit's fit failed: predict_run's None) fails the check
+    hil = _hil(35.0, 36.0)
+    hil["predicted_aw_decrease_pct"] = None
+    (tmp_path / case.name / f"hil_{at.name}" / "h.json").write_text(json.dumps(hil))
+    rs = dc.rows(tmp_path, (case,))
+    worst = next(c for c in dc.target_checks(rs) if c["what"].startswith("largest |measured - predicted| over 0 runs"))
+    assert worst["met"] is False and "1 measured runs have no prediction" in worst["what"]
 
 
 def test_hil_check_refuses_a_single_design_flag(tmp_path, capsys):

@@ -277,6 +277,8 @@ def target_checks(rs: list[dict]) -> list[dict]:
         + (f"; {len(unpredicted)} measured runs have no prediction" if unpredicted else ""),
         abs(worst["diff_pp"]) if worst else None, f"<= {DIFF_MAX_PP:g}",
         worst is not None and abs(worst["diff_pp"]) <= DIFF_MAX_PP and not unpredicted)
+    if unpredicted:  # a verdict even when no run has a number: those runs are unproven
+        checks[-1]["met"] = False
     for case, run in (("rl1500_preview", rigid), ("ul1500_preview", uns)):
         v, r = meas(case, run)
         if r:
