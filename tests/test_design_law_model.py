@@ -113,3 +113,19 @@ def test_filter_law_equal_to_p_predicts_the_p_law():
     b = law_model.predict(pcfg, _cal("p"), 3.0, 30.0, delay, kp=300.0)
     for key in ("aw_decrease_pct", "force_rms_n", "force_rate_rms_n_per_s", "modulus_margin"):
         assert a[key] == pytest.approx(b[key], rel=1e-12)
+
+
+def test_plant_responses_are_kept_read_only_and_equal_to_a_fresh_solve():
+    """The cache (law_model.plant_responses) hands every caller the same arrays: they must be read-only, and
+    the same lines given as another array (a list, another dtype) must find them, bit for bit a fresh solve."""
+    pcfg = load_plant_config()
+    f = np.geomspace(0.1, 200.0, 300)
+    a = law_model.plant_responses(pcfg, f, 30.0)
+    b = law_model.plant_responses(pcfg, list(f), 30)
+    assert a is b
+    with pytest.raises(ValueError):
+        a.acc_road[0] = 0.0
+    fresh = law_model._plant_responses(pcfg, f.copy(), 30.0)
+    for k in ("acc_road", "acc_force", "imu_road", "imu_force", "motor"):
+        assert np.array_equal(getattr(a, k), getattr(fresh, k))
+    assert law_model.plant_responses(pcfg, f, 31.0) is not a  # another speed, another solve

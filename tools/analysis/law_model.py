@@ -21,6 +21,7 @@ frequency grid and speed, and :func:`closed_loop_from` closes any law on them wi
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -131,10 +132,28 @@ class PlantResponse:
     motor: np.ndarray
 
 
+#: Plant responses kept per (plant, grid, speed): a prediction closes several laws and gains on the same few
+#: grids (the a_w, force, margin and full-band lines), and the plant's solve is most of its cost.
+PLANT_RESPONSE_CACHE_SIZE = 32
+
+
 def plant_responses(pcfg, f_hz, speed_mps: float) -> PlantResponse:
-    """The responses of the plant's continuous model ``pcfg`` (:class:`plant_sim.config.PlantConfig`)."""
+    """The responses of the plant's continuous model ``pcfg`` (:class:`plant_sim.config.PlantConfig`), read-only
+    arrays (kept for the next call on the same plant, lines and speed)."""
+    f = np.ascontiguousarray(f_hz, dtype=float)
+    return _plant_responses_cached(pcfg, f.tobytes(), float(speed_mps))
+
+
+@functools.lru_cache(maxsize=PLANT_RESPONSE_CACHE_SIZE)
+def _plant_responses_cached(pcfg, f_bytes: bytes, speed_mps: float) -> PlantResponse:
+    pr = _plant_responses(pcfg, np.frombuffer(f_bytes, dtype=float).copy(), speed_mps)
+    for a in (pr.f_hz, pr.acc_road, pr.acc_force, pr.imu_road, pr.imu_force, pr.motor):
+        a.setflags(write=False)  # shared by every caller of the cache
+    return pr
+
+
+def _plant_responses(pcfg, f: np.ndarray, speed_mps: float) -> PlantResponse:
     cm = continuous_model(pcfg)
-    f = np.asarray(f_hz, dtype=float)
     s = 2j * np.pi * f
     n = cm.A.shape[0]
     tau = pcfg.vehicle.wheelbase_m / speed_mps
