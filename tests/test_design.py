@@ -252,3 +252,27 @@ def test_l1500_budget_holds_the_limits_with_its_margin_and_is_the_largest():
     more = dz.design_law(prob, "p", 1.03 * budget)
     peak_more, frac_more = limits(more)
     assert peak_more > 1.0 or frac_more > dr.CONTINUOUS_FRACTION_MAX
+
+
+def test_robustness_without_a_prediction_is_no_verdict_of_safety(monkeypatch):
+    """A sweep point or the other plant whose slew-limit fit fails (predict_run's None) must leave the ratio
+    unknown and 'never worse than passive' False, not crash min() or pass by omission; the other plant is the
+    user's plant file with the other model (its inverter, its vehicle), not the shipped one."""
+    pcfg = load_plant_config()
+    cal = load_calibration()
+    real = lm.predict_run
+    seen = []
+
+    def flaky(pc, c, k, v, d, **kw):
+        seen.append(pc)
+        out = real(pc, c, k, v, d, **kw)
+        if v == 15.0 or pc.sim.model != pcfg.sim.model:
+            out = {**out, "aw_decrease_pct": None}
+        return out
+
+    monkeypatch.setattr(lm, "predict_run", flaky)
+    rb = dr.robustness(pcfg, cal, 3.0, 30.0, 0.001, kp=300.0)
+    assert np.isnan(rb["sweep_min_ratio"]) and rb["never_worse_than_passive"] is False
+    assert rb["other_model"]["aw_decrease_pct"] is None and rb["design_point_pct"] > 0.0
+    other = [pc for pc in seen if pc.sim.model != pcfg.sim.model]
+    assert other and all(pc.inverter == pcfg.inverter and pc.vehicle == pcfg.vehicle for pc in other)

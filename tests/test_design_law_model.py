@@ -117,7 +117,7 @@ def test_filter_law_equal_to_p_predicts_the_p_law():
 
 def test_plant_responses_are_kept_read_only_and_equal_to_a_fresh_solve():
     """The cache (law_model.plant_responses) hands every caller the same arrays: they must be read-only, and
-    the same lines given as another array (a list, another dtype) must find them, bit for bit a fresh solve."""
+    the same lines given as another container (a list) must find them, bit for bit a fresh solve."""
     pcfg = load_plant_config()
     f = np.geomspace(0.1, 200.0, 300)
     a = law_model.plant_responses(pcfg, f, 30.0)

@@ -20,6 +20,7 @@ functions return data (dicts of plain numbers), the CLI writes files and figures
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -175,7 +176,7 @@ def robustness(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s:
         p = run(pcfg, speed_mps, speed_mps * (1 + e))
         err.append({"speed_error": e, "aw_decrease_pct": p["aw_decrease_pct"], "modulus_margin": p["modulus_margin"]})
     om = other_model(pcfg.sim.model)
-    other_pcfg = load_plant_config(sim__model=om)
+    other_pcfg = dataclasses.replace(pcfg, sim=dataclasses.replace(pcfg.sim, model=om))  # the user's plant file, other model
     p_other = run(other_pcfg, speed_mps)
     st_other = stability(other_pcfg, cal, speed_mps, delay_s, kp=kp)
     values = [s["aw_decrease_pct"] for s in sweep]

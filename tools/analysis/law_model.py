@@ -287,8 +287,8 @@ def predict(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s: fl
     on the force band and the a_w and force numbers are of the loop with it (its gain and remnant; the force's
     rate with its gain only); ``rate_limit`` then holds the fit
     (:meth:`~rideblend_analysis.rate_limit.RateLimitFit.as_dict`), else None. The margin stays the linear loop's
-    (the design's robustness constraint; the limiter only lowers the loop gain). Raises :class:`ArithmeticError`
-    where the fit fails (:func:`rideblend_analysis.rate_limit.equivalent_gain`).
+    (the design's robustness constraint; the limiter only lowers the loop gain). Raises
+    :class:`rideblend_analysis.rate_limit.RateLimitFitError` where the fit fails (:func:`rideblend_analysis.rate_limit.equivalent_gain`).
     """
     return _predict(pcfg, cal, road_k, speed_mps, delay_s, kp, scale, grids, law_speed_mps, rate_limit_step_n)[0]
 
@@ -364,7 +364,7 @@ def predict_run(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_s
            "force_rms_linear_n": linear["force_rms_n"], "modulus_margin": linear["modulus_margin"]}
     try:
         limited, fit = _predict(pcfg, cal, road_k, speed_mps, delay_s, kp, used, None, law_v, rl.step_of(cal, pcfg))
-    except ArithmeticError as exc:  # the slew limit dominates the loop: no number rather than a wrong one
+    except rl.RateLimitFitError as exc:  # the slew limit dominates the loop: no number rather than a wrong one
         none = dict.fromkeys(("aw_open_mps2", "aw_closed_mps2", "aw_decrease_pct", "force_rms_n", "rms_open_mps2",
                               "rms_closed_mps2", "rms_change_pct"))
         return {**out, **none, "rate_limit": {"error": str(exc)}, "note": f"no prediction: {exc}"}

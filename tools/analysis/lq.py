@@ -68,7 +68,8 @@ from scipy.special import erfcinv
 from plant_sim import iso2631, iso8608
 from plant_sim.config import PlantConfig
 from plant_sim.model import continuous_model
-from rideblend_analysis.limits import MOTORS_PER_AXLE, axle_force_limits_n
+from rideblend_analysis import rate_limit as rl
+from rideblend_analysis.limits import axle_force_limits_n
 from rideblend_analysis.study import AW_BAND_HZ, Grids
 
 #: Leak of the road-height integrator, Hz (keeps the road stationary; far below W_k's 0.4 Hz).
@@ -609,7 +610,8 @@ def _frac_rate_above_limit(pcfg: PlantConfig, rate_rms_n_per_s: float) -> float:
     """Fraction of periods whose command step exceeds the inverters' slew limit (two motors per axle
     over the wheel radius), for the Gaussian command the LQ loop gives: erfc(limit / (sigma sqrt 2)).
     The LQ is linear and does not model the limit: this says how often the real loop would clip."""
-    limit = MOTORS_PER_AXLE * pcfg.inverter.rate_limit_nm_per_s / pcfg.vehicle.wheel_radius_m
+    # per second (a 1 s "period"); the LQ loop has no calibration, so no firmware limit: the inverter's only
+    limit = rl.axle_step_n(math.inf, pcfg.inverter.rate_limit_nm_per_s, 1.0, pcfg.vehicle.wheel_radius_m)
     return math.erfc(limit / (rate_rms_n_per_s * math.sqrt(2.0))) if rate_rms_n_per_s > 0.0 else 0.0
 
 

@@ -54,6 +54,11 @@ GAIN_MIN = 1e-3
 GAIN_XTOL = 1e-9
 
 
+class RateLimitFitError(ArithmeticError):
+    """The describing function has no answer for this loop: the slew limit dominates it, or its error is not
+    finite."""
+
+
 @dataclass(frozen=True)
 class RateLimitFit:
     """The slew limit's equivalent gain in one closed loop.
@@ -128,7 +133,7 @@ def error_response(gain: float, zinv: np.ndarray) -> np.ndarray:
 def equivalent_gain(step_n: float, error_rms_n: Callable[[float], float]) -> RateLimitFit:
     """The fixed point N = erf(step_n / (sqrt 2 sigma_e(N))), ``error_rms_n(N)`` the closed loop's sigma_e.
 
-    Raises :class:`ArithmeticError` when N would fall below ``GAIN_MIN`` (a request that can hardly move:
+    Raises :class:`RateLimitFitError` (an ArithmeticError) when N would fall below ``GAIN_MIN`` (a request that can hardly move:
     the loop is the limit's, not the law's) or when sigma_e is not finite (a loop that is unstable or NaN)."""
     if not step_n > 0.0:
         raise ValueError(f"step_n must be > 0 N, got {step_n!r}")
@@ -138,13 +143,13 @@ def equivalent_gain(step_n: float, error_rms_n: Callable[[float], float]) -> Rat
     def residual(n: float) -> float:
         se = error_rms_n(n)
         if not math.isfinite(se):  # NaN would read as "never binds" below
-            raise ArithmeticError(f"rate limit: the error RMS at N = {n:.4g} is {se!r}, not a finite number")
+            raise RateLimitFitError(f"rate limit: the error RMS at N = {n:.4g} is {se!r}, not a finite number")
         return (float(special.erf(step_n / (math.sqrt(2.0) * se))) if se > 0.0 else 1.0) - n
 
     if residual(1.0) >= 0.0:  # erf(.) rounds to 1: the bound never binds within double precision
         n = 1.0
     elif residual(GAIN_MIN) <= 0.0:
-        raise ArithmeticError(f"rate limit: equivalent gain below {GAIN_MIN} (step {step_n:.4g} N per period, "
+        raise RateLimitFitError(f"rate limit: equivalent gain below {GAIN_MIN} (step {step_n:.4g} N per period, "
                               f"error RMS {error_rms_n(GAIN_MIN):.4g} N): the slew limit dominates the loop")
     else:
         n = optimize.brentq(residual, GAIN_MIN, 1.0, xtol=GAIN_XTOL)
@@ -153,5 +158,5 @@ def equivalent_gain(step_n: float, error_rms_n: Callable[[float], float]) -> Rat
     return RateLimitFit(float(step_n), float(n), float(se), frac, remnant_rms(step_n, se, n) if n < 1.0 else 0.0)
 
 
-__all__ = ["GAIN_MIN", "NO_LIMIT", "RateLimitFit", "axle_rate_n_per_s", "axle_step_n", "equivalent_gain", "error_response",
+__all__ = ["GAIN_MIN", "NO_LIMIT", "RateLimitFit", "RateLimitFitError", "axle_rate_n_per_s", "axle_step_n", "equivalent_gain", "error_response",
            "limiter_response", "remnant_psd", "remnant_rms", "step_of"]

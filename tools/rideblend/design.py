@@ -267,11 +267,10 @@ def _run(args: argparse.Namespace) -> int:
           f"margin {report['modulus_margin']:.2f}, poles <= {report['max_pole_modulus']:.4f}; "
           f"P law at this force -{report['p_law_same_force']['aw_decrease_pct']:.1f} %"
           + (f"; LQ limit with preview -{lq:.1f} %" if lq is not None else "")
-          + f"; 15-40 m/s >= {rb['sweep_min_ratio']:.2f} x design point; written {out}")
-    if report["rate_exceed_prob"] > 2 * dz.RATE_EXCEED_PROB and report["hil_predicted_aw_decrease_pct"] is None:
-        print(f"note: the request's rate exceeds the torque rate limit on ~{100 * report['rate_exceed_prob']:.0f} % of "
-              f"cycles and the limit's model has no answer ({report['rate_limit'].get('error')}): expect the HIL to "
-              "measure far less than this design's number", file=sys.stderr)
+          + f"; 15-40 m/s >= {_ratio_text(rb)} x design point; written {out}")
+    if report["hil_predicted_aw_decrease_pct"] is None:
+        print(f"note: the torque rate limit's model has no answer for this design ({report['rate_limit'].get('error')}): "
+              "expect the HIL to measure far less than this design's number", file=sys.stderr)
     elif report["rate_exceed_prob"] > 2 * dz.RATE_EXCEED_PROB:
         rl_fit = report["rate_limit"]
         print(f"note: the request's rate exceeds the torque rate limit on ~{100 * report['rate_exceed_prob']:.0f} % of "
@@ -283,6 +282,14 @@ def _run(args: argparse.Namespace) -> int:
         print(f"note: Kp {report['kp']:.0f} kg is above the calibration's gain.kp_max ({report['kp_max']:g}): "
               "the firmware caps it", file=sys.stderr)
     return 0
+
+
+def _ratio_text(rb: dict) -> str:
+    """The speed sweep's worst ratio, or why there is none (a sweep point without a prediction)."""
+    missing = sum(1 for p in rb["speed_sweep"] if p["aw_decrease_pct"] is None)
+    if missing:
+        return f"n/a ({missing} sweep points without a prediction)"
+    return f"{rb['sweep_min_ratio']:.2f}"
 
 
 def register(sub: argparse._SubParsersAction) -> None:

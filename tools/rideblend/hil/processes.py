@@ -49,7 +49,10 @@ def die_with_parent() -> Callable[[], None]:
     """A ``preexec_fn`` for a child of this process: SIGTERM to the child when this process dies (Linux prctl
     PR_SET_PDEATHSIG), so a parent stopped by any signal, SIGKILL included, leaves no orphan (a ``rideblend
     hil`` so stopped stops its own children in turn). The child exits at once if this process died before the
-    prctl took effect (it would then never get the signal). Call it in the parent: ``preexec_fn=die_with_parent()``."""
+    prctl took effect (it would then never get the signal). Call it in the parent: ``preexec_fn=die_with_parent()``.
+
+    Linux sends the signal when the *thread* that forked the child ends, not only the process: start the child
+    from a thread that outlives it (every caller here waits for its child in the thread that started it)."""
     parent = os.getpid()
 
     def in_child() -> None:
