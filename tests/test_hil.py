@@ -117,8 +117,14 @@ def test_realtime_run_completes_within_2pp(tmp_path):
     cfg = hil.HilConfig(road_k=3, speed_mps=30, seconds=12, seed=5, mode="realtime", gain_mode="fixed", kp=300,
                         json_path=tmp_path / "rt.json", progress=False)
     report = hil.run_hil(cfg)
-    # 2 pp: the tolerance in real time (scheduling jitter changes the loop delay per cycle).
-    assert abs(report["aw_decrease_pct"] - report["predicted_aw_decrease_pct"]) <= 2.0
+    # 2 pp: the tolerance in real time (scheduling jitter changes the loop delay per cycle). The
+    # message carries the run's own timing: a miss with many plant deadline misses is a starved machine (a
+    # host taking tens of % as steal time made both this and the base tree fail here), not a wrong model
+    t = report["timing"]
+    assert abs(report["aw_decrease_pct"] - report["predicted_aw_decrease_pct"]) <= 2.0, (
+        f"measured {report['aw_decrease_pct']:.2f} %, predicted {report['predicted_aw_decrease_pct']:.2f} %; "
+        f"plant deadline misses {t.get('plant_deadline_misses')} of {t.get('plant_steps')}, controller "
+        f"{t.get('deadline_misses')} of {t.get('cycles')}, latency {t.get('latency_us')}")
     assert report["timing"]["latency_us"]["p50"] is not None
 
 
