@@ -10,8 +10,8 @@ RB_Status over time); :func:`report_markdown` formats the numbers as Markdown ta
 
 The prediction (:func:`predicted_decrease`) is the law's closed loop on the plant's own model with the
 run's chain, the torque slew limit as its equivalent gain, in the run's own a_w metric; the paper's
-one-third-octave number is kept beside it. The PSD figure overlays that model through a response function
-per law (:data:`RESPONSE_MODELS`); for a law without an entry only the open loop (the same for every law)
+one-third-octave number is kept beside it. The PSD figure overlays that model
+(:func:`prediction_response`); for a run without a prediction only the open loop (the same for every law)
 is drawn.
 
 A log that lost frames is never reported as if it were whole: ``report["log_loss"]`` holds each
@@ -196,19 +196,13 @@ def _law_model_response(cfg: HilConfig, pcfg, pred: dict) -> Response:
     return response
 
 
-#: Law name -> ``(cfg, plant config, prediction dict) -> Response``: the model behind the closed-loop
-#: PSD of the report's figure (the same model as the prediction's number).
-RESPONSE_MODELS: dict[str, Callable[[HilConfig, object, dict], Response]] = {law: _law_model_response
-                                                                              for law in LAW_NAMES}
-
-
 def prediction_response(cfg: HilConfig, law: str, pred: dict) -> Response:
-    """The response function for the PSD overlay: :data:`RESPONSE_MODELS` of *law* when there is
-    one and the prediction has a number, else the open loop only (Kp = 0: no law acts)."""
+    """The response function for the PSD overlay: the law's model (one for every law of
+    :data:`rideblend_dbc.enums.LAW_NAMES`, the same as the prediction's number) when the prediction has a
+    number, else the open loop only (Kp = 0: no law acts)."""
     pcfg = load_plant_config(cfg.plant_config, sim__model=cfg.model)
-    make = RESPONSE_MODELS.get(law)
-    if make is not None and pred.get("aw_decrease_pct") is not None:
-        return make(cfg, pcfg, pred)
+    if law in LAW_NAMES and pred.get("aw_decrease_pct") is not None:
+        return _law_model_response(cfg, pcfg, pred)
     return lambda f_hz: (plant_closed_loop_accel_response(pcfg, f_hz, cfg.speed_mps, 0.0, 0.0)[0], None)
 
 
