@@ -409,13 +409,12 @@ def full_band_aw(pcfg, cal: Calibration, road_k: float, speed_mps: float, delay_
     limit's remnant, white up to the law's Nyquist frequency, is counted over the same lines."""
     f = np.geomspace(FULL_BAND_F_MIN_HZ, road_band_hz(pcfg), FULL_BAND_POINTS)
     cz, cq = law_response(cal, f, speed_mps if law_speed_mps is None else law_speed_mps, scale, kp=kp)
-    fit = rate_limit
     t_s = cal.control.period_s
-    cl = closed_loop(pcfg, f, speed_mps, cz, cq, delay_s, 1.0 if fit is None else fit.gain, t_s)
+    cl = closed_loop(pcfg, f, speed_mps, cz, cq, delay_s, 1.0 if rate_limit is None else rate_limit.gain, t_s)
     wk2 = np.abs(iso2631.wk_response(f)) ** 2
     w = wk2 * iso8608.road_psd_temporal(f, road_k, speed_mps)
     ao = _power_rms(f, w * np.abs(cl["acc_open"]) ** 2)
-    ac = _power_rms(f, w * np.abs(cl["acc_closed"]) ** 2 + wk2 * remnant_psd_on(cl, "remnant_acc", fit, t_s))
+    ac = _power_rms(f, w * np.abs(cl["acc_closed"]) ** 2 + wk2 * remnant_psd_on(cl, "remnant_acc", rate_limit, t_s))
     return ao, ac
 
 
