@@ -17,14 +17,12 @@ import socket
 
 import can
 import pytest
-import zmq
 from can import BusState
 
 from rideblend.bus import wait_stop_signal
 from rideblend_vbus import HEARTBEAT_PERIOD_S, MAX_FRAME_AGE_S, RideblendBus, start_broker
-from rideblend_vbus.channel import endpoint
 from rideblend_vbus.framing import encode_frame, restamp, decode_frame
-from vbus_support import BrokerProcess
+from vbus_support import BrokerProcess, RawPeer
 
 CHILD_ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 #: How long a test waits for something the bus should report within ~1 s (silence timeout 1 s,
@@ -72,16 +70,13 @@ def test_broker_stamps_frames_with_its_own_time_whatever_the_sender_clock():
     """A sender whose clock is off by +-100 s: receivers see the broker's time, in order (the
     stale-frame bound off: a clock 100 s behind is otherwise stale, next test)."""
     with start_broker(port=0, max_frame_age_s=None) as b, RideblendBus(b.channel) as rx:
-        ctx = zmq.Context.instance()
-        pub = ctx.socket(zmq.PUB)
-        pub.setsockopt(zmq.LINGER, 0)
-        pub.connect(endpoint(b.host, b.port))
+        pub = RawPeer(b.host, b.port)
         try:
             t_before = time.time()
             got = []
             deadline = time.monotonic() + REPORT_WITHIN_S
             k = 0
-            while len(got) < 20 and time.monotonic() < deadline:  # PUB joins late: resend until heard
+            while len(got) < 20 and time.monotonic() < deadline:  # until heard
                 skew = 100.0 if k % 2 else -100.0
                 pub.send(encode_frame(can.Message(arbitration_id=0x100 + k % 2, data=bytes([k % 256]), is_extended_id=False),
                                       b"F" * 8, time.time() + skew))
@@ -91,7 +86,7 @@ def test_broker_stamps_frames_with_its_own_time_whatever_the_sender_clock():
                     got.append(m)
             t_after = time.time()
         finally:
-            pub.close(0)
+            pub.close()
         assert len(got) >= 20
         stamps = [m.timestamp for m in got]
         assert stamps == sorted(stamps)
@@ -106,15 +101,12 @@ def test_a_broker_that_did_not_stall_forwards_late_frames_whole_restamped():
     below). Every frame leaves restamped with the broker's time."""
     assert MAX_FRAME_AGE_S == pytest.approx(0.1)
     with start_broker(port=0) as b, RideblendBus(b.channel) as rx:
-        ctx = zmq.Context.instance()
-        pub = ctx.socket(zmq.PUB)
-        pub.setsockopt(zmq.LINGER, 0)
-        pub.connect(endpoint(b.host, b.port))
+        pub = RawPeer(b.host, b.port)
         try:
             deadline = time.monotonic() + REPORT_WITHIN_S
             got = []
             k = 0
-            while len(got) < 30 and time.monotonic() < deadline:  # PUB joins late: resend until heard
+            while len(got) < 30 and time.monotonic() < deadline:  # until heard
                 for age_s, arb in ((0.5, 0x1AA), (0.05, 0x100), (-100.0, 0x101)):
                     pub.send(encode_frame(can.Message(arbitration_id=arb, data=bytes([k % 256]), is_extended_id=False),
                                           b"F" * 8, time.time() - age_s))
@@ -124,7 +116,7 @@ def test_a_broker_that_did_not_stall_forwards_late_frames_whole_restamped():
                     got.append(m)
                     m = rx.recv(0.0)
         finally:
-            pub.close(0)
+            pub.close()
         assert len(got) >= 30 and {m.arbitration_id for m in got} == {0x1AA, 0x100, 0x101}
         assert b.frames_dropped_stale == 0
         assert all(abs(m.timestamp - time.time()) < REPORT_WITHIN_S for m in got)
@@ -271,7 +263,7 @@ def test_bus_notices_a_killed_broker_and_a_restarted_one():
             assert x.state == BusState.ERROR  # a bus that is not even reading notices too
         finally:
             b.close()
-        with BrokerProcess(port=port) as b2:  # same port: ZeroMQ reconnects by itself
+        with BrokerProcess(port=port) as b2:  # same port: the buses connect again by themselves
             _wait_state(y, BusState.ACTIVE, 2 * REPORT_WITHIN_S)
             _wait_state(x, BusState.ACTIVE, 2 * REPORT_WITHIN_S)
             deadline = time.monotonic() + REPORT_WITHIN_S

@@ -1,6 +1,6 @@
 """The embedded virtual CAN bus (rideblend_vbus), its bench (rideblend.bench.bus) and `rideblend bus`.
 
-Every broker here binds port 0 (a free adjacent pair) so tests never collide with a bus
+Every broker here binds port 0 (a free port) so tests never collide with a bus
 someone runs on the default port. Multi-process tests are marked ``hil``.
 """
 from __future__ import annotations
@@ -90,7 +90,8 @@ def test_parse_channel_forms():
     assert parse_channel("127.0.0.1") == ("127.0.0.1", DEFAULT_PORT)
     assert parse_channel("[::1]:30000") == ("::1", 30000)
     with pytest.raises(ValueError, match="port"):
-        parse_channel("127.0.0.1:65535")  # port+1 would not exist
+        parse_channel("127.0.0.1:65536")  # no such TCP port
+    assert parse_channel("127.0.0.1:65535") == ("127.0.0.1", 65535)  # one port per bus: the last one is usable
     with pytest.raises(ValueError, match="bad port"):
         parse_channel("127.0.0.1:abc")
 

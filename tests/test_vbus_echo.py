@@ -11,12 +11,11 @@ import time
 
 import can
 import pytest
-import zmq
 
 from rideblend.record import _StopFlag, record
 from rideblend_vbus import RideblendBus, start_broker
-from rideblend_vbus.channel import endpoint
 from rideblend_vbus.framing import NO_TAG, echo_of, echo_tag, encode_frame, is_frame_from
+from vbus_support import RawPeer
 
 #: Waits for something the loopback broker delivers in well under 10 ms; 2 s for a machine
 #: loaded by two CPU-bound processes beside the test (measured p99 one-way latency < 10 ms).
@@ -30,34 +29,28 @@ def broker():
 
 
 class Wire:
-    """A raw ZeroMQ node on the broker: reads every transport frame, sends any bytes."""
+    """A raw node on the broker (below python-can): reads every transport frame, sends any."""
 
     def __init__(self, broker):
-        self.ctx = zmq.Context.instance()
-        self.sub = self.ctx.socket(zmq.SUB)
-        self.sub.setsockopt(zmq.LINGER, 0)
-        self.sub.setsockopt(zmq.SUBSCRIBE, b"")
-        self.sub.connect(endpoint(broker.host, broker.port + 1))
-        self.pub = self.ctx.socket(zmq.PUB)
-        self.pub.setsockopt(zmq.LINGER, 0)
-        self.pub.connect(endpoint(broker.host, broker.port))
+        self.peer = RawPeer(broker.host, broker.port)
+
+    def send(self, raw):
+        self.peer.send(raw)
 
     def sniff(self, predicate, send_until_seen=None):
         """The first raw frame that satisfies *predicate*; *send_until_seen()* is called while
-        waiting (a PUB joins late: its first sends may go nowhere)."""
+        waiting (for a frame that must first be sent, once or until it is seen)."""
         deadline = time.monotonic() + WITHIN_S
         while time.monotonic() < deadline:
             if send_until_seen is not None:
                 send_until_seen()
-            if self.sub.poll(10):
-                raw = self.sub.recv()
-                if predicate(raw):
-                    return raw
+            raw = self.peer.recv(0.01)
+            if raw is not None and predicate(raw):
+                return raw
         raise AssertionError("frame never seen on the wire")
 
     def close(self):
-        self.sub.close(0)
-        self.pub.close(0)
+        self.peer.close()
 
 
 def _msg(arb, data=b"\x01"):
@@ -90,7 +83,7 @@ def test_a_frame_with_our_id_that_we_did_not_send_is_delivered_as_received(broke
                       encode_frame(_msg(0x0B0, b"f2"), victim_id, time.time(), seq + 1, tag),
                       seen]
             for raw in forged:
-                wire.pub.send(raw)
+                wire.send(raw)
             got = _recv_all(victim, 3 + receive_own)
             own = [m for m in got if not m.is_rx]
             foreign = [m for m in got if m.is_rx]
@@ -137,9 +130,9 @@ def test_a_recorder_logs_the_frames_an_intruder_sends_with_its_id(broker, tmp_pa
             rec_id = rec_bus._id
             # the PUB has joined once a frame of its own is seen on the wire
             wire.sniff(lambda r: r[1] == 0 and r.endswith(b"join"),
-                       lambda: wire.pub.send(encode_frame(_msg(0x7FF, b"join"), b"J" * 8, time.time())))
+                       lambda: wire.send(encode_frame(_msg(0x7FF, b"join"), b"J" * 8, time.time())))
             for k in range(20):
-                wire.pub.send(encode_frame(_msg(0x0B0, bytes([0xAA, k])), rec_id, time.time()))
+                wire.send(encode_frame(_msg(0x0B0, bytes([0xAA, k])), rec_id, time.time()))
             rec_bus.send(_msg(0x0C1, b"rec"))  # the recorder's own frame: not logged (receive_own off)
             other.send(_msg(0x0C2, b"oth"))
             path = tmp_path / "bus.log"

@@ -1,19 +1,24 @@
-"""Shared helpers of the virtual-bus tests (no tests here): the broker in a subprocess.
+"""Shared helpers of the virtual-bus tests (no tests here): the broker in a subprocess, a raw peer.
 
 :class:`BrokerProcess` runs ``python -m rideblend.bus`` (the ``rideblend bus`` command) as a child
 process, for tests that want the broker apart from the test process; :func:`start_broker_process`
 is the subprocess form of :func:`rideblend_vbus.start_broker`, with the same host check.
+:class:`RawPeer` is a node on the broker below python-can: it sends any transport frame (an
+intruder's, a sender with a wrong clock) and reads every one, as the wire carries them.
 """
 from __future__ import annotations
 
 import os
 import queue
+import select
+import socket
 import subprocess
 import sys
 import threading
 
 from rideblend_vbus import DEFAULT_HOST, DEFAULT_PORT, BrokerBindError
 from rideblend_vbus.channel import normalise_host
+from rideblend_vbus.framing import RecordReader, pack_records
 
 
 class BrokerProcess:
@@ -71,3 +76,36 @@ def start_broker_process(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
     """
     normalise_host(host, allow_remote)  # fail here with the same error as the thread form
     return BrokerProcess(host, port, allow_remote=allow_remote)
+
+
+class RawPeer:
+    """A raw TCP connection to a broker: :meth:`send` any transport frames, :meth:`recv` every one."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.sock = socket.create_connection((host, port), timeout=5.0)
+        self._reader = RecordReader()
+        self._rx: list[bytes] = []
+
+    def send(self, *raws: bytes) -> None:
+        self.sock.sendall(pack_records(list(raws)))
+
+    def send_bytes(self, data: bytes) -> None:
+        """Bytes as they are, records or not (a peer whose stream lost its framing)."""
+        self.sock.sendall(data)
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        """The next transport frame the broker forwards, or None after *timeout_s*."""
+        if not self._rx and select.select([self.sock], [], [], timeout_s)[0]:
+            data = self.sock.recv(1 << 16)
+            if data:
+                self._rx.extend(self._reader.feed(data))
+        return self._rx.pop(0) if self._rx else None
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> RawPeer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -71,8 +71,7 @@ def run(args: argparse.Namespace) -> int:
                 old_handlers[s] = signal.signal(s, _ignore)
             signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # pending ones arrive now
             print(
-                f"rideblend bus: channel {broker.channel} "
-                f"(buses publish to {broker.pub_endpoint}, subscribe at {broker.sub_endpoint}); Ctrl-C stops",
+                f"rideblend bus: channel {broker.channel} (TCP, one connection per bus); Ctrl-C stops",
                 flush=True,
             )
             signo = wait_stop_signal(lambda: broker.alive, wake_r)
@@ -100,13 +99,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "bus",
         help="run the loopback virtual CAN bus broker (python-can interface 'rideblend')",
         description=(
-            "Run the virtual CAN bus broker until Ctrl-C/SIGTERM. Buses publish to PORT and "
-            "subscribe at PORT+1; their channel string is HOST:PORT."
+            "Run the virtual CAN bus broker until Ctrl-C/SIGTERM. Each bus connects to its TCP PORT; "
+            "their channel string is HOST:PORT."
         ),
     )
     p.add_argument("--host", default=vbus.DEFAULT_HOST, help=f"loopback address to bind (default {vbus.DEFAULT_HOST})")
     p.add_argument("--port", type=int, default=vbus.DEFAULT_PORT,
-                   help=f"publish port; PORT+1 is the subscribe port; 0 picks a free pair (default {vbus.DEFAULT_PORT})")
+                   help=f"TCP port; 0 picks a free one (default {vbus.DEFAULT_PORT})")
     p.add_argument("--allow-remote", action="store_true", help="allow binding a non-loopback address (exposes the bus)")
     p.add_argument("--max-frame-age-ms", type=float, default=vbus.MAX_FRAME_AGE_S * 1e3,
                    help=("drop frames older than this by their sender's clock (default %(default)g; 0: never). "

@@ -1,9 +1,9 @@
-"""The broker: the ZeroMQ XSUB/XPUB forwarder that every bus on a channel talks through.
+"""The broker: the TCP hub that every bus on a channel talks through.
 
-Buses publish to the broker's XSUB port (``PORT``) and subscribe at its XPUB port (``PORT + 1``);
-a small forwarding loop (:meth:`Broker._forward`) in a background thread of the process that owns
-the :class:`Broker` passes every message from XSUB to XPUB and every subscription from XPUB to
-XSUB, as ``zmq.proxy`` would, and in addition
+Each bus holds one TCP connection to the broker's port and sends its frames on it as stream
+records (:mod:`rideblend_vbus.framing`). A forwarding loop (:meth:`Broker._forward`) in a
+background thread of the process that owns the :class:`Broker` reads every connection and sends
+every record it reads to every connection, the sender's own included (its echo), and in addition
 
 * **stamps** every CAN frame with its own ``time.time()`` as it forwards it (never earlier than
   the frame before: the stamps are non-decreasing). The broker is the wire: frames pass it one at
@@ -19,22 +19,33 @@ XSUB, as ``zmq.proxy`` would, and in addition
   otherwise leave it restamped as fresh. A broker that is merely busy (a flood) forwards everything,
   late but whole, so a logger loses nothing. The sender's clock and the broker's are the same on
   loopback; with ``allow_remote`` they are two machines' clocks, which must agree to well within the
-  bound (NTP: milliseconds).
+  bound (NTP: milliseconds);
+* **queues** for a reader that is behind up to :data:`rideblend_vbus.channel.QUEUE_BYTES` per
+  connection (2**20 classic frames, a minute of HIL traffic nine times over); what a reader further
+  behind than that would get is dropped and counted (:attr:`Broker.frames_dropped_queue_full`),
+  never blocking the other buses;
+* closes a connection whose stream lost its framing (a record length no bus sends), counted in
+  :attr:`Broker.connections_closed_malformed`.
 
-Both ports bind loopback only unless ``allow_remote``. ``rideblend bus`` runs one in the
+Why TCP and not a message library: on this 2-core machine a hop through ZeroMQ's I/O threads
+(the previous transport) cost ~4x a plain socket's (round trip through the broker 440 us against
+~150 us), and a lockstep HIL step is that round trip (README, The bus).
+
+The port binds loopback only unless ``allow_remote``. ``rideblend bus`` runs one in the
 foreground; :func:`start_broker` starts one in a thread of the calling process.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
+import selectors
+import socket
 import threading
 import time
 
-import zmq
-
-from .channel import DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, check_port, endpoint, normalise_host
-from .framing import encode_heartbeat, is_kind_frame, restamp, time_of
+from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, check_port, normalise_host
+from .framing import RecordReader, encode_heartbeat, is_kind_frame, pack_records, restamp, time_of
 
 __all__ = ["HEARTBEAT_PERIOD_S", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
 
@@ -43,9 +54,9 @@ log = logging.getLogger(__name__)
 #: The broker's heartbeat period [s]; a bus that hears nothing for its ``silence_timeout``
 #: (default 1 s, five periods) reports the broker lost.
 HEARTBEAT_PERIOD_S = 0.2
-#: Messages forwarded per wake-up at most, so subscriptions and the heartbeat are never starved
-#: by a flood on the publish side.
-_BATCH = 256
+#: Bytes read from one connection per wake-up at most, so one flooding sender cannot starve the
+#: others or the heartbeat (the selector is level-triggered: the rest is read on the next turn).
+_READ_BYTES = 1 << 16
 #: Oldest sender time [s] a frame may have when the broker forwards it: 100 ms, the longest
 #: receive timeout any node on the bus has (the controller's and the inverters' request, IMU and
 #: status timeouts are 10..100 ms): a frame older than that is one every receiver would already
@@ -53,25 +64,36 @@ _BATCH = 256
 #: Well above the one-way latency under load (a few ms; HIL p99 below 10 ms beside two CPU-bound
 #: processes), so a live sender never loses a frame to it.
 MAX_FRAME_AGE_S = 0.1
-_TERMINATE = b"TERMINATE"
-# pyzmq's flags as plain ints: its enums' & and | run as Python code (per message forwarded)
-_EVENTS = int(zmq.EVENTS)
-_POLLIN = int(zmq.POLLIN)
-_NOBLOCK = int(zmq.NOBLOCK)
-_NOBLOCK_MORE = int(zmq.NOBLOCK) | int(zmq.SNDMORE)
+_EVENT_READ = selectors.EVENT_READ
+_EVENT_RW = selectors.EVENT_READ | selectors.EVENT_WRITE
+#: what a connection's socket raises when its peer is gone
+_GONE = (ConnectionError, OSError)
 
 
 class BrokerBindError(OSError):
-    """The broker could not bind its two ports (in use, or bad host)."""
+    """The broker could not bind its port (in use, or bad host)."""
+
+
+class _Conn:
+    """One bus's connection: its socket, its reader and what waits to be written to it."""
+
+    __slots__ = ("sock", "reader", "out", "out_bytes", "writing")
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.reader = RecordReader()
+        self.out: list[bytes] = []  # chunks not yet written, oldest first
+        self.out_bytes = 0
+        self.writing = False  # registered for EVENT_WRITE
 
 
 class Broker:
-    """The XSUB/XPUB forwarder in a background thread: stamps frames, sends heartbeats.
+    """The TCP hub in a background thread: forwards, stamps frames, sends heartbeats.
 
-    ``port=0`` picks a free adjacent pair (publish N, subscribe N+1). Use :meth:`start` /
-    :meth:`close`, or ``with Broker(...) as b:``. :attr:`channel` is the channel string.
-    ``max_frame_age_s``: frames older than this by their sender time are dropped (module
-    docstring; > 0, finite; None: never). ``clock_s``: the broker's ``time.time()`` (for tests).
+    ``port=0`` picks a free port. Use :meth:`start` / :meth:`close`, or ``with Broker(...) as b:``.
+    :attr:`channel` is the channel string. ``max_frame_age_s``: frames older than this by their
+    sender time are dropped after a stall of the broker (module docstring; > 0, finite; None:
+    never). ``clock_s``: the broker's ``time.time()`` (for tests).
     """
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
@@ -83,30 +105,26 @@ class Broker:
         self.port = check_port(port, allow_zero=True)
         self.max_frame_age_s = max_frame_age_s
         self._clock_s = clock_s
-        self._ctx: zmq.Context | None = None
         self._thread: threading.Thread | None = None
-        self._control_ep = f"inproc://rideblend-broker-{os.urandom(6).hex()}"
+        self._listener: socket.socket | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
         self._error: BaseException | None = None
         self._id = os.urandom(8)
-        #: frames forwarded so far (CAN frames only, not probes or subscriptions)
+        #: frames forwarded so far (CAN frames only, not probes)
         self.frames_forwarded = 0
         #: CAN frames not forwarded because their sender time was older than max_frame_age_s
         self.frames_dropped_stale = 0
+        #: frames not queued for a reader already QUEUE_BYTES behind (counted once per reader)
+        self.frames_dropped_queue_full = 0
+        #: connections closed because their stream lost its framing
+        self.connections_closed_malformed = 0
         self._last_stale_log_s = -1e9
+        self._last_full_log_s = -1e9
 
     @property
     def channel(self) -> str:
         return channel_string(self.host, self.port)
-
-    @property
-    def pub_endpoint(self) -> str:
-        """Where buses publish (the broker's XSUB)."""
-        return endpoint(self.host, self.port)
-
-    @property
-    def sub_endpoint(self) -> str:
-        """Where buses subscribe (the broker's XPUB)."""
-        return endpoint(self.host, self.port + 1)
 
     @property
     def alive(self) -> bool:
@@ -115,84 +133,47 @@ class Broker:
     def start(self) -> Broker:
         if self._thread is not None:
             raise RuntimeError("broker already started")
-        self._ctx = zmq.Context(io_threads=1)
-        ready = threading.Event()
-        self._thread = threading.Thread(target=self._serve, args=(ready,), name=f"rideblend-broker-{self.port}", daemon=True)
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        try:
+            # SO_REUSEADDR (create_server's default on POSIX): a port just released rebinds at once,
+            # while a second broker on a port in use still fails (no SO_REUSEPORT)
+            self._listener = socket.create_server((self.host, self.port), family=family, backlog=64)
+        except OSError as exc:
+            port_text = str(self.port) if self.port else "a free port"
+            raise BrokerBindError(exc.errno or errno.EADDRINUSE,
+                                  f"cannot bind rideblend bus on {self.host} {port_text}: {exc.strerror or exc}") from None
+        self._listener.setblocking(False)
+        self.port = self._listener.getsockname()[1]
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._thread = threading.Thread(target=self._serve, name=f"rideblend-broker-{self.port}", daemon=True)
         self._thread.start()
-        ready.wait()
-        if self._error is not None:
-            self._thread.join()
-            self._ctx.term()
-            raise self._error
         log.info("rideblend bus broker on %s", self.channel)
         return self
 
-    def _bind_pair(self, xsub: zmq.Socket, xpub: zmq.Socket) -> None:
-        if self.port != 0:
-            xsub.bind(self.pub_endpoint)
-            try:
-                xpub.bind(self.sub_endpoint)
-            except zmq.ZMQError:
-                xsub.unbind(self.pub_endpoint)
-                raise
-            return
-        wildcard = endpoint(self.host, 0)[: -len("0")] + "*"
-        last: zmq.ZMQError = zmq.ZMQError(zmq.EADDRINUSE)
-        for _ in range(50):  # a random free port whose neighbour is free too
-            xsub.bind(wildcard)
-            bound = xsub.getsockopt_string(zmq.LAST_ENDPOINT)
-            port = int(bound.rsplit(":", 1)[1])
-            try:
-                if port >= 65535:
-                    raise zmq.ZMQError(zmq.EADDRINUSE)
-                xpub.bind(endpoint(self.host, port + 1))
-            except zmq.ZMQError as exc:
-                last = exc
-                xsub.unbind(bound)
-                continue
-            self.port = port
-            return
-        raise last
-
-    def _serve(self, ready: threading.Event) -> None:
-        assert self._ctx is not None
-        xsub = self._ctx.socket(zmq.XSUB)
-        xpub = self._ctx.socket(zmq.XPUB)
-        control = self._ctx.socket(zmq.PAIR)
+    def _serve(self) -> None:
+        assert self._listener is not None and self._wake_r is not None
+        conns: dict[int, _Conn] = {}
+        sel = selectors.DefaultSelector()
         try:
-            for sock in (xsub, xpub, control):
-                sock.setsockopt(zmq.LINGER, 0)
-            for sock in (xsub, xpub):
-                sock.setsockopt(zmq.SNDHWM, HWM_MSGS)
-                sock.setsockopt(zmq.RCVHWM, HWM_MSGS)
-            self._bind_pair(xsub, xpub)
-            control.bind(self._control_ep)
-        except zmq.ZMQError as exc:
-            port_text = f"{self.port}/{self.port + 1}" if self.port else "a free port pair"
-            self._error = BrokerBindError(exc.errno, f"cannot bind rideblend bus on {self.host} {port_text}: {exc.strerror}")
-        except BaseException as exc:  # surfaced to start()'s caller
+            sel.register(self._listener, _EVENT_READ)
+            sel.register(self._wake_r, _EVENT_READ)
+            self._forward(sel, conns)
+        except BaseException as exc:  # a bug: the thread ends, and the bus CLI reports the dead broker
             self._error = exc
-        if self._error is not None:
-            for sock in (xsub, xpub, control):
-                sock.close(linger=0)
-            ready.set()
-            return
-        ready.set()
-        try:
-            self._forward(xsub, xpub, control)
-        except zmq.ZMQError as exc:
-            if exc.errno != zmq.ETERM:
-                log.error("rideblend bus broker on %s stopped: %s", self.channel, exc)
+            log.error("rideblend bus broker on %s stopped: %r", self.channel, exc)
         finally:
-            for sock in (xsub, xpub, control):
-                sock.close(linger=0)
+            for conn in conns.values():
+                conn.sock.close()
+            sel.close()
+            self._listener.close()
+            self._wake_r.close()
 
-    def _forward(self, xsub: zmq.Socket, xpub: zmq.Socket, control: zmq.Socket) -> None:
-        """Forward until TERMINATE: frames XSUB -> XPUB (stamped), subscriptions XPUB -> XSUB,
-        a heartbeat on XPUB every HEARTBEAT_PERIOD_S (absolute deadlines on the monotonic clock)."""
-        poller = zmq.Poller()
-        for sock in (xsub, xpub, control):
-            poller.register(sock, zmq.POLLIN)
+    def _forward(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> None:
+        """Forward until woken by :meth:`close`: records from every connection to every connection
+        (CAN frames stamped), a heartbeat every HEARTBEAT_PERIOD_S (absolute deadlines on the
+        monotonic clock)."""
+        listener, wake = self._listener, self._wake_r
         period_ns = round(HEARTBEAT_PERIOD_S * 1e9)
         next_beat_ns = time.monotonic_ns()
         last_stamp = 0.0
@@ -208,62 +189,143 @@ class Broker:
         while True:
             now_ns = time.monotonic_ns()
             if now_ns >= next_beat_ns:
-                xpub.send(encode_heartbeat(self._id, max(clock_s(), last_stamp)), zmq.NOBLOCK)
+                self._broadcast(sel, conns, pack_records([encode_heartbeat(self._id, max(clock_s(), last_stamp))]), 0)
                 # a deadline already past (the process was stopped) is skipped, not caught up
                 next_beat_ns += period_ns * max(1, (now_ns - next_beat_ns) // period_ns + 1)
-            wait_ms = max(0, (next_beat_ns - now_ns + 999_999) // 1_000_000)
-            events = dict(poller.poll(wait_ms))
+            wait_s = max(0, next_beat_ns - now_ns) * 1e-9
+            events = sel.select(wait_s)
             t_woke = time.monotonic_ns()
-            if bound_ns is not None and t_woke - now_ns > wait_ms * 1_000_000 + bound_ns:
+            if bound_ns is not None and t_woke - now_ns > (next_beat_ns - now_ns) + 1_000_000 + bound_ns:
                 stale_before_s = clock_s() - max_age  # stopped inside the wait
             t_prev = t_woke
-            if control in events and control.recv() == _TERMINATE:
+            for key, mask in events:
+                sock = key.fileobj
+                if sock is wake:
+                    return
+                if sock is listener:
+                    self._accept(sel, conns)
+                    continue
+                conn = conns.get(sock.fileno())  # type: ignore[union-attr]
+                if conn is None:
+                    continue
+                if mask & selectors.EVENT_WRITE and not self._write(sel, conns, conn):
+                    continue
+                if not mask & _EVENT_READ:
+                    continue
+                try:
+                    data = conn.sock.recv(_READ_BYTES)
+                except BlockingIOError:
+                    continue
+                except _GONE:
+                    data = b""
+                if not data:
+                    self._drop(sel, conns, conn)
+                    continue
+                try:
+                    records = conn.reader.feed(data)
+                except ValueError as exc:
+                    self.connections_closed_malformed += 1
+                    log.warning("rideblend bus broker on %s: closed a connection whose stream lost its framing (%s)",
+                                self.channel, exc)
+                    self._drop(sel, conns, conn)
+                    continue
+                out = []
+                for raw in records:
+                    if is_kind_frame(raw):
+                        now_s = clock_s()
+                        if bound_ns is not None:
+                            t = time.monotonic_ns()
+                            if t - t_prev > bound_ns:
+                                stale_before_s = now_s - max_age  # stopped between two frames
+                            t_prev = t
+                            if time_of(raw) < stale_before_s:
+                                self._stale(now_s - time_of(raw))
+                                continue
+                        last_stamp = max(now_s, last_stamp)
+                        raw = restamp(raw, last_stamp)
+                        self.frames_forwarded += 1
+                    out.append(raw)
+                if out:
+                    # what one read brought (a bus's batch among it) leaves as one write to each
+                    # connection, so each peer wakes once for it
+                    self._broadcast(sel, conns, pack_records(out), len(out))
+
+    def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> None:
+        assert self._listener is not None
+        while True:
+            try:
+                sock, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
                 return
-            # After the first message of a wake-up the socket is asked whether another is queued:
-            # a receive that finds nothing raises zmq.Again, and raising costs more than asking.
-            if xpub in events:  # subscriptions (and unsubscriptions) go upstream
-                for i in range(_BATCH):
-                    if i and not xpub.getsockopt(_EVENTS) & _POLLIN:
-                        break
-                    try:
-                        xsub.send(xpub.recv(zmq.NOBLOCK))
-                    except zmq.Again:
-                        break
-            if xsub in events:
-                for i in range(_BATCH):
-                    if i and not xsub.getsockopt(_EVENTS) & _POLLIN:
-                        break
-                    try:
-                        part = xsub.recv(_NOBLOCK, copy=False)
-                    except zmq.Again:
-                        break
-                    # a bus's batch (RideblendBus.batch) is one multipart message: its parts are
-                    # all here at once, and leave as one message, so each peer wakes once for them
-                    parts = [part.bytes]
-                    while part.more:
-                        part = xsub.recv(copy=False)
-                        parts.append(part.bytes)
-                    out = []
-                    for raw in parts:
-                        if is_kind_frame(raw):
-                            now_s = clock_s()
-                            if bound_ns is not None:
-                                t = time.monotonic_ns()
-                                if t - t_prev > bound_ns:
-                                    stale_before_s = now_s - max_age  # stopped between two frames
-                                t_prev = t
-                                if time_of(raw) < stale_before_s:
-                                    self._stale(now_s - time_of(raw))
-                                    continue
-                            last_stamp = max(now_s, last_stamp)
-                            raw = restamp(raw, last_stamp)
-                            self.frames_forwarded += 1
-                        out.append(raw)
-                    if out:
-                        # send_multipart by hand (bytes parts; without pyzmq's enum flag arithmetic)
-                        for raw in out[:-1]:
-                            xpub.send(raw, _NOBLOCK_MORE)
-                        xpub.send(out[-1], _NOBLOCK)
+            except OSError as exc:  # out of descriptors: refuse this one, keep serving the others
+                log.warning("rideblend bus broker on %s: accept failed: %s", self.channel, exc)
+                return
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn = _Conn(sock)
+            conns[sock.fileno()] = conn
+            sel.register(sock, _EVENT_READ)
+
+    def _drop(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], conn: _Conn) -> None:
+        fd = conn.sock.fileno()
+        if fd in conns:
+            del conns[fd]
+            sel.unregister(conn.sock)
+        conn.sock.close()
+
+    def _broadcast(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], data: bytes, n_frames: int) -> None:
+        """*data* (stream records, *n_frames* CAN frames among them) to every connection: written now
+        where the connection takes it, queued (up to QUEUE_BYTES) where it does not."""
+        for conn in list(conns.values()):
+            if conn.out:
+                if conn.out_bytes + len(data) > QUEUE_BYTES:
+                    self._full(n_frames)
+                    continue
+                conn.out.append(data)
+                conn.out_bytes += len(data)
+                continue
+            try:
+                sent = conn.sock.send(data)
+            except BlockingIOError:
+                sent = 0
+            except _GONE:
+                self._drop(sel, conns, conn)
+                continue
+            if sent < len(data):
+                rest = data[sent:]
+                conn.out.append(rest)
+                conn.out_bytes = len(rest)
+                conn.writing = True
+                sel.modify(conn.sock, _EVENT_RW)
+
+    def _write(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], conn: _Conn) -> bool:
+        """Write what is queued for *conn*; False if the connection is gone."""
+        while conn.out:
+            chunk = conn.out[0]
+            try:
+                sent = conn.sock.send(chunk)
+            except BlockingIOError:
+                return True
+            except _GONE:
+                self._drop(sel, conns, conn)
+                return False
+            conn.out_bytes -= sent
+            if sent < len(chunk):
+                conn.out[0] = chunk[sent:]
+                return True
+            del conn.out[0]
+        if conn.writing:
+            conn.writing = False
+            sel.modify(conn.sock, _EVENT_READ)
+        return True
+
+    def _full(self, n_frames: int) -> None:
+        self.frames_dropped_queue_full += n_frames
+        now = time.monotonic()
+        if n_frames and now - self._last_full_log_s > 1.0:  # rate-limited: a backlog must not flood the log
+            self._last_full_log_s = now
+            log.warning("rideblend bus broker on %s: a reader is %d bytes behind: frames dropped for it (%d so far)",
+                        self.channel, QUEUE_BYTES, self.frames_dropped_queue_full)
 
     def _stale(self, age_s: float) -> None:
         self.frames_dropped_stale += 1
@@ -274,19 +336,18 @@ class Broker:
                         "%d so far)", self.channel, age_s * 1e3, self.max_frame_age_s * 1e3, self.frames_dropped_stale)
 
     def close(self, timeout_s: float = 2.0) -> None:
-        """Stop the proxy and release both ports."""
-        if self._thread is None or self._ctx is None:
+        """Stop the forwarding loop, close every connection and release the port."""
+        if self._thread is None:
             return
-        if self._thread.is_alive():
-            ctl = self._ctx.socket(zmq.PAIR)
-            ctl.setsockopt(zmq.LINGER, 0)
-            ctl.connect(self._control_ep)
-            ctl.send(_TERMINATE)
-            self._thread.join(timeout_s)
-            ctl.close(linger=0)
-        self._ctx.term()
+        assert self._wake_w is not None
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass
+        self._thread.join(timeout_s)
+        self._wake_w.close()
         self._thread = None
-        self._ctx = None
+        self._wake_w = None
 
     def __enter__(self) -> Broker:
         if self._thread is None:
@@ -300,6 +361,6 @@ class Broker:
 def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
                  max_frame_age_s: float | None = MAX_FRAME_AGE_S) -> Broker:
     """Start a broker in a background thread; returns the started :class:`Broker` (``.channel``,
-    ``.port``, ``.close()``, usable as a context manager). ``port=0``: any free pair.
+    ``.port``, ``.close()``, usable as a context manager). ``port=0``: any free port.
     """
     return Broker(host, port, allow_remote=allow_remote, max_frame_age_s=max_frame_age_s).start()

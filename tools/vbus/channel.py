@@ -1,33 +1,36 @@
-"""Where a rideblend bus lives: channel strings, the loopback rule and the ZeroMQ endpoints.
+"""Where a rideblend bus lives: channel strings, the loopback rule and the queue depths.
 
 A channel string is ``"HOST:PORT"`` (``"127.0.0.1:29536"``, ``"[::1]:29536"``, an optional
-``tcp://`` prefix), or ``"HOST"`` for :data:`DEFAULT_PORT`. ``PORT`` is the broker's publish side
-(buses send there, XSUB); ``PORT + 1`` is its subscribe side (buses receive there, XPUB).
+``tcp://`` prefix), or ``"HOST"`` for :data:`DEFAULT_PORT`. ``PORT`` is the broker's TCP port:
+each bus holds one connection to it, and sends and receives on it.
 
 Hosts must be loopback (127.0.0.0/8, ``::1``, ``localhost``) unless the caller passes
 ``allow_remote``; anything else raises :class:`NonLoopbackHostError`. :data:`HWM_MSGS` is the
-queue depth both ends (bus and broker) set on every socket.
+queue depth both ends (bus and broker) keep per connection, in frames (:data:`QUEUE_BYTES`).
 """
 from __future__ import annotations
 
 import ipaddress
 
 __all__ = [
-    "DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "HWM_MSGS", "NonLoopbackHostError",
-    "channel_string", "check_port", "endpoint", "normalise_host", "parse_channel",
+    "DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "HWM_MSGS", "QUEUE_BYTES", "NonLoopbackHostError",
+    "channel_string", "check_port", "normalise_host", "parse_channel",
 ]
 
 #: Broker host when a channel string names none.
 DEFAULT_HOST = "127.0.0.1"
-#: Broker publish port (XSUB); the subscribe port (XPUB) is this + 1.
+#: The broker's TCP port.
 DEFAULT_PORT = 29536
 #: Default channel string.
 DEFAULT_CHANNEL = f"{DEFAULT_HOST}:{DEFAULT_PORT}"
-#: Queue depth on every socket [messages]. A minute of the full HIL traffic (1880 frames/s, see
-#: `rideblend busload`: 113 000 frames) must fit without a drop (ZeroMQ PUB/XPUB silently drop
-#: beyond the high-water mark); 2**20 leaves a factor of nine and costs memory only while a
-#: reader really is behind.
+#: Queue depth per connection [frames]. A minute of the full HIL traffic (1880 frames/s, see
+#: `rideblend busload`: 113 000 frames) must fit without a drop (beyond it the broker drops what a
+#: reader that far behind would get, and counts it); 2**20 leaves a factor of nine and costs memory
+#: only while a reader really is behind.
 HWM_MSGS = 1 << 20
+#: :data:`HWM_MSGS` in bytes of stream records: a classic frame's record is 50 bytes (2 of length,
+#: 40 of header, 8 of data), so 2**20 of them.
+QUEUE_BYTES = HWM_MSGS * 50
 
 
 class NonLoopbackHostError(ValueError):
@@ -35,10 +38,10 @@ class NonLoopbackHostError(ValueError):
 
 
 def check_port(port: int, *, allow_zero: bool = False) -> int:
-    """Return *port* if it is a valid publish port (its subscribe port ``port + 1`` must exist too)."""
+    """Return *port* if it is a valid TCP port (0, "any free one", only with ``allow_zero``)."""
     lo = 0 if allow_zero else 1
-    if not isinstance(port, int) or not lo <= port <= 65534:
-        raise ValueError(f"port: must be an integer in {lo}..65534 (port+1 is the subscribe side), got {port!r}")
+    if not isinstance(port, int) or isinstance(port, bool) or not lo <= port <= 65535:
+        raise ValueError(f"port: must be an integer in {lo}..65535, got {port!r}")
     return port
 
 
@@ -81,11 +84,6 @@ def parse_channel(channel: str | None, *, allow_remote: bool = False) -> tuple[s
     except ValueError:
         raise ValueError(f"channel: bad port in {channel!r} (expected 'HOST:PORT' such as {DEFAULT_CHANNEL!r})") from None
     return normalise_host(host, allow_remote), check_port(port)
-
-
-def endpoint(host: str, port: int) -> str:
-    """The ZeroMQ TCP endpoint for *host* and *port* (IPv6 hosts in brackets)."""
-    return f"tcp://[{host}]:{port}" if ":" in host else f"tcp://{host}:{port}"
 
 
 def channel_string(host: str, port: int) -> str:

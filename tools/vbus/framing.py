@@ -16,6 +16,11 @@ own id for its own echo only if the tag is right and the number is one it sent a
 come back yet (:class:`rideblend_vbus.interface.RideblendBus`). Version 2 of the framing
 (magic 0xB2); a version-1 frame is malformed to a version-2 bus.
 
+**Stream records.** Between a bus and the broker the frames travel on one TCP connection each
+way, as records: a 2-byte little-endian length, then the transport frame (:func:`pack_records`,
+:class:`RecordReader`). A length outside 1..:data:`MAX_RECORD_BYTES` cannot come from a bus: the
+stream has lost its framing, and the reader raises (the broker then closes that connection).
+
 This is *not* a CAN payload: CAN payloads are still built from the DBC by signal name elsewhere.
 """
 from __future__ import annotations
@@ -27,8 +32,9 @@ from dataclasses import dataclass
 from can import Message
 
 __all__ = [
-    "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "NO_TAG", "DecodedFrame", "decode_frame", "echo_of", "echo_tag",
-    "encode_frame", "encode_heartbeat", "encode_probe", "is_frame_from", "is_kind_frame", "restamp", "time_of",
+    "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "MAX_RECORD_BYTES", "NO_TAG", "DecodedFrame", "RecordReader",
+    "decode_frame", "echo_of", "echo_tag", "encode_frame", "encode_heartbeat", "encode_probe", "is_frame_from",
+    "is_kind_frame", "pack_records", "restamp", "time_of",
 ]
 
 # Transport header (little-endian): magic, kind, sender id (8 bytes), sequence number, echo tag
@@ -52,6 +58,10 @@ KIND_PROBE = 1
 #: Kind of the broker's heartbeat: no data; tells every bus the broker is alive.
 KIND_HEARTBEAT = 2
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
+#: The longest record a stream may carry: a header and 64 data bytes (CAN FD), with room to spare
+#: for a malformed-but-delimited frame a test or a tool sends (the receiving bus drops it).
+MAX_RECORD_BYTES = 1024
+_LEN = struct.Struct("<H")
 _MAX_ID_EXT = 0x1FFFFFFF
 _MAX_ID_STD = 0x7FF
 
@@ -163,3 +173,54 @@ def decode_frame(raw: bytes, *, receive_time_s: float, channel: str, own_id: byt
         check=False,
     )
     return DecodedFrame(kind, sender, sent, msg)
+
+
+def pack_records(raws: list[bytes] | tuple[bytes, ...]) -> bytes:
+    """Transport frames as stream records (length-prefixed), ready for one ``sendall``.
+
+    :raises ValueError: for a frame that is empty or longer than :data:`MAX_RECORD_BYTES`.
+    """
+    pack = _LEN.pack
+    out = []
+    for raw in raws:
+        n = len(raw)
+        if not 0 < n <= MAX_RECORD_BYTES:
+            raise ValueError(f"transport frame: {n} bytes outside 1..{MAX_RECORD_BYTES}")
+        out.append(pack(n))
+        out.append(raw)
+    return b"".join(out)
+
+
+class RecordReader:
+    """Splits a byte stream into transport frames (the records of :func:`pack_records`)."""
+
+    __slots__ = ("_buf",)
+
+    def __init__(self) -> None:
+        self._buf = b""
+
+    def feed(self, data: bytes) -> list[bytes]:
+        """The complete frames in what has arrived so far (a partial record is kept for the next call).
+
+        :raises ValueError: on a length outside 1..MAX_RECORD_BYTES (the stream lost its framing).
+        """
+        buf = self._buf + data if self._buf else data
+        out = []
+        i, n = 0, len(buf)
+        while n - i >= 2:
+            k = buf[i] | (buf[i + 1] << 8)
+            if not 0 < k <= MAX_RECORD_BYTES:
+                self._buf = b""
+                raise ValueError(f"stream record length {k} outside 1..{MAX_RECORD_BYTES}")
+            j = i + 2 + k
+            if j > n:
+                break
+            out.append(buf[i + 2 : j])
+            i = j
+        self._buf = buf[i:] if i < n else b""
+        return out
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes of a record not yet complete."""
+        return len(self._buf)

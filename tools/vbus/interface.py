@@ -33,6 +33,7 @@ import contextlib
 import re
 import logging
 import os
+import select
 import socket
 import threading
 import time
@@ -40,13 +41,12 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import can
-import zmq
 from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
 from can.bus import CanProtocol
 
-from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, channel_string, endpoint, parse_channel
-from .framing import (KIND_FRAME, KIND_PROBE, DecodedFrame, decode_frame, echo_of, echo_tag, encode_frame, encode_probe,
-                      is_frame_from, time_of)
+from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, parse_channel
+from .framing import (KIND_FRAME, KIND_PROBE, DecodedFrame, RecordReader, decode_frame, echo_of, echo_tag, encode_frame,
+                      encode_probe, is_frame_from, pack_records, time_of)
 
 __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_LOG_CHANNEL", "DEFAULT_SILENCE_TIMEOUT_S",
            "RideblendBus"]
@@ -68,11 +68,14 @@ DEFAULT_LOG_CHANNEL = "can0"
 _IFNAME = re.compile(r"[A-Za-z][A-Za-z0-9_.-]{0,14}")
 #: Hello repeat period while connecting [s].
 _HELLO_PERIOD_S = 0.02
-# pyzmq's flags as plain ints: its enums' & and | run as Python code (per message, several times)
-_EVENTS = int(zmq.EVENTS)
-_POLLIN = int(zmq.POLLIN)
-_NOBLOCK = int(zmq.NOBLOCK)
-_NOBLOCK_MORE = int(zmq.NOBLOCK) | int(zmq.SNDMORE)
+#: How often a bus that lost its connection tries to make it again [s] (while it is used).
+RECONNECT_PERIOD_S = 0.1
+#: The longest one such attempt may take [s]: on loopback a refused connect returns at once.
+_RECONNECT_TIMEOUT_S = 0.05
+#: Bytes taken off the socket per read.
+_READ_BYTES = 1 << 16
+#: What a socket raises when the connection is gone.
+_GONE = (ConnectionError, OSError)
 
 
 class RideblendBus(BusABC):
@@ -133,7 +136,7 @@ class RideblendBus(BusABC):
         self._bus_timestamps = timestamps == "bus"
         host, port = parse_channel(channel, allow_remote=allow_remote)
         self.channel = channel_string(host, port)
-        self.channel_info = f"rideblend bus {self.channel} (pub {endpoint(host, port)}, sub {endpoint(host, port + 1)})"
+        self.channel_info = f"rideblend bus {self.channel} (TCP)"
         self._receive_own = bool(receive_own_messages)
         self._id = os.urandom(8)
         self._echo_key = os.urandom(16)  # secret: the echo tags of our frames (module docstring)
@@ -153,22 +156,23 @@ class RideblendBus(BusABC):
         self.last_sent_time_s: float | None = None
         if fd:
             self._can_protocol = CanProtocol.CAN_FD
-        self._ctx = zmq.Context(io_threads=1)
+        self._addr = (host, port)
+        self._sock: socket.socket | None = None
+        self._reader = RecordReader()
+        self._rx: collections.deque[bytes] = collections.deque()  # transport frames read, not yet taken
+        self._tx: list[bytes] = []  # stream bytes the socket did not take yet (under _send_lock)
+        self._tx_bytes = 0
+        self._broken = False  # a send found the connection gone (repaired under _recv_lock)
+        self._next_connect_ns = 0
+        #: frames sent while the bus had no connection to the broker (dropped, as off the bus)
+        self.frames_dropped_disconnected = 0
+        self._last_drop_log_s = -1e9
         try:
-            self._pub = self._ctx.socket(zmq.PUB)
-            self._sub = self._ctx.socket(zmq.SUB)
-            for sock in (self._pub, self._sub):
-                sock.setsockopt(zmq.LINGER, 0)
-                sock.setsockopt(zmq.SNDHWM, HWM_MSGS)
-                sock.setsockopt(zmq.RCVHWM, HWM_MSGS)
-                # IMMEDIATE: queue only on a completed connection; libzmq sets TCP_NODELAY itself.
-                sock.setsockopt(zmq.IMMEDIATE, 1)
-            self._sub.setsockopt(zmq.SUBSCRIBE, b"")
-            self._sub.connect(endpoint(host, port + 1))
-            self._pub.connect(endpoint(host, port))
-            self._poller = zmq.Poller()
-            self._poller.register(self._sub, zmq.POLLIN)
-            if not self._round_trip(connect_timeout):
+            try:
+                self._sock = self._connect(connect_timeout)
+            except OSError:
+                self._sock = None
+            if self._sock is None or not self._round_trip(connect_timeout):
                 raise CanInitializationError(
                     f"no rideblend bus at {self.channel} — start one with `rideblend bus"
                     + (f" --port {port}" if port != DEFAULT_PORT else "")
@@ -181,10 +185,156 @@ class RideblendBus(BusABC):
 
     # -- probes: hello on connect, flush marker before shutdown
 
+    # -- the connection
+
+    def _connect(self, timeout_s: float) -> socket.socket:
+        """A new connection to the broker (non-blocking, no Nagle delay); raises OSError."""
+        sock = socket.create_connection(self._addr, timeout=max(1e-3, timeout_s))
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setblocking(False)
+        return sock
+
+    def _lost(self) -> None:
+        """The connection is gone (under _recv_lock): close it; the next use makes a new one."""
+        with self._send_lock:
+            if self._sock is not None:
+                self._sock.close()
+            self._sock = None
+            self._tx = []
+            self._tx_bytes = 0
+            self._broken = False
+        self._reader = RecordReader()
+        self._next_connect_ns = 0
+
+    def _ensure_connected(self) -> bool:
+        """(Under _recv_lock.) True if connected; tries again at most every RECONNECT_PERIOD_S."""
+        if self._broken:
+            self._lost()
+        if self._sock is not None:
+            return True
+        if self._is_shutdown:
+            return False
+        now = time.monotonic_ns()
+        if now < self._next_connect_ns:
+            return False
+        self._next_connect_ns = now + round(RECONNECT_PERIOD_S * 1e9)
+        try:
+            sock = self._connect(_RECONNECT_TIMEOUT_S)
+        except OSError:
+            return False
+        with self._send_lock:
+            self._sock = sock
+        log.info("%s: connected to the broker again", self.channel)
+        return True
+
+    def _try_repair(self) -> None:
+        """From the send side: reconnect if the receive side is not busy (it repairs it itself)."""
+        if self._recv_lock.acquire(blocking=False):
+            try:
+                self._ensure_connected()
+            finally:
+                self._recv_lock.release()
+
+    def _fill(self) -> None:
+        """(Under _recv_lock.) Read what the socket has, without waiting, into _rx."""
+        sock = self._sock
+        if sock is None:
+            return
+        try:
+            data = sock.recv(_READ_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        except _GONE:
+            data = b""
+        if not data:
+            self._lost()
+            return
+        try:
+            self._rx.extend(self._reader.feed(data))
+        except ValueError as exc:
+            self._bad(exc)
+            self._lost()
+
+    def _wait(self, wait_s: float) -> bool:
+        """(Under _recv_lock.) Wait up to *wait_s* for something to read (writing what is queued
+        meanwhile); True if the socket has data. Without a connection, waits for the next attempt."""
+        if not self._ensure_connected():
+            until_next_s = (self._next_connect_ns - time.monotonic_ns()) * 1e-9
+            time.sleep(max(0.0, min(wait_s, until_next_s if until_next_s > 0 else RECONNECT_PERIOD_S)))
+            return False
+        sock = self._sock
+        assert sock is not None
+        writing = bool(self._tx)
+        try:
+            readable, writable, _ = select.select([sock], [sock] if writing else [], [], max(0.0, wait_s))
+        except (OSError, ValueError):
+            self._lost()
+            return False
+        if writable:
+            with self._send_lock:
+                self._flush_tx()
+        return bool(readable)
+
+    def _queued(self) -> bool:
+        """(Under _recv_lock.) True if a transport frame from the broker is here to take."""
+        if not self._rx:
+            self._fill()
+        return bool(self._rx)
+
+    def _transmit(self, raws: list[bytes]) -> None:
+        """(Under _send_lock.) Transport frames to the broker, in one write where the socket takes it."""
+        if self._sock is None or self._broken:
+            self.frames_dropped_disconnected += len(raws)
+            now = time.monotonic()
+            if now - self._last_drop_log_s > 1.0:  # rate-limited: a sender at 500 Hz must not flood the log
+                self._last_drop_log_s = now
+                log.warning("%s: no connection to the broker: frames dropped (%d so far)", self.channel,
+                            self.frames_dropped_disconnected)
+            return
+        data = pack_records(raws)
+        if self._tx:
+            if self._tx_bytes + len(data) > QUEUE_BYTES:
+                raise CanOperationError(f"{self.channel}: transmit queue full ({HWM_MSGS} frames)")
+            self._tx.append(data)
+            self._tx_bytes += len(data)
+            self._flush_tx()
+            return
+        try:
+            sent = self._sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            sent = 0
+        except _GONE:
+            self._broken = True
+            self.frames_dropped_disconnected += len(raws)
+            return
+        if sent < len(data):
+            self._tx.append(data[sent:])
+            self._tx_bytes += len(data) - sent
+
+    def _flush_tx(self) -> None:
+        """(Under _send_lock.) Write what the socket did not take before, as far as it takes it now."""
+        sock = self._sock
+        while self._tx and sock is not None:
+            chunk = self._tx[0]
+            try:
+                sent = sock.send(chunk)
+            except (BlockingIOError, InterruptedError):
+                return
+            except _GONE:
+                self._broken = True
+                return
+            self._tx_bytes -= sent
+            if sent < len(chunk):
+                self._tx[0] = chunk[sent:]
+                return
+            del self._tx[0]
+
+    # -- probes: hello on connect, flush marker before shutdown
+
     def _round_trip(self, timeout_s: float) -> bool:
         """Send probes until one comes back through the broker; True if one did in time.
 
-        A probe back on our own SUB proves both directions are attached at the broker, so
+        A probe back on our own connection proves both directions are attached at the broker, so
         nothing sent before it is still queued here and nothing sent after it is lost.
         Frames from other senders seen meanwhile are kept for recv().
         """
@@ -198,35 +348,34 @@ class RideblendBus(BusABC):
                 if now >= deadline:
                     return False
                 if now >= next_probe:
+                    self._ensure_connected()
                     with self._send_lock:
                         self._flush_batch()  # the frames sent so far go before the probe
-                        self._pub.send(probe, zmq.NOBLOCK)
+                        if self._sock is not None and not self._broken:
+                            self._transmit([probe])
                     next_probe = now + _HELLO_PERIOD_S
-                wait_ms = max(0, int(1000 * (min(deadline, next_probe) - now)) + 1)
-                if not self._sub.poll(wait_ms, zmq.POLLIN):
-                    continue
-                while True:
-                    try:
-                        raw = self._sub.recv(zmq.NOBLOCK)
-                    except zmq.Again:
-                        break
-                    frame, msg = self._take(raw)
+                while self._queued():
+                    frame, msg = self._take(self._rx.popleft())
                     if msg is not None:
                         self._pending.append(msg)
                     elif frame is not None and frame.kind == KIND_PROBE:
                         if frame.sender_id == self._id and frame.nonce == nonce:
                             return True
+                self._wait(min(deadline, next_probe) - time.monotonic())
 
     def _decode(self, raw: bytes) -> DecodedFrame | None:
         try:
             return decode_frame(raw, receive_time_s=time.time(), channel=self.log_channel, own_id=self._id)
         except ValueError as exc:
-            self._bad_frames += 1
-            now = time.monotonic()
-            if now - self._last_bad_log_s > 1.0:  # rate-limited: a flood must not flood the log
-                self._last_bad_log_s = now
-                log.warning("%s: dropped malformed transport frame (%s); %d so far", self.channel, exc, self._bad_frames)
+            self._bad(exc)
             return None
+
+    def _bad(self, exc: ValueError) -> None:
+        self._bad_frames += 1
+        now = time.monotonic()
+        if now - self._last_bad_log_s > 1.0:  # rate-limited: a flood must not flood the log
+            self._last_bad_log_s = now
+            log.warning("%s: dropped malformed transport frame (%s); %d so far", self.channel, exc, self._bad_frames)
 
     def _own_echo(self, raw: bytes) -> bool:
         """True if *raw* (a frame that claims our id) is one we sent and have not seen back yet:
@@ -299,28 +448,22 @@ class RideblendBus(BusABC):
                         self.channel, silent_ns * 1e-9)
         return self._broker_lost
 
-    def _queued(self) -> bool:
-        """True if a message from the broker is queued here: asked of the socket, because a receive
-        that finds nothing raises ``zmq.Again``, and raising costs more than the question."""
-        return bool(self._sub.getsockopt(_EVENTS) & _POLLIN)
-
     def _pump(self) -> None:
         """Take whatever the broker has sent without waiting (frames kept for recv)."""
         while self._queued():
-            try:
-                raw = self._sub.recv(zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            msg = self._take(raw)[1]
+            msg = self._take(self._rx.popleft())[1]
             if msg is not None:
                 self._pending.append(msg)
 
     # -- python-can API
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
-        """Publish *msg* to every bus on the broker (never blocks: queues up to HWM_MSGS)."""
+        """Send *msg* to every bus on the broker (never blocks: what the socket does not take at once
+        is queued, up to HWM_MSGS frames; without a connection the frame is dropped and counted)."""
         if self._is_shutdown:
             raise CanOperationError(f"{self.channel}: bus is shut down")
+        if self._sock is None or self._broken:
+            self._try_repair()
         with self._send_lock:  # numbers in the order the frames go out (their echoes come back so)
             seq = self._next_seq
             raw = encode_frame(msg, self._id, time.time(), seq, echo_tag(self._echo_key, seq))
@@ -328,31 +471,14 @@ class RideblendBus(BusABC):
             if self._batch_depth:
                 self._batch.append(raw)
                 return
-            self._pub_send(raw)
-
-    def _pub_send(self, raw: bytes | list[bytes]) -> None:
-        """One message to the broker: a transport frame, or a batch of them as one multipart message."""
-        try:
-            if isinstance(raw, list):
-                # pyzmq's send_multipart, by hand: every part but the last with SNDMORE (its version
-                # also type-checks the parts, bytes here, and ORs enum flags in Python per part)
-                pub = self._pub
-                for part in raw[:-1]:
-                    pub.send(part, _NOBLOCK_MORE)
-                pub.send(raw[-1], _NOBLOCK)
-            else:
-                self._pub.send(raw, _NOBLOCK)
-        except zmq.Again:
-            raise CanOperationError(f"{self.channel}: transmit queue full ({HWM_MSGS} frames)") from None
-        except zmq.ZMQError as exc:
-            raise CanOperationError(f"{self.channel}: send failed: {exc}") from exc
+            self._transmit([raw])
 
     def _flush_batch(self) -> None:
         """Send the batched frames (under _send_lock); the batch itself stays open."""
         parts = self._batch
         if parts:
             self._batch = []
-            self._pub_send(parts if len(parts) > 1 else parts[0])
+            self._transmit(parts)
 
     @contextlib.contextmanager
     def batch(self) -> Iterator[RideblendBus]:
@@ -360,7 +486,7 @@ class RideblendBus(BusABC):
         when the outermost block ends: every peer then wakes once for them instead of once per frame.
 
         Each frame is still its own CAN frame on the bus (own sequence number and echo tag, its own
-        broker stamp; the broker forwards them in order, as one message). A send inside the block
+        broker stamp; the broker forwards them in order, in one write to each peer). A send inside the block
         raises what it would raise outside (a frame no CAN bus carries); the transmit itself may
         raise :class:`can.CanOperationError` when the block ends. A probe (flush, shutdown) sends the
         frames batched so far first, so it still comes back only after them.
@@ -380,36 +506,26 @@ class RideblendBus(BusABC):
             if self._pending:
                 return self._pending.popleft(), False
             deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
-            # poll no longer than the silence timeout at a time, so a silent broker is noticed
+            # wait no longer than the silence timeout at a time, so a silent broker is noticed
             # even by a receiver that waits forever
-            silence_ms = self._silence_ns // 1_000_000 + 1
-            ready = False  # the poll below has just said a message is queued
+            silence_s = self._silence_ns * 1e-9
             while True:
-                if ready or self._queued():
-                    ready = False
-                    try:
-                        raw = self._sub.recv(zmq.NOBLOCK)
-                    except zmq.Again:
-                        continue
-                    msg = self._take(raw)[1]
+                if self._queued():
+                    msg = self._take(self._rx.popleft())[1]
                     if msg is not None:
                         return msg, False
                     continue
                 self._check_silence()
                 if deadline is None:
-                    wait_ms = silence_ms
+                    wait_s = silence_s
                 else:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         return None, False
-                    wait_ms = min(silence_ms, int(left * 1000) + 1)  # round up: never return before the timeout
-                try:
-                    events = dict(self._poller.poll(wait_ms))
-                except zmq.ZMQError as exc:
-                    raise CanOperationError(f"{self.channel}: receive failed: {exc}") from exc
-                if self._sub in events:
-                    ready = True
-                elif deadline is not None and time.monotonic() >= deadline:
+                    wait_s = min(silence_s, left)
+                if not self._wait(wait_s) and deadline is not None and time.monotonic() >= deadline:
+                    if self._queued():  # came in at the very end
+                        continue
                     self._check_silence()
                     return None, False
 
@@ -424,19 +540,19 @@ class RideblendBus(BusABC):
             return
         super().shutdown()
         try:
-            # LINGER is 0 (a dead broker must not hang the exit), so drain explicitly first.
+            # what was sent reaches the broker before the socket closes (bounded: a dead broker
+            # must not hang the exit)
             self._round_trip(DEFAULT_FLUSH_TIMEOUT_S)
-        except zmq.ZMQError:
+        except OSError:
             pass
         finally:
             self._close_sockets()
 
     def _close_sockets(self) -> None:
-        for name in ("_pub", "_sub"):
-            sock = getattr(self, name, None)
-            if sock is not None:
-                sock.close(linger=0)
-        self._ctx.term()
+        sock = getattr(self, "_sock", None)
+        if sock is not None:
+            sock.close()
+            self._sock = None
 
     @property
     def state(self) -> BusState:
@@ -446,6 +562,7 @@ class RideblendBus(BusABC):
             return BusState.ERROR
         if self._recv_lock.acquire(blocking=False):  # a receiving thread keeps the time itself
             try:
+                self._ensure_connected()
                 self._pump()
             finally:
                 self._recv_lock.release()
@@ -460,7 +577,7 @@ class RideblendBus(BusABC):
     def _detect_available_configs() -> Sequence[can.typechecking.AutoDetectedConfig]:
         """The default channel, if a broker listens there (a 50 ms TCP probe, nothing sent)."""
         try:
-            with socket.create_connection((DEFAULT_HOST, DEFAULT_PORT + 1), timeout=0.05):
+            with socket.create_connection((DEFAULT_HOST, DEFAULT_PORT), timeout=0.05):
                 pass
         except OSError:
             return []
