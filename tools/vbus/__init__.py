@@ -1,20 +1,19 @@
 """The embedded virtual CAN bus: separate processes share one CAN bus over loopback.
 
-There is no SocketCAN in this kernel, so the team's HIL runs on a ZeroMQ broker instead:
+There is no SocketCAN in this kernel, so the team's HIL runs on a broker instead:
 
 * the **broker** (``rideblend bus`` or :func:`start_broker`, :mod:`rideblend_vbus.broker`) is a
-  ZeroMQ XSUB/XPUB forwarder bound to 127.0.0.1 by default and to loopback only unless
-  ``allow_remote``; it stamps every frame with its own clock as it forwards it (the broker is the
-  wire: every log is in time order), drops frames older than :data:`MAX_FRAME_AGE_S` by their
-  sender's clock, and sends a heartbeat, so buses notice a dead broker;
+  TCP hub bound to 127.0.0.1 by default and to loopback only unless ``allow_remote``; it forwards
+  every frame to every bus, stamps every frame with its own clock as it forwards it (the broker is
+  the wire: every log is in time order), drops frames older than :data:`MAX_FRAME_AGE_S` by their
+  sender's clock after a stall of its own, and sends a heartbeat, so buses notice a dead broker;
 * every **bus** (:class:`RideblendBus`, :mod:`rideblend_vbus.interface`, an ordinary python-can
-  interface) publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame
-  any bus sends reaches every bus, in the broker's one order, like on a real CAN wire; its
-  ``state`` is ERROR while the broker is silent (:data:`DEFAULT_SILENCE_TIMEOUT_S`).
+  interface) holds one TCP connection to the broker, so every frame any bus sends reaches every
+  bus, in the broker's one order, like on a real CAN wire; its ``state`` is ERROR while the broker
+  is silent (:data:`DEFAULT_SILENCE_TIMEOUT_S`), and a lost connection is made again.
 
 Channel string (:mod:`rideblend_vbus.channel`): ``"HOST:PORT"`` (e.g. ``"127.0.0.1:29536"``), or
-``"HOST"`` for the default port. ``PORT`` is the broker's publish side (buses send there, XSUB);
-``PORT + 1`` is its subscribe side (buses receive there, XPUB). Defaults: :data:`DEFAULT_HOST`,
+``"HOST"`` for the default port; ``PORT`` is the broker's TCP port. Defaults: :data:`DEFAULT_HOST`,
 :data:`DEFAULT_PORT`. Any of these work::
 
     can.Bus(interface="rideblend", channel="127.0.0.1:29536")

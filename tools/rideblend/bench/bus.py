@@ -300,6 +300,6 @@ def bus_bench(quick: bool) -> dict[str, Any]:
     # (MAX_FRAME_AGE_S) whenever the senders outrun it, so the bound is off for it
     with Broker(port=0, max_frame_age_s=None) as broker:
         flood = _bench_flood("rideblend", broker.channel, 20_000 if quick else 100_000)
-    result["transport"] = ("rideblend vbus: ZeroMQ XSUB/XPUB on 127.0.0.1, a Python forwarding loop that stamps each "
-                           "frame with the broker's time")
+    result["transport"] = ("rideblend vbus: one TCP connection per bus to a broker on 127.0.0.1, a Python forwarding "
+                           "loop (selectors) that stamps each frame with the broker's time")
     return {"bus": result, "bus_flood": flood, "bus_alternatives": {"python_can_remote": _bench_can_remote(duration_s)}}
