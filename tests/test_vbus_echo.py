@@ -7,6 +7,7 @@ controller (which then counts a foreign sender) and to a recorder's log alike.
 """
 from __future__ import annotations
 
+import collections
 import time
 
 import can
@@ -102,8 +103,8 @@ def test_a_frame_with_our_id_that_we_did_not_send_is_delivered_as_received(broke
 def test_a_lost_echo_does_not_make_a_later_one_look_foreign(broker):
     """White box: the echoes of one sender come back in order, so a gap (echoes lost to a full
     receive queue) is skipped; only numbers after the last echo and already sent, with their own
-    tag, are echoes."""
-    with RideblendBus(broker.channel) as bus:
+    tag, are echoes (a bus with receive_own_messages: only it gets its frames back)."""
+    with RideblendBus(broker.channel, receive_own_messages=True) as bus:
         for k in range(10):
             bus.send(_msg(0x100, bytes([k])))  # numbers 0..9 are out; their echoes wait unread
 
@@ -119,6 +120,18 @@ def test_a_lost_echo_does_not_make_a_later_one_look_foreign(broker):
         assert bus._own_echo(raw(5))
         assert not bus._own_echo(raw(10))  # not sent yet (a guess)
         assert bus._own_echo(raw(9))
+
+
+def test_a_bus_without_receive_own_gets_none_of_its_frames_back_and_takes_none_for_its_own(broker):
+    """Without receive_own_messages the broker sends a bus none of its own frames (it would only wake
+    to drop them), so any frame with its id, a replay with the true tag included, is not its own."""
+    with RideblendBus(broker.channel) as bus, RideblendBus(broker.channel) as other:
+        bus.send(_msg(0x100, b"a"))
+        got = _recv_all(other, 1)
+        assert [bytes(m.data) for m in got] == [b"a"]  # it went out...
+        assert bus._rx == collections.deque() and bus.recv(0.2) is None  # ...and did not come back
+        raw = encode_frame(_msg(0x100), bus._id, time.time(), 0, echo_tag(bus._echo_key, 0))
+        assert not bus._own_echo(raw)
 
 
 def test_a_recorder_logs_the_frames_an_intruder_sends_with_its_id(broker, tmp_path):

@@ -5,6 +5,9 @@ records (:mod:`rideblend_vbus.framing`). A forwarding loop (:meth:`Broker._forwa
 background thread of the process that owns the :class:`Broker` reads every connection and sends
 every record it reads to every connection, the sender's own included (its echo), and in addition
 
+* **echoes** a bus's own CAN frames back to it only if its probes ask for that (a bus that
+  receives its own messages, python-can's ``receive_own_messages``): the others would only wake
+  to drop them. Probes always come back to their sender;
 * **stamps** every CAN frame with its own ``time.time()`` as it forwards it (never earlier than
   the frame before: the stamps are non-decreasing). The broker is the wire: frames pass it one at
   a time, so, as on a real bus that serialises frames, every log is in time order whatever the
@@ -31,7 +34,9 @@ Why TCP and not a message library: on this 2-core machine a hop through ZeroMQ's
 (the previous transport) cost ~4x a plain socket's (round trip through the broker 440 us against
 ~150 us), and a lockstep HIL step is that round trip (README, The bus).
 
-The port binds loopback only unless ``allow_remote``. ``rideblend bus`` runs one in the
+The port binds loopback only unless ``allow_remote``. On a loopback host the broker also listens
+on the channel's abstract Unix socket (:func:`rideblend_vbus.channel.local_address`), where the
+buses on this machine connect; both kinds of connection are one bus to it. ``rideblend bus`` runs one in the
 foreground; :func:`start_broker` starts one in a thread of the calling process.
 """
 from __future__ import annotations
@@ -44,8 +49,8 @@ import socket
 import threading
 import time
 
-from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, check_port, normalise_host
-from .framing import RecordReader, encode_heartbeat, is_kind_frame, pack_records, restamp, time_of
+from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, check_port, local_address, normalise_host
+from .framing import RecordReader, encode_heartbeat, is_kind_frame, pack_records, probe_echo, restamp, time_of
 
 __all__ = ["HEARTBEAT_PERIOD_S", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
 
@@ -77,10 +82,11 @@ class BrokerBindError(OSError):
 class _Conn:
     """One bus's connection: its socket, its reader and what waits to be written to it."""
 
-    __slots__ = ("sock", "reader", "out", "out_bytes", "writing")
+    __slots__ = ("sock", "reader", "out", "out_bytes", "writing", "echo")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
+        self.echo = True  # send its own CAN frames back to it (its probes say otherwise)
         self.reader = RecordReader()
         self.out: list[bytes] = []  # chunks not yet written, oldest first
         self.out_bytes = 0
@@ -107,6 +113,7 @@ class Broker:
         self._clock_s = clock_s
         self._thread: threading.Thread | None = None
         self._listener: socket.socket | None = None
+        self._local: socket.socket | None = None  # the abstract Unix socket, where there is one
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self._error: BaseException | None = None
@@ -144,6 +151,17 @@ class Broker:
                                   f"cannot bind rideblend bus on {self.host} {port_text}: {exc.strerror or exc}") from None
         self._listener.setblocking(False)
         self.port = self._listener.getsockname()[1]
+        name = local_address(self.host, self.port)
+        if name is not None:
+            local = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                local.bind(name)
+                local.listen(64)
+                local.setblocking(False)
+                self._local = local
+            except OSError as exc:  # the TCP port alone still serves every bus
+                local.close()
+                log.info("rideblend bus broker on %s: no local socket (%s); TCP only", self.channel, exc)
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._thread = threading.Thread(target=self._serve, name=f"rideblend-broker-{self.port}", daemon=True)
@@ -157,6 +175,8 @@ class Broker:
         sel = selectors.DefaultSelector()
         try:
             sel.register(self._listener, _EVENT_READ)
+            if self._local is not None:
+                sel.register(self._local, _EVENT_READ)
             sel.register(self._wake_r, _EVENT_READ)
             self._forward(sel, conns)
         except BaseException as exc:  # a bug: the thread ends, and the bus CLI reports the dead broker
@@ -167,13 +187,15 @@ class Broker:
                 conn.sock.close()
             sel.close()
             self._listener.close()
+            if self._local is not None:
+                self._local.close()
             self._wake_r.close()
 
     def _forward(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> None:
         """Forward until woken by :meth:`close`: records from every connection to every connection
         (CAN frames stamped), a heartbeat every HEARTBEAT_PERIOD_S (absolute deadlines on the
         monotonic clock)."""
-        listener, wake = self._listener, self._wake_r
+        listeners, wake = (self._listener, self._local), self._wake_r
         period_ns = round(HEARTBEAT_PERIOD_S * 1e9)
         next_beat_ns = time.monotonic_ns()
         last_stamp = 0.0
@@ -202,8 +224,8 @@ class Broker:
                 sock = key.fileobj
                 if sock is wake:
                     return
-                if sock is listener:
-                    self._accept(sel, conns)
+                if sock in listeners:
+                    self._accept(sel, conns, sock)  # type: ignore[arg-type]
                     continue
                 conn = conns.get(sock.fileno())  # type: ignore[union-attr]
                 if conn is None:
@@ -230,8 +252,13 @@ class Broker:
                     self._drop(sel, conns, conn)
                     continue
                 out = []
+                probes = []  # what goes back to a sender that wants no echo of its frames
                 for raw in records:
-                    if is_kind_frame(raw):
+                    echo = probe_echo(raw)
+                    if echo is not None:
+                        conn.echo = echo
+                        probes.append(raw)
+                    elif is_kind_frame(raw):
                         now_s = clock_s()
                         if bound_ns is not None:
                             t = time.monotonic_ns()
@@ -248,20 +275,25 @@ class Broker:
                 if out:
                     # what one read brought (a bus's batch among it) leaves as one write to each
                     # connection, so each peer wakes once for it
-                    self._broadcast(sel, conns, pack_records(out), len(out))
+                    if conn.echo:
+                        self._broadcast(sel, conns, pack_records(out), len(out))
+                    else:
+                        self._broadcast(sel, conns, pack_records(out), len(out), skip=conn)
+                        if probes:
+                            self._broadcast(sel, conns, pack_records(probes), 0, only=conn)
 
-    def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> None:
-        assert self._listener is not None
+    def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], listener: socket.socket) -> None:
         while True:
             try:
-                sock, _ = self._listener.accept()
+                sock, _ = listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:  # out of descriptors: refuse this one, keep serving the others
                 log.warning("rideblend bus broker on %s: accept failed: %s", self.channel, exc)
                 return
             sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if sock.family != socket.AF_UNIX:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn = _Conn(sock)
             conns[sock.fileno()] = conn
             sel.register(sock, _EVENT_READ)
@@ -273,10 +305,14 @@ class Broker:
             sel.unregister(conn.sock)
         conn.sock.close()
 
-    def _broadcast(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], data: bytes, n_frames: int) -> None:
-        """*data* (stream records, *n_frames* CAN frames among them) to every connection: written now
-        where the connection takes it, queued (up to QUEUE_BYTES) where it does not."""
-        for conn in list(conns.values()):
+    def _broadcast(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], data: bytes, n_frames: int,
+                   skip: _Conn | None = None, only: _Conn | None = None) -> None:
+        """*data* (stream records, *n_frames* CAN frames among them) to every connection but *skip*
+        (to *only* alone, if given): written now where the connection takes it, queued (up to
+        QUEUE_BYTES) where it does not."""
+        for conn in (only,) if only is not None else list(conns.values()):
+            if conn is skip:
+                continue
             if conn.out:
                 if conn.out_bytes + len(data) > QUEUE_BYTES:
                     self._full(n_frames)

@@ -34,7 +34,7 @@ from can import Message
 __all__ = [
     "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "MAX_RECORD_BYTES", "NO_TAG", "DecodedFrame", "RecordReader",
     "decode_frame", "echo_of", "echo_tag", "encode_frame", "encode_heartbeat", "encode_probe", "is_frame_from",
-    "is_kind_frame", "pack_records", "restamp", "time_of",
+    "is_kind_frame", "pack_records", "probe_echo", "restamp", "time_of",
 ]
 
 # Transport header (little-endian): magic, kind, sender id (8 bytes), sequence number, echo tag
@@ -62,6 +62,10 @@ _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
 #: for a malformed-but-delimited frame a test or a tool sends (the receiving bus drops it).
 MAX_RECORD_BYTES = 1024
 _LEN = struct.Struct("<H")
+#: where the flags byte sits (after magic, kind, sender id, sequence number and tag)
+_FLAGS_OFFSET = 26
+#: a probe's flag: "do not send my CAN frames back to me" (a bus that does not receive its own)
+_P_NO_ECHO = 1
 _MAX_ID_EXT = 0x1FFFFFFF
 _MAX_ID_STD = 0x7FF
 
@@ -101,9 +105,18 @@ def encode_frame(msg: Message, sender_id: bytes, sent_time_s: float, seq: int = 
     return _HEADER.pack(_MAGIC, KIND_FRAME, sender_id, seq, tag, flags, dlc, msg.arbitration_id, sent_time_s) + data
 
 
-def encode_probe(sender_id: bytes, nonce: bytes, sent_time_s: float) -> bytes:
-    """A probe (hello / flush marker) from *sender_id* carrying *nonce*."""
-    return _HEADER.pack(_MAGIC, KIND_PROBE, sender_id, 0, NO_TAG, 0, 0, 0, sent_time_s) + nonce
+def encode_probe(sender_id: bytes, nonce: bytes, sent_time_s: float, *, echo: bool = True) -> bytes:
+    """A probe (hello / flush marker) from *sender_id* carrying *nonce*. ``echo=False`` asks the
+    broker not to send this connection's CAN frames back to it (:func:`probe_echo`)."""
+    return _HEADER.pack(_MAGIC, KIND_PROBE, sender_id, 0, NO_TAG, 0 if echo else _P_NO_ECHO, 0, 0, sent_time_s) + nonce
+
+
+def probe_echo(raw: bytes) -> bool | None:
+    """For a probe: whether its sender wants its own CAN frames back (False: it asked the broker
+    not to echo them); None if *raw* is not a probe."""
+    if len(raw) < _HEADER.size or raw[0] != _MAGIC or raw[1] != KIND_PROBE:
+        return None
+    return not raw[_FLAGS_OFFSET] & _P_NO_ECHO
 
 
 def encode_heartbeat(broker_id: bytes, sent_time_s: float) -> bytes:

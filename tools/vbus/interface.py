@@ -15,7 +15,9 @@ the broker. While the broker is silent (no heartbeat, no frame) for longer than 
 broker is heard again on the same channel (ZeroMQ reconnects by itself) it is ACTIVE again. The
 frames themselves are encoded by :mod:`rideblend_vbus.framing`.
 
-**Own echoes.** Every frame a bus sends comes back to it through the broker. The sender id in
+**Own echoes.** A bus with ``receive_own_messages`` gets every frame it sends back through the
+broker; one without asks the broker (in its probes) not to send them back, so it never wakes
+just to drop them, and then every frame with its id is one it did not send. The sender id in
 the header is only a claim (any node can read it off the wire and send with it), so a bus takes
 a frame with its id for its own echo only if its sequence number is one it sent and has not yet
 seen back, and its echo tag is that number's keyed hash under the bus's secret key
@@ -44,7 +46,8 @@ import can
 from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
 from can.bus import CanProtocol
 
-from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, parse_channel
+from .channel import (DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, local_address,
+                      parse_channel)
 from .framing import (KIND_FRAME, KIND_PROBE, DecodedFrame, RecordReader, decode_frame, echo_of, echo_tag, encode_frame,
                       encode_probe, is_frame_from, pack_records, time_of)
 
@@ -157,6 +160,8 @@ class RideblendBus(BusABC):
         if fd:
             self._can_protocol = CanProtocol.CAN_FD
         self._addr = (host, port)
+        #: how the bus reaches the broker: "unix" (its local socket, same machine) or "tcp"
+        self.transport = "tcp"
         self._sock: socket.socket | None = None
         self._reader = RecordReader()
         self._rx: collections.deque[bytes] = collections.deque()  # transport frames read, not yet taken
@@ -188,10 +193,23 @@ class RideblendBus(BusABC):
     # -- the connection
 
     def _connect(self, timeout_s: float) -> socket.socket:
-        """A new connection to the broker (non-blocking, no Nagle delay); raises OSError."""
+        """A new connection to the broker (non-blocking): its local socket where it has one, else
+        TCP (no Nagle delay); raises OSError. :attr:`transport` says which."""
+        name = local_address(*self._addr)
+        if name is not None:
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                sock.connect(name)  # an abstract name: refused at once when no broker holds it
+            except OSError:
+                sock.close()
+            else:
+                sock.setblocking(False)
+                self.transport = "unix"
+                return sock
         sock = socket.create_connection(self._addr, timeout=max(1e-3, timeout_s))
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.setblocking(False)
+        self.transport = "tcp"
         return sock
 
     def _lost(self) -> None:
@@ -224,6 +242,8 @@ class RideblendBus(BusABC):
             return False
         with self._send_lock:
             self._sock = sock
+            # first on the new connection, before any frame: whether the broker echoes ours
+            self._transmit([encode_probe(self._id, os.urandom(8), time.time(), echo=self._receive_own)])
         log.info("%s: connected to the broker again", self.channel)
         return True
 
@@ -339,7 +359,7 @@ class RideblendBus(BusABC):
         Frames from other senders seen meanwhile are kept for recv().
         """
         nonce = os.urandom(8)
-        probe = encode_probe(self._id, nonce, time.time())
+        probe = encode_probe(self._id, nonce, time.time(), echo=self._receive_own)
         deadline = time.monotonic() + timeout_s
         next_probe = time.monotonic()
         with self._recv_lock:
@@ -380,7 +400,11 @@ class RideblendBus(BusABC):
     def _own_echo(self, raw: bytes) -> bool:
         """True if *raw* (a frame that claims our id) is one we sent and have not seen back yet:
         its sequence number is after the last echo and before the next one we send, its tag is
-        that number's (module docstring). Earlier numbers are lost echoes, never asked for again."""
+        that number's (module docstring). Earlier numbers are lost echoes, never asked for again.
+        Without receive_own_messages the broker sends none back: a frame with our id is never ours
+        (a replay of one we sent, with its true tag, included)."""
+        if not self._receive_own:
+            return False
         seq, tag = echo_of(raw)
         if self._echoed_seq < seq < self._next_seq and tag == echo_tag(self._echo_key, seq):
             self._echoed_seq = seq
