@@ -40,6 +40,20 @@ def _wait_state(bus: RideblendBus, state: BusState, timeout_s: float) -> float:
     raise AssertionError(f"bus state never became {state.name} within {timeout_s} s (is {bus.state.name})")
 
 
+def _wait_stopped(pid: int, timeout_s: float) -> None:
+    """Until every thread of *pid* is in the stopped state (``T`` in /proc); fails after *timeout_s*."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        states = []
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                states.append(fh.read().rsplit(")", 1)[1].split()[0])
+        if states and all(st == "T" for st in states):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"process {pid} not stopped within {timeout_s} s (thread states {states})")
+
+
 # ------------------------------------------------------------------ unit
 
 
@@ -227,6 +241,9 @@ def test_frames_held_by_a_stopped_broker_are_dropped_not_restamped_fresh():
     with BrokerProcess(port=0) as b, RideblendBus(b.channel) as x, RideblendBus(b.channel) as y:
         os.kill(b._proc.pid, signal.SIGSTOP)
         try:
+            # the signal takes effect when the broker is next scheduled: a frame sent before that is
+            # forwarded at once (on the wire in time, not held), so wait until every thread is stopped
+            _wait_stopped(b._proc.pid, REPORT_WITHIN_S)
             for k in range(5):
                 x.send(can.Message(arbitration_id=0x0B0, data=bytes([k]), is_extended_id=False))
             time.sleep(2.0)  # the review's stop
@@ -294,3 +311,33 @@ def test_flood_bench_carries_far_more_than_a_hil_run_in_bus_time_order():
         res = _bench_flood("rideblend", b.channel, 10_000)
     assert res["frames_lost"] == 0 and res["out_of_order_stamps"] == 0
     assert res["frames_per_s"] > 10_000
+
+
+def test_a_peer_whose_stream_loses_its_framing_is_cut_off_and_the_bus_goes_on():
+    """A record length no bus sends (0, or beyond MAX_RECORD_BYTES) means the stream lost its framing:
+    the broker closes that connection and counts it; the other buses keep their traffic, and a
+    malformed but well-delimited record still reaches them, to be counted there as malformed."""
+    from rideblend_vbus.framing import MAX_RECORD_BYTES
+
+    with start_broker(port=0) as b, RideblendBus(b.channel) as tx, RideblendBus(b.channel) as rx:
+        with RawPeer(b.host, b.port) as bad:
+            bad.send(b"\xb2not a frame")  # delimited, malformed: forwarded, dropped by each bus
+            deadline = time.monotonic() + REPORT_WITHIN_S
+            while rx._bad_frames == 0 and time.monotonic() < deadline:
+                rx.recv(0.01)
+            assert rx._bad_frames == 1
+            bad.send_bytes((MAX_RECORD_BYTES + 1).to_bytes(2, "little") + bytes(16))
+            deadline = time.monotonic() + REPORT_WITHIN_S
+            while b.connections_closed_malformed == 0 and time.monotonic() < deadline:
+                rx.recv(0.01)
+            assert b.connections_closed_malformed == 1
+            # the broker's end is closed: what the peer reads ends in EOF (b"") within the wait
+            bad.sock.settimeout(REPORT_WITHIN_S)
+            while bad.sock.recv(1 << 16):
+                pass
+        tx.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        deadline = time.monotonic() + REPORT_WITHIN_S
+        got = None
+        while got is None and time.monotonic() < deadline:
+            got = rx.recv(0.05)
+        assert got is not None and got.arbitration_id == 0x123

@@ -210,6 +210,8 @@ class Broker:
         t_prev = time.monotonic_ns()
         while True:
             now_ns = time.monotonic_ns()
+            if bound_ns is not None and now_ns - t_prev > bound_ns:
+                stale_before_s = clock_s() - max_age  # stopped outside the wait (between two turns)
             if now_ns >= next_beat_ns:
                 self._broadcast(sel, conns, pack_records([encode_heartbeat(self._id, max(clock_s(), last_stamp))]), 0)
                 # a deadline already past (the process was stopped) is skipped, not caught up
@@ -281,6 +283,7 @@ class Broker:
                         self._broadcast(sel, conns, pack_records(out), len(out), skip=conn)
                         if probes:
                             self._broadcast(sel, conns, pack_records(probes), 0, only=conn)
+            t_prev = time.monotonic_ns()  # the turn's end: a stop before the next turn is seen there
 
     def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], listener: socket.socket) -> None:
         while True:
