@@ -126,6 +126,18 @@ def test_counter_track_wrap_rule():
     for t, c in ((0.0, 3), (1.0, 4)):
         no_time.add(t, c)
     assert no_time.lost == 0
+    # the same counter after exactly k wraps (a broker down for 608 cycles, seen in a restart test)
+    # is a gap of 16 k - 1 frames, not a repeat; a same counter within a wrap is a repeat
+    same = CounterTrack(cycle_s=0.002)
+    same.add(0.0, 4)
+    same.add(0.002 * 608, 4)
+    same.add(0.002 * 608 + 0.0001, 4)
+    assert (same.lost, same.repeated, same.gaps[0][2]) == (607, 1, 607)
+    edge = CounterTrack(cycle_s=1.0)
+    edge.add(0.0, 4)
+    edge.add(16 - 2, 4)  # a wrap, 2 cycles early: still a wrap
+    edge.add(16 - 2 + 13.9, 4)  # 13.9 cycles later: a repeat (a stall), as a counter +0 within a wrap
+    assert (edge.lost, edge.repeated) == (15, 1)
 
 
 def test_latency_pairing_does_not_depend_on_log_order(tmp_path):

@@ -38,7 +38,8 @@ class CounterTrack:
     """One E2E source's alive-counter sequence in a log: frames, frames lost, repeats, gaps.
 
     Between two consecutive good frames the counter step d (1..15) says d - 1 frames are
-    missing, modulo :data:`rideblend_dbc.e2e.COUNTER_MODULO`. When the time between them is longer
+    missing, modulo :data:`rideblend_dbc.e2e.COUNTER_MODULO`; the same counter again is a repeat,
+    or, a wrap's time or more later, a step of 16 (15 missing and the wraps the time says). When the time between them is longer
     than a counter wrap (16 cycles), the time says how many wraps went by as well: the missing count
     is the one ≡ d - 1 (mod 16) that fits the gap's length in cycles, taking frames as late, never
     early (a paced sender wakes late), beyond :data:`GAP_EARLY_TOLERANCE_CYCLES`. ``cycle_s`` is the frame's
@@ -70,8 +71,12 @@ class CounterTrack:
         self._prev = (t, counter)
         d = e2e.counter_delta(c0, counter)
         if d == 0:
-            self.repeated += 1
-            return
+            # the same counter again: a repeat, unless a wrap's time or more has passed (a gap of
+            # 16k frames leaves the counter where it was; a constant signal then repeats the payload too)
+            if self.cycle_s is None or (t - t0) / self.cycle_s < e2e.COUNTER_MODULO - GAP_EARLY_TOLERANCE_CYCLES:
+                self.repeated += 1
+                return
+            d = e2e.COUNTER_MODULO
         missing = inferred = 0
         if self.cycle_s is not None:
             # cycles the gap spans beyond what the counter step explains; longer than a wrap: the
