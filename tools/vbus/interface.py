@@ -362,12 +362,18 @@ class RideblendBus(BusABC):
         probe = encode_probe(self._id, nonce, time.time(), echo=self._receive_own)
         deadline = time.monotonic() + timeout_s
         next_probe = time.monotonic()
+        queued = self._tx_bytes
         with self._recv_lock:
             while True:
                 now = time.monotonic()
+                if self._tx_bytes < queued:
+                    # the broker is taking what we queued (a flood's backlog): time runs from its last progress
+                    deadline = max(deadline, now + timeout_s)
+                queued = self._tx_bytes
                 if now >= deadline:
                     return False
-                if now >= next_probe:
+                # a new probe only when the last one has left (behind a backlog it is still queued)
+                if now >= next_probe and not self._tx:
                     self._ensure_connected()
                     with self._send_lock:
                         self._flush_batch()  # the frames sent so far go before the probe
@@ -554,7 +560,8 @@ class RideblendBus(BusABC):
                     return None, False
 
     def flush_tx_buffer(self, timeout: float = DEFAULT_FLUSH_TIMEOUT_S) -> None:
-        """Wait until every frame sent so far has passed the broker (bounded by *timeout* [s])."""
+        """Wait until every frame sent so far has passed the broker (*timeout* [s] without progress:
+        while a backlog of ours is still being taken by the broker, the wait goes on)."""
         if not self._round_trip(timeout):
             log.warning("%s: flush: broker did not answer within %.3f s", self.channel, timeout)
 
@@ -564,8 +571,8 @@ class RideblendBus(BusABC):
             return
         super().shutdown()
         try:
-            # what was sent reaches the broker before the socket closes (bounded: a dead broker
-            # must not hang the exit)
+            # what was sent reaches the broker before the socket closes (bounded: a dead or stopped
+            # broker must not hang the exit; one still taking our backlog is waited for)
             self._round_trip(DEFAULT_FLUSH_TIMEOUT_S)
         except OSError:
             pass
