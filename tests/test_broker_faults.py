@@ -341,3 +341,37 @@ def test_a_peer_whose_stream_loses_its_framing_is_cut_off_and_the_bus_goes_on():
         while got is None and time.monotonic() < deadline:
             got = rx.recv(0.05)
         assert got is not None and got.arbitration_id == 0x123
+
+
+@pytest.mark.hil
+def test_shutdown_waits_for_a_backlog_the_broker_is_still_taking():
+    """A sender that outruns the broker keeps a backlog in the bus (what the socket would not take);
+    shutdown must not close over it: it waits while the broker is still taking it (0.5 s from its
+    last progress). Made here by stopping the broker (its stale-frame bound off) while the sender
+    sends, and letting it go just before the shutdown: ~100 000 frames then take ~1.2 s to pass,
+    more than the old fixed 0.5 s round trip allowed (it lost the tail)."""
+    with BrokerProcess(port=0, extra_args=("--max-frame-age-ms", "0")) as b, RideblendBus(b.channel) as rx:
+        tx = RideblendBus(b.channel)
+        os.kill(b._proc.pid, signal.SIGSTOP)
+        try:
+            _wait_stopped(b._proc.pid, REPORT_WITHIN_S)
+            n = 0
+            while n < 100_000:
+                tx.send(can.Message(arbitration_id=0x123, data=n.to_bytes(4, "little"), is_extended_id=False))
+                n += 1
+            assert tx._tx_bytes > 0  # a backlog in the bus itself, beyond what the socket holds
+        finally:
+            os.kill(b._proc.pid, signal.SIGCONT)
+        tx.shutdown()
+        assert tx.frames_dropped_disconnected == 0
+        got = 0
+        last = -1
+        while got < n:
+            m = rx.recv(2.0)
+            if m is None:
+                break
+            seq = int.from_bytes(m.data, "little")
+            assert seq == last + 1  # in order, none missing in between
+            last = seq
+            got += 1
+        assert got == n

@@ -25,8 +25,8 @@ class BrokerProcess:
     """``rideblend bus`` in a subprocess (for HIL runs that want the broker apart)."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 start_timeout_s: float = 10.0) -> None:
-        cmd = [sys.executable, "-m", "rideblend.bus", "--host", host, "--port", str(port)]
+                 start_timeout_s: float = 10.0, extra_args: tuple[str, ...] = ()) -> None:
+        cmd = [sys.executable, "-m", "rideblend.bus", "--host", host, "--port", str(port), *extra_args]
         if allow_remote:
             cmd.append("--allow-remote")
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
