@@ -30,7 +30,7 @@ every record it reads to every connection, the sender's own included (its echo),
 * closes a connection whose stream lost its framing (a record length no bus sends), counted in
   :attr:`Broker.connections_closed_malformed`.
 
-Why TCP and not a message library: on this 2-core machine a hop through ZeroMQ's I/O threads
+Why plain sockets and not a message library: on this 2-core machine a hop through ZeroMQ's I/O threads
 (the previous transport) cost ~4x a plain socket's (round trip through the broker 440 us against
 ~150 us), and a lockstep HIL step is that round trip (README, The bus).
 

@@ -1,19 +1,23 @@
 """The python-can interface ``rideblend``: :class:`RideblendBus`, one bus on the loopback broker.
 
-Every bus publishes on the broker's XSUB port and subscribes on its XPUB port, so every frame any
-bus sends reaches every bus, in the order the broker forwarded them (and stamped with the broker's
-time), like on a real CAN wire. python-can finds the class through the ``can.interface`` entry
-point ``rideblend``::
+Every bus holds one connection to the broker (its abstract Unix socket on this machine, else its
+TCP port), so every frame any bus sends reaches every bus, in the order the broker forwarded them
+(and stamped with the broker's time), like on a real CAN wire. python-can finds the class through
+the ``can.interface`` entry point ``rideblend``::
 
     can.Bus(interface="rideblend", channel="127.0.0.1:29536")
 
 A new bus sends probes until one of them comes back through the broker (the hello), so a bus that
 opened without error is attached in both directions; :meth:`RideblendBus.flush_tx_buffer` and
 :meth:`RideblendBus.shutdown` make the same round trip, so the frames sent before it have cleared
-the broker. While the broker is silent (no heartbeat, no frame) for longer than the bus's
-``silence_timeout`` the bus logs one warning and its :attr:`RideblendBus.state` is ERROR; when a
-broker is heard again on the same channel (ZeroMQ reconnects by itself) it is ACTIVE again. The
-frames themselves are encoded by :mod:`rideblend_vbus.framing`.
+the broker (what the socket did not take at once is queued in the bus, and waited for while the
+broker is still taking it). While the broker is silent (no heartbeat, no frame) for longer than
+the bus's ``silence_timeout`` the bus logs one warning and its :attr:`RideblendBus.state` is ERROR;
+a lost connection is made again (every :data:`RECONNECT_PERIOD_S` while the bus is used: a
+receive, a send, or a look at ``state``), and once a broker on the same channel is heard the bus is
+ACTIVE again. Frames sent while there is no connection are dropped and counted
+(:attr:`RideblendBus.frames_dropped_disconnected`), as a CAN controller off the bus sends nothing.
+The frames themselves are encoded by :mod:`rideblend_vbus.framing`.
 
 **Own echoes.** A bus with ``receive_own_messages`` gets every frame it sends back through the
 broker; one without asks the broker (in its probes) not to send them back, so it never wakes
