@@ -359,7 +359,7 @@ def test_shutdown_waits_for_a_backlog_the_broker_is_still_taking():
             while n < 100_000:
                 tx.send(can.Message(arbitration_id=0x123, data=n.to_bytes(4, "little"), is_extended_id=False))
                 n += 1
-            assert tx._tx_bytes > 0  # a backlog in the bus itself, beyond what the socket holds
+            assert len(tx._tx) > 0  # a backlog in the bus itself, beyond what the socket holds
         finally:
             os.kill(b._proc.pid, signal.SIGCONT)
         tx.shutdown()

@@ -480,3 +480,25 @@ def test_same_send_receive_on_socketcan_vcan0():
             a.send(m)
         got = [b.recv(1.0) for _ in sent]
     assert all(g is not None and _same_frame(g, m) for g, m in zip(got, sent))
+
+
+def test_a_broker_whose_local_socket_name_is_held_refuses_to_start():
+    """Buses on this machine try the broker's abstract Unix socket first, and nothing guards an
+    abstract name: held by another process, it would take them, so the broker does not start."""
+    from rideblend_vbus.channel import local_address
+
+    with Broker(port=0) as b:
+        port = b.port
+        assert local_address(b.host, port) is not None
+        with RideblendBus(b.channel) as bus:
+            assert bus.transport == "unix"  # a bus on this machine takes the local socket
+    squat = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        squat.bind(local_address("127.0.0.1", port))
+        squat.listen(1)
+        with pytest.raises(BrokerBindError, match="local socket"):
+            Broker(port=port).start()
+    finally:
+        squat.close()
+    with Broker(port=port) as again:  # the TCP port was released by the refusal
+        assert again.port == port

@@ -62,6 +62,11 @@ HEARTBEAT_PERIOD_S = 0.2
 #: Bytes read from one connection per wake-up at most, so one flooding sender cannot starve the
 #: others or the heartbeat (the selector is level-triggered: the rest is read on the next turn).
 _READ_BYTES = 1 << 16
+#: Bytes of a reader's backlog written per send at most.
+_WRITE_BYTES = 1 << 18
+#: How long the broker stops accepting after an accept failed for want of resources (descriptors,
+#: memory): the listener stays readable, and accepting again at once would be a busy loop.
+_ACCEPT_PAUSE_S = 0.5
 #: Oldest sender time [s] a frame may have when the broker forwards it: 100 ms, the longest
 #: receive timeout any node on the bus has (the controller's and the inverters' request, IMU and
 #: status timeouts are 10..100 ms): a frame older than that is one every receiver would already
@@ -82,14 +87,13 @@ class BrokerBindError(OSError):
 class _Conn:
     """One bus's connection: its socket, its reader and what waits to be written to it."""
 
-    __slots__ = ("sock", "reader", "out", "out_bytes", "writing", "echo")
+    __slots__ = ("sock", "reader", "out", "writing", "echo")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.echo = True  # send its own CAN frames back to it (its probes say otherwise)
         self.reader = RecordReader()
-        self.out: list[bytes] = []  # chunks not yet written, oldest first
-        self.out_bytes = 0
+        self.out = bytearray()  # bytes not yet written, oldest first (one buffer: linear to drain)
         self.writing = False  # registered for EVENT_WRITE
 
 
@@ -128,6 +132,7 @@ class Broker:
         self.connections_closed_malformed = 0
         self._last_stale_log_s = -1e9
         self._last_full_log_s = -1e9
+        self._last_accept_log_s = -1e9
 
     @property
     def channel(self) -> str:
@@ -151,6 +156,7 @@ class Broker:
                                   f"cannot bind rideblend bus on {self.host} {port_text}: {exc.strerror or exc}") from None
         self._listener.setblocking(False)
         self.port = self._listener.getsockname()[1]
+        self._local = None
         name = local_address(self.host, self.port)
         if name is not None:
             local = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -159,9 +165,15 @@ class Broker:
                 local.listen(64)
                 local.setblocking(False)
                 self._local = local
-            except OSError as exc:  # the TCP port alone still serves every bus
+            except OSError as exc:
+                # buses on this machine try this name first: held by another process, it would take
+                # them (no permissions guard an abstract name), so refuse to start rather than serve TCP only
                 local.close()
-                log.info("rideblend bus broker on %s: no local socket (%s); TCP only", self.channel, exc)
+                self._listener.close()
+                self._listener = None
+                raise BrokerBindError(exc.errno or errno.EADDRINUSE,
+                                      f"cannot bind rideblend bus on {self.host} {self.port}: its local socket "
+                                      f"{name[1:]!r} is held by another process ({exc.strerror or exc})") from None
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._thread = threading.Thread(target=self._serve, name=f"rideblend-broker-{self.port}", daemon=True)
@@ -208,6 +220,7 @@ class Broker:
         # a logger loses nothing.
         stale_before_s = float("-inf")
         t_prev = time.monotonic_ns()
+        paused_until_ns = 0  # accepting paused until then (out of descriptors)
         while True:
             now_ns = time.monotonic_ns()
             if bound_ns is not None and now_ns - t_prev > bound_ns:
@@ -216,18 +229,30 @@ class Broker:
                 self._broadcast(sel, conns, pack_records([encode_heartbeat(self._id, max(clock_s(), last_stamp))]), 0)
                 # a deadline already past (the process was stopped) is skipped, not caught up
                 next_beat_ns += period_ns * max(1, (now_ns - next_beat_ns) // period_ns + 1)
+            if paused_until_ns and now_ns >= paused_until_ns:
+                paused_until_ns = 0
+                for listener in listeners:
+                    if listener is not None:
+                        sel.register(listener, _EVENT_READ)
             wait_s = max(0, next_beat_ns - now_ns) * 1e-9
             events = sel.select(wait_s)
             t_woke = time.monotonic_ns()
-            if bound_ns is not None and t_woke - now_ns > (next_beat_ns - now_ns) + 1_000_000 + bound_ns:
-                stale_before_s = clock_s() - max_age  # stopped inside the wait
+            # a wait longer than the bound may have been a stop (an idle wait can be 200 ms): marking it
+            # drops only frames already older than the bound by their sender time, which no sender
+            # can have handed to a broker that was really waiting for them
+            if bound_ns is not None and t_woke - now_ns > bound_ns:
+                stale_before_s = clock_s() - max_age
             t_prev = t_woke
             for key, mask in events:
                 sock = key.fileobj
                 if sock is wake:
                     return
                 if sock in listeners:
-                    self._accept(sel, conns, sock)  # type: ignore[arg-type]
+                    if not self._accept(sel, conns, sock) and not paused_until_ns:  # type: ignore[arg-type]
+                        paused_until_ns = time.monotonic_ns() + round(_ACCEPT_PAUSE_S * 1e9)
+                        for listener in listeners:
+                            if listener is not None:
+                                sel.unregister(listener)
                     continue
                 conn = conns.get(sock.fileno())  # type: ignore[union-attr]
                 if conn is None:
@@ -285,15 +310,20 @@ class Broker:
                             self._broadcast(sel, conns, pack_records(probes), 0, only=conn)
             t_prev = time.monotonic_ns()  # the turn's end: a stop before the next turn is seen there
 
-    def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], listener: socket.socket) -> None:
+    def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], listener: socket.socket) -> bool:
+        """Accept what is waiting; False if an accept failed for want of resources (pause accepting)."""
         while True:
             try:
                 sock, _ = listener.accept()
             except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:  # out of descriptors: refuse this one, keep serving the others
-                log.warning("rideblend bus broker on %s: accept failed: %s", self.channel, exc)
-                return
+                return True
+            except OSError as exc:  # out of descriptors: refuse for a while, keep serving the others
+                now = time.monotonic()
+                if now - self._last_accept_log_s > 1.0:  # rate-limited
+                    self._last_accept_log_s = now
+                    log.warning("rideblend bus broker on %s: accept failed (%s): not accepting for %.1f s",
+                                self.channel, exc, _ACCEPT_PAUSE_S)
+                return False
             sock.setblocking(False)
             if sock.family != socket.AF_UNIX:
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -317,11 +347,10 @@ class Broker:
             if conn is skip:
                 continue
             if conn.out:
-                if conn.out_bytes + len(data) > QUEUE_BYTES:
+                if len(conn.out) + len(data) > QUEUE_BYTES:
                     self._full(n_frames)
                     continue
-                conn.out.append(data)
-                conn.out_bytes += len(data)
+                conn.out += data
                 continue
             try:
                 sent = conn.sock.send(data)
@@ -331,29 +360,26 @@ class Broker:
                 self._drop(sel, conns, conn)
                 continue
             if sent < len(data):
-                rest = data[sent:]
-                conn.out.append(rest)
-                conn.out_bytes = len(rest)
+                conn.out += data[sent:]
                 conn.writing = True
                 sel.modify(conn.sock, _EVENT_RW)
 
     def _write(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], conn: _Conn) -> bool:
-        """Write what is queued for *conn*; False if the connection is gone."""
-        while conn.out:
-            chunk = conn.out[0]
+        """Write what is queued for *conn* (in big writes); False if the connection is gone."""
+        buf = conn.out
+        while buf:
             try:
-                sent = conn.sock.send(chunk)
+                with memoryview(buf) as view:
+                    sent = conn.sock.send(view[:_WRITE_BYTES])
             except BlockingIOError:
                 return True
             except _GONE:
                 self._drop(sel, conns, conn)
                 return False
-            conn.out_bytes -= sent
-            if sent < len(chunk):
-                conn.out[0] = chunk[sent:]
-                return True
-            del conn.out[0]
-        if conn.writing:
+            del buf[:sent]
+            if sent < _WRITE_BYTES:
+                break  # the socket took what it could
+        if not buf and conn.writing:
             conn.writing = False
             sel.modify(conn.sock, _EVENT_READ)
         return True

@@ -81,6 +81,8 @@ RECONNECT_PERIOD_S = 0.1
 _RECONNECT_TIMEOUT_S = 0.05
 #: Bytes taken off the socket per read.
 _READ_BYTES = 1 << 16
+#: Bytes of a backlog written per send at most.
+_WRITE_BYTES = 1 << 18
 #: What a socket raises when the connection is gone.
 _GONE = (ConnectionError, OSError)
 
@@ -143,7 +145,7 @@ class RideblendBus(BusABC):
         self._bus_timestamps = timestamps == "bus"
         host, port = parse_channel(channel, allow_remote=allow_remote)
         self.channel = channel_string(host, port)
-        self.channel_info = f"rideblend bus {self.channel} (TCP)"
+        self.channel_info = f"rideblend bus {self.channel}"
         self._receive_own = bool(receive_own_messages)
         self._id = os.urandom(8)
         self._echo_key = os.urandom(16)  # secret: the echo tags of our frames (module docstring)
@@ -167,10 +169,12 @@ class RideblendBus(BusABC):
         #: how the bus reaches the broker: "unix" (its local socket, same machine) or "tcp"
         self.transport = "tcp"
         self._sock: socket.socket | None = None
+        self._poll: Any = None
+        self._polling_out = False
+        self._connected_ns = 0
         self._reader = RecordReader()
         self._rx: collections.deque[bytes] = collections.deque()  # transport frames read, not yet taken
-        self._tx: list[bytes] = []  # stream bytes the socket did not take yet (under _send_lock)
-        self._tx_bytes = 0
+        self._tx = bytearray()  # stream bytes the socket did not take yet (under _send_lock)
         self._broken = False  # a send found the connection gone (repaired under _recv_lock)
         self._next_connect_ns = 0
         #: frames sent while the bus had no connection to the broker (dropped, as off the bus)
@@ -178,9 +182,9 @@ class RideblendBus(BusABC):
         self._last_drop_log_s = -1e9
         try:
             try:
-                self._sock = self._connect(connect_timeout)
+                self._set_sock(self._connect(connect_timeout))
             except OSError:
-                self._sock = None
+                self._set_sock(None)
             if self._sock is None or not self._round_trip(connect_timeout):
                 raise CanInitializationError(
                     f"no rideblend bus at {self.channel} — start one with `rideblend bus"
@@ -192,16 +196,16 @@ class RideblendBus(BusABC):
             raise
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
-    # -- probes: hello on connect, flush marker before shutdown
-
     # -- the connection
 
     def _connect(self, timeout_s: float) -> socket.socket:
         """A new connection to the broker (non-blocking): its local socket where it has one, else
         TCP (no Nagle delay); raises OSError. :attr:`transport` says which."""
+        timeout_s = max(1e-3, timeout_s)
         name = local_address(*self._addr)
         if name is not None:
             sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.settimeout(timeout_s)  # a full listen backlog (a stopped broker) must not block us
             try:
                 sock.connect(name)  # an abstract name: refused at once when no broker holds it
             except OSError:
@@ -210,23 +214,51 @@ class RideblendBus(BusABC):
                 sock.setblocking(False)
                 self.transport = "unix"
                 return sock
-        sock = socket.create_connection(self._addr, timeout=max(1e-3, timeout_s))
+        sock = socket.create_connection(self._addr, timeout=timeout_s)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.setblocking(False)
         self.transport = "tcp"
         return sock
 
+    def _set_sock(self, sock: socket.socket | None) -> None:
+        """(Under _send_lock.) The connection in use, and the poll object that waits on it."""
+        self._sock = sock
+        self._poll = None
+        if sock is not None:
+            self._poll = select.poll()  # poll, not select: any descriptor number (select stops at 1024)
+            self._poll.register(sock, select.POLLIN)
+            self._polling_out = False
+            self._connected_ns = time.monotonic_ns()
+
     def _lost(self) -> None:
-        """The connection is gone (under _recv_lock): close it; the next use makes a new one."""
+        """The connection is gone (under _recv_lock): close it; the next use makes a new one.
+        Frames still queued in the bus for it are dropped and counted."""
         with self._send_lock:
             if self._sock is not None:
                 self._sock.close()
-            self._sock = None
-            self._tx = []
-            self._tx_bytes = 0
+            if self._tx:
+                self._drop_count(self._tx_frames_estimate())
+            self._set_sock(None)
+            self._tx = bytearray()
             self._broken = False
         self._reader = RecordReader()
-        self._next_connect_ns = 0
+        # at once if the connection had lived a while; else at the usual period (a peer that
+        # accepts and closes at once must not make this a loop)
+        if time.monotonic_ns() - self._connected_ns > round(RECONNECT_PERIOD_S * 1e9):
+            self._next_connect_ns = 0
+
+    def _tx_frames_estimate(self) -> int:
+        """Frames in the unsent queue, estimated at 50 bytes each (a classic frame's record; the
+        queue may begin inside a record, after a partial write), at least one if it is not empty."""
+        return max(len(self._tx) // 50, 1 if self._tx else 0)
+
+    def _drop_count(self, n: int) -> None:
+        self.frames_dropped_disconnected += n
+        now = time.monotonic()
+        if now - self._last_drop_log_s > 1.0:  # rate-limited: a sender at 500 Hz must not flood the log
+            self._last_drop_log_s = now
+            log.warning("%s: no connection to the broker: frames dropped (%d so far)", self.channel,
+                        self.frames_dropped_disconnected)
 
     def _ensure_connected(self) -> bool:
         """(Under _recv_lock.) True if connected; tries again at most every RECONNECT_PERIOD_S."""
@@ -245,7 +277,7 @@ class RideblendBus(BusABC):
         except OSError:
             return False
         with self._send_lock:
-            self._sock = sock
+            self._set_sock(sock)
             # first on the new connection, before any frame: whether the broker echoes ours
             self._transmit([encode_probe(self._id, os.urandom(8), time.time(), echo=self._receive_own)])
         log.info("%s: connected to the broker again", self.channel)
@@ -286,18 +318,22 @@ class RideblendBus(BusABC):
             until_next_s = (self._next_connect_ns - time.monotonic_ns()) * 1e-9
             time.sleep(max(0.0, min(wait_s, until_next_s if until_next_s > 0 else RECONNECT_PERIOD_S)))
             return False
-        sock = self._sock
-        assert sock is not None
+        poller = self._poll
+        assert poller is not None and self._sock is not None
         writing = bool(self._tx)
+        if writing != self._polling_out:
+            poller.modify(self._sock, select.POLLIN | (select.POLLOUT if writing else 0))
+            self._polling_out = writing
         try:
-            readable, writable, _ = select.select([sock], [sock] if writing else [], [], max(0.0, wait_s))
+            events = poller.poll(max(0, int(wait_s * 1000 + 0.999)))  # ms, rounded up: never early
         except (OSError, ValueError):
             self._lost()
             return False
-        if writable:
+        mask = events[0][1] if events else 0
+        if mask & select.POLLOUT:
             with self._send_lock:
                 self._flush_tx()
-        return bool(readable)
+        return bool(mask & (select.POLLIN | select.POLLHUP | select.POLLERR))
 
     def _queued(self) -> bool:
         """(Under _recv_lock.) True if a transport frame from the broker is here to take."""
@@ -307,51 +343,45 @@ class RideblendBus(BusABC):
 
     def _transmit(self, raws: list[bytes]) -> None:
         """(Under _send_lock.) Transport frames to the broker, in one write where the socket takes it."""
-        if self._sock is None or self._broken:
-            self.frames_dropped_disconnected += len(raws)
-            now = time.monotonic()
-            if now - self._last_drop_log_s > 1.0:  # rate-limited: a sender at 500 Hz must not flood the log
-                self._last_drop_log_s = now
-                log.warning("%s: no connection to the broker: frames dropped (%d so far)", self.channel,
-                            self.frames_dropped_disconnected)
+        sock = self._sock
+        if sock is None or self._broken:
+            self._drop_count(len(raws))
             return
         data = pack_records(raws)
         if self._tx:
-            if self._tx_bytes + len(data) > QUEUE_BYTES:
+            if len(self._tx) + len(data) > QUEUE_BYTES:
                 raise CanOperationError(f"{self.channel}: transmit queue full ({HWM_MSGS} frames)")
-            self._tx.append(data)
-            self._tx_bytes += len(data)
+            self._tx += data
             self._flush_tx()
             return
         try:
-            sent = self._sock.send(data)
+            sent = sock.send(data)
         except (BlockingIOError, InterruptedError):
             sent = 0
         except _GONE:
             self._broken = True
-            self.frames_dropped_disconnected += len(raws)
+            self._drop_count(len(raws))
             return
         if sent < len(data):
-            self._tx.append(data[sent:])
-            self._tx_bytes += len(data) - sent
+            self._tx += data[sent:]
 
     def _flush_tx(self) -> None:
-        """(Under _send_lock.) Write what the socket did not take before, as far as it takes it now."""
+        """(Under _send_lock.) Write what the socket did not take before, as far as it takes it now:
+        big writes from one buffer (not one per frame), so a backlog drains in linear time."""
         sock = self._sock
-        while self._tx and sock is not None:
-            chunk = self._tx[0]
+        buf = self._tx
+        while buf and sock is not None:
             try:
-                sent = sock.send(chunk)
+                with memoryview(buf) as view:
+                    sent = sock.send(view[:_WRITE_BYTES])
             except (BlockingIOError, InterruptedError):
                 return
             except _GONE:
                 self._broken = True
                 return
-            self._tx_bytes -= sent
-            if sent < len(chunk):
-                self._tx[0] = chunk[sent:]
-                return
-            del self._tx[0]
+            del buf[:sent]
+            if sent < _WRITE_BYTES:
+                return  # the socket took what it could
 
     # -- probes: hello on connect, flush marker before shutdown
 
@@ -360,29 +390,34 @@ class RideblendBus(BusABC):
 
         A probe back on our own connection proves both directions are attached at the broker, so
         nothing sent before it is still queued here and nothing sent after it is lost.
-        Frames from other senders seen meanwhile are kept for recv().
+        Frames from other senders seen meanwhile are kept for recv(). The time runs from the last
+        progress of a backlog of ours the broker is still taking, and from when the receive side is
+        ours (another thread receiving gives it up at its next wake-up, within its timeout).
         """
-        nonce = os.urandom(8)
-        probe = encode_probe(self._id, nonce, time.time(), echo=self._receive_own)
-        deadline = time.monotonic() + timeout_s
-        next_probe = time.monotonic()
-        queued = self._tx_bytes
-        with self._recv_lock:
+        if not self._recv_lock.acquire(timeout=max(0.0, timeout_s) + DEFAULT_SILENCE_TIMEOUT_S):
+            return False  # a receiver that waits without end holds it (it is woken on shutdown)
+        try:
+            nonce = os.urandom(8)
+            probe = encode_probe(self._id, nonce, time.time(), echo=self._receive_own)
+            deadline = time.monotonic() + timeout_s
+            next_probe = time.monotonic()
+            queued = len(self._tx)
             while True:
                 now = time.monotonic()
-                if self._tx_bytes < queued:
+                if len(self._tx) < queued:
                     # the broker is taking what we queued (a flood's backlog): time runs from its last progress
                     deadline = max(deadline, now + timeout_s)
-                queued = self._tx_bytes
+                queued = len(self._tx)
                 if now >= deadline:
                     return False
-                # a new probe only when the last one has left (behind a backlog it is still queued)
-                if now >= next_probe and not self._tx:
-                    self._ensure_connected()
-                    with self._send_lock:
-                        self._flush_batch()  # the frames sent so far go before the probe
-                        if self._sock is not None and not self._broken:
-                            self._transmit([probe])
+                if now >= next_probe:
+                    # a new probe only when the last one has left (behind a backlog it is still queued)
+                    if not self._tx:
+                        self._ensure_connected()
+                        with self._send_lock:
+                            self._flush_batch()  # the frames sent so far go before the probe
+                            if self._sock is not None and not self._broken:
+                                self._transmit([probe])
                     next_probe = now + _HELLO_PERIOD_S
                 while self._queued():
                     frame, msg = self._take(self._rx.popleft())
@@ -392,6 +427,8 @@ class RideblendBus(BusABC):
                         if frame.sender_id == self._id and frame.nonce == nonce:
                             return True
                 self._wait(min(deadline, next_probe) - time.monotonic())
+        finally:
+            self._recv_lock.release()
 
     def _decode(self, raw: bytes) -> DecodedFrame | None:
         try:
@@ -544,6 +581,10 @@ class RideblendBus(BusABC):
             # even by a receiver that waits forever
             silence_s = self._silence_ns * 1e-9
             while True:
+                if self._is_shutdown:  # shut down from another thread while this one waited
+                    raise CanOperationError(f"{self.channel}: bus is shut down")
+                if self._sock is None or self._broken:
+                    self._ensure_connected()  # a bus that only polls (recv(0)) connects again too
                 if self._queued():
                     msg = self._take(self._rx.popleft())[1]
                     if msg is not None:
@@ -584,10 +625,14 @@ class RideblendBus(BusABC):
             self._close_sockets()
 
     def _close_sockets(self) -> None:
-        sock = getattr(self, "_sock", None)
-        if sock is not None:
-            sock.close()
-            self._sock = None
+        lock = getattr(self, "_send_lock", None)
+        if lock is None:
+            return
+        with lock:  # a periodic task's send sees the socket or None, never a closed one half-way
+            sock = self._sock
+            if sock is not None:
+                sock.close()
+                self._set_sock(None)
 
     @property
     def state(self) -> BusState:
