@@ -53,7 +53,7 @@ from can.bus import CanProtocol
 from .channel import (DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, local_address,
                       parse_channel)
 from .framing import (KIND_FRAME, KIND_PROBE, DecodedFrame, RecordReader, decode_frame, echo_of, echo_tag, encode_frame,
-                      encode_probe, is_frame_from, pack_records, time_of)
+                      encode_probe, is_frame_from, pack_records)
 
 __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_LOG_CHANNEL", "DEFAULT_SILENCE_TIMEOUT_S",
            "RideblendBus"]
@@ -468,13 +468,10 @@ class RideblendBus(BusABC):
 
     def _take(self, raw: bytes) -> tuple[DecodedFrame | None, Message | None]:
         """One message off the socket: (the decoded frame or None, the CAN message this bus's
-        user gets or None). Our own echo is dropped before decoding unless receive_own_messages
-        (then ``is_rx=False``); a frame with our id that we did not send is delivered, ``is_rx=True``."""
+        user gets or None). Our own echoes come back only with receive_own_messages (``is_rx=False``);
+        a frame with our id that we did not send is delivered, ``is_rx=True``."""
         claims_own = is_frame_from(raw, self._id)
         own = claims_own and self._own_echo(raw)
-        if own and not self._receive_own:
-            self._note_heard(time_of(raw))  # our own frame back: the broker is alive; nothing to decode
-            return None, None
         frame = self._heard(raw)
         if frame is None or frame.kind != KIND_FRAME or frame.message is None:
             return frame, None
