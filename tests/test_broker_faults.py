@@ -375,3 +375,17 @@ def test_shutdown_waits_for_a_backlog_the_broker_is_still_taking():
             last = seq
             got += 1
         assert got == n
+
+
+@pytest.mark.hil
+def test_rideblend_bus_reports_the_connections_it_cut_off_when_it_stops():
+    with BrokerProcess(port=0) as b:
+        with RawPeer(b.host, b.port) as bad:
+            bad.send_bytes(b"\x00\x00")  # a record of length 0: no bus sends that
+            bad.sock.settimeout(REPORT_WITHIN_S)  # cut off: what it reads (a heartbeat first, maybe) ends in EOF
+            while bad.sock.recv(1 << 16):
+                pass
+        b._proc.terminate()
+        assert b._proc.wait(REPORT_WITHIN_S) == 0
+        err = b._proc.stderr.read()
+        assert "1 connections closed whose stream lost its framing" in err, err

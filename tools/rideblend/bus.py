@@ -82,6 +82,12 @@ def run(args: argparse.Namespace) -> int:
             broker.close()
             if broker.frames_dropped_stale:
                 log.warning("rideblend bus: %d stale frames dropped", broker.frames_dropped_stale)
+            if broker.frames_dropped_queue_full:
+                log.warning("rideblend bus: %d frames dropped for readers that fell %d bytes behind",
+                            broker.frames_dropped_queue_full, vbus.channel.QUEUE_BYTES)
+            if broker.connections_closed_malformed:
+                log.warning("rideblend bus: %d connections closed whose stream lost its framing",
+                            broker.connections_closed_malformed)
         print("rideblend bus: stopped", flush=True)
         return 0
     finally:
