@@ -50,7 +50,8 @@ import threading
 import time
 
 from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, check_port, local_address, normalise_host
-from .framing import RecordReader, encode_heartbeat, is_kind_frame, pack_records, probe_echo, restamp, time_of
+from .framing import (READ_BYTES, RecordReader, drain_backlog, encode_heartbeat, is_kind_frame, pack_records, probe_echo,
+                      restamp, time_of)
 
 __all__ = ["HEARTBEAT_PERIOD_S", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
 
@@ -59,11 +60,6 @@ log = logging.getLogger(__name__)
 #: The broker's heartbeat period [s]; a bus that hears nothing for its ``silence_timeout``
 #: (default 1 s, five periods) reports the broker lost.
 HEARTBEAT_PERIOD_S = 0.2
-#: Bytes read from one connection per wake-up at most, so one flooding sender cannot starve the
-#: others or the heartbeat (the selector is level-triggered: the rest is read on the next turn).
-_READ_BYTES = 1 << 16
-#: Bytes of a reader's backlog written per send at most.
-_WRITE_BYTES = 1 << 18
 #: How long the broker stops accepting after an accept failed for want of resources (descriptors,
 #: memory): the listener stays readable, and accepting again at once would be a busy loop.
 _ACCEPT_PAUSE_S = 0.5
@@ -76,8 +72,6 @@ _ACCEPT_PAUSE_S = 0.5
 MAX_FRAME_AGE_S = 0.1
 _EVENT_READ = selectors.EVENT_READ
 _EVENT_RW = selectors.EVENT_READ | selectors.EVENT_WRITE
-#: what a connection's socket raises when its peer is gone
-_GONE = (ConnectionError, OSError)
 
 
 class BrokerBindError(OSError):
@@ -87,14 +81,15 @@ class BrokerBindError(OSError):
 class _Conn:
     """One bus's connection: its socket, its reader and what waits to be written to it."""
 
-    __slots__ = ("sock", "reader", "out", "writing", "echo")
+    __slots__ = ("sock", "reader", "out", "echo")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.echo = True  # send its own CAN frames back to it (its probes say otherwise)
         self.reader = RecordReader()
-        self.out = bytearray()  # bytes not yet written, oldest first (one buffer: linear to drain)
-        self.writing = False  # registered for EVENT_WRITE
+        # bytes not yet written, oldest first (one buffer: linear to drain); registered for
+        # EVENT_WRITE exactly while it is not empty
+        self.out = bytearray()
 
 
 class Broker:
@@ -207,7 +202,8 @@ class Broker:
         """Forward until woken by :meth:`close`: records from every connection to every connection
         (CAN frames stamped), a heartbeat every HEARTBEAT_PERIOD_S (absolute deadlines on the
         monotonic clock)."""
-        listeners, wake = (self._listener, self._local), self._wake_r
+        listeners = tuple(sock for sock in (self._listener, self._local) if sock is not None)
+        wake = self._wake_r
         period_ns = round(HEARTBEAT_PERIOD_S * 1e9)
         next_beat_ns = time.monotonic_ns()
         last_stamp = 0.0
@@ -232,8 +228,7 @@ class Broker:
             if paused_until_ns and now_ns >= paused_until_ns:
                 paused_until_ns = 0
                 for listener in listeners:
-                    if listener is not None:
-                        sel.register(listener, _EVENT_READ)
+                    sel.register(listener, _EVENT_READ)
             wait_s = max(0, next_beat_ns - now_ns) * 1e-9
             events = sel.select(wait_s)
             t_woke = time.monotonic_ns()
@@ -251,8 +246,7 @@ class Broker:
                     if not self._accept(sel, conns, sock) and not paused_until_ns:  # type: ignore[arg-type]
                         paused_until_ns = time.monotonic_ns() + round(_ACCEPT_PAUSE_S * 1e9)
                         for listener in listeners:
-                            if listener is not None:
-                                sel.unregister(listener)
+                            sel.unregister(listener)
                     continue
                 conn = conns.get(sock.fileno())  # type: ignore[union-attr]
                 if conn is None:
@@ -262,10 +256,12 @@ class Broker:
                 if not mask & _EVENT_READ:
                     continue
                 try:
-                    data = conn.sock.recv(_READ_BYTES)
+                    # at most READ_BYTES per turn: one flooding sender cannot starve the others or the
+                    # heartbeat (the selector is level-triggered: the rest is read on the next turn)
+                    data = conn.sock.recv(READ_BYTES)
                 except BlockingIOError:
                     continue
-                except _GONE:
+                except OSError:  # the peer is gone
                     data = b""
                 if not data:
                     self._drop(sel, conns, conn)
@@ -356,31 +352,21 @@ class Broker:
                 sent = conn.sock.send(data)
             except BlockingIOError:
                 sent = 0
-            except _GONE:
+            except OSError:  # the peer is gone
                 self._drop(sel, conns, conn)
                 continue
             if sent < len(data):
                 conn.out += data[sent:]
-                conn.writing = True
                 sel.modify(conn.sock, _EVENT_RW)
 
     def _write(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], conn: _Conn) -> bool:
-        """Write what is queued for *conn* (in big writes); False if the connection is gone."""
-        buf = conn.out
-        while buf:
-            try:
-                with memoryview(buf) as view:
-                    sent = conn.sock.send(view[:_WRITE_BYTES])
-            except BlockingIOError:
-                return True
-            except _GONE:
-                self._drop(sel, conns, conn)
-                return False
-            del buf[:sent]
-            if sent < _WRITE_BYTES:
-                break  # the socket took what it could
-        if not buf and conn.writing:
-            conn.writing = False
+        """Write what is queued for *conn*; False if the connection is gone."""
+        try:
+            drain_backlog(conn.sock, conn.out)
+        except OSError:
+            self._drop(sel, conns, conn)
+            return False
+        if not conn.out:
             sel.modify(conn.sock, _EVENT_READ)
         return True
 

@@ -34,7 +34,7 @@ from can import Message
 __all__ = [
     "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "MAX_RECORD_BYTES", "NO_TAG", "DecodedFrame", "RecordReader",
     "decode_frame", "echo_of", "echo_tag", "encode_frame", "encode_heartbeat", "encode_probe", "is_frame_from",
-    "is_kind_frame", "pack_records", "probe_echo", "restamp", "time_of",
+    "is_kind_frame", "pack_records", "probe_echo", "restamp", "time_of", "drain_backlog", "READ_BYTES", "WRITE_BYTES",
 ]
 
 # Transport header (little-endian): magic, kind, sender id (8 bytes), sequence number, echo tag
@@ -202,6 +202,27 @@ def pack_records(raws: list[bytes] | tuple[bytes, ...]) -> bytes:
         out.append(pack(n))
         out.append(raw)
     return b"".join(out)
+
+
+#: Bytes taken off a stream socket per read (bus and broker).
+READ_BYTES = 1 << 16
+#: Bytes of a backlog written per send at most (bus and broker).
+WRITE_BYTES = 1 << 18
+
+
+def drain_backlog(sock, backlog: bytearray) -> None:
+    """Write *backlog* (stream bytes a non-blocking socket did not take before) as far as the socket
+    takes it now, deleting what was written: big writes from one buffer, not one per frame, so a
+    backlog drains in linear time. Raises OSError (not BlockingIOError) if the connection is gone."""
+    while backlog:
+        try:
+            with memoryview(backlog) as view:
+                sent = sock.send(view[:WRITE_BYTES])
+        except (BlockingIOError, InterruptedError):
+            return
+        del backlog[:sent]
+        if sent < WRITE_BYTES:
+            return  # the socket took what it could
 
 
 class RecordReader:

@@ -52,8 +52,8 @@ from can.bus import CanProtocol
 
 from .channel import (DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, local_address,
                       parse_channel)
-from .framing import (KIND_FRAME, KIND_PROBE, DecodedFrame, RecordReader, decode_frame, echo_of, echo_tag, encode_frame,
-                      encode_probe, is_frame_from, pack_records)
+from .framing import (KIND_FRAME, KIND_PROBE, READ_BYTES, DecodedFrame, RecordReader, decode_frame, drain_backlog, echo_of,
+                      echo_tag, encode_frame, encode_probe, is_frame_from, pack_records)
 
 __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_LOG_CHANNEL", "DEFAULT_SILENCE_TIMEOUT_S",
            "RideblendBus"]
@@ -79,12 +79,7 @@ _HELLO_PERIOD_S = 0.02
 RECONNECT_PERIOD_S = 0.1
 #: The longest one such attempt may take [s]: on loopback a refused connect returns at once.
 _RECONNECT_TIMEOUT_S = 0.05
-#: Bytes taken off the socket per read.
-_READ_BYTES = 1 << 16
-#: Bytes of a backlog written per send at most.
-_WRITE_BYTES = 1 << 18
-#: What a socket raises when the connection is gone.
-_GONE = (ConnectionError, OSError)
+
 
 
 class RideblendBus(BusABC):
@@ -297,10 +292,10 @@ class RideblendBus(BusABC):
         if sock is None:
             return
         try:
-            data = sock.recv(_READ_BYTES)
+            data = sock.recv(READ_BYTES)
         except (BlockingIOError, InterruptedError):
             return
-        except _GONE:
+        except OSError:  # the connection is gone
             data = b""
         if not data:
             self._lost()
@@ -358,7 +353,7 @@ class RideblendBus(BusABC):
             sent = sock.send(data)
         except (BlockingIOError, InterruptedError):
             sent = 0
-        except _GONE:
+        except OSError:  # the connection is gone
             self._broken = True
             self._drop_count(len(raws))
             return
@@ -366,22 +361,12 @@ class RideblendBus(BusABC):
             self._tx += data[sent:]
 
     def _flush_tx(self) -> None:
-        """(Under _send_lock.) Write what the socket did not take before, as far as it takes it now:
-        big writes from one buffer (not one per frame), so a backlog drains in linear time."""
-        sock = self._sock
-        buf = self._tx
-        while buf and sock is not None:
+        """(Under _send_lock.) Write what the socket did not take before, as far as it takes it now."""
+        if self._sock is not None:
             try:
-                with memoryview(buf) as view:
-                    sent = sock.send(view[:_WRITE_BYTES])
-            except (BlockingIOError, InterruptedError):
-                return
-            except _GONE:
+                drain_backlog(self._sock, self._tx)
+            except OSError:  # the connection is gone: repaired on the receive side
                 self._broken = True
-                return
-            del buf[:sent]
-            if sent < _WRITE_BYTES:
-                return  # the socket took what it could
 
     # -- probes: hello on connect, flush marker before shutdown
 
