@@ -24,6 +24,7 @@ from rideblend_dbc.timing import percentiles
 from rideblend_vbus import (
     DEFAULT_CHANNEL,
     DEFAULT_PORT,
+    MAX_FRAME_AGE_S,
     Broker,
     BrokerBindError,
     NonLoopbackHostError,
@@ -362,10 +363,21 @@ def _wait_line(proc: subprocess.Popen, needle: str, timeout_s: float = 8.0) -> s
     raise AssertionError(f"child never printed {needle!r}: {proc.stderr.read()}")
 
 
+def _is_subsequence(got: list[can.Message], sent: list[can.Message]) -> bool:
+    """*got* is *sent* with some frames left out, the rest in order and identical."""
+    it = iter(sent)
+    return all(any(_same_frame(g, m) for m in it) for g in got)
+
+
+# The flood outruns the broker, so its frames queue for longer than the stale-frame bound
+# (MAX_FRAME_AGE_S): with the bound off (as `rideblend bench`'s flood runs) nothing may be lost;
+# with it on, a broker that is also stalled for longer than the bound (a loaded CI host descheduling
+# its thread) drops what the stall made stale, and every frame it drops must be counted.
 @pytest.mark.hil
-def test_two_processes_5000_frames_no_loss_identical(broker):
+@pytest.mark.parametrize("max_frame_age_s", [None, MAX_FRAME_AGE_S], ids=["bound-off", "bound-on"])
+def test_two_processes_5000_frames_no_loss_identical(max_frame_age_s):
     sent = _frames(5000)
-    with RideblendBus(broker.channel) as bus:
+    with start_broker(port=0, max_frame_age_s=max_frame_age_s) as broker, RideblendBus(broker.channel) as bus:
         child = subprocess.Popen([sys.executable, "-c", _ECHO_CHILD, broker.channel], stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
         try:
@@ -379,15 +391,23 @@ def test_two_processes_5000_frames_no_loss_identical(broker):
             while len(got) < len(sent) and (r := bus.recv(3.0)) is not None:
                 got.append(r)
             bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))
-            assert _wait_line(child, "echoed").split() == ["echoed", str(len(sent))]
+            echoed = int(_wait_line(child, "echoed").split()[1])
             assert child.wait(5) == 0
         finally:
             if child.poll() is None:
                 child.kill()
             child.stdout.close()
             child.stderr.close()
-    assert len(got) == len(sent)
-    assert all(_same_frame(g, m) for g, m in zip(got, sent))
+        dropped = broker.frames_dropped_stale
+    if max_frame_age_s is None:
+        assert dropped == 0
+        assert echoed == len(sent)
+        assert len(got) == len(sent)
+        assert all(_same_frame(g, m) for g, m in zip(got, sent))
+    else:  # on either leg (to the child, back from it): nothing lost that is not counted
+        assert echoed <= len(sent)
+        assert len(got) + dropped == len(sent), (len(got), dropped)
+        assert _is_subsequence(got, sent)
 
 
 @pytest.mark.hil

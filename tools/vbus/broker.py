@@ -20,7 +20,8 @@ every record it reads to every connection, the sender's own included (its echo),
   that behind the broker's ``time.time()`` at the end of the stall is not forwarded but counted
   (:attr:`Broker.frames_dropped_stale`): frames held while the broker was stopped (SIGSTOP) would
   otherwise leave it restamped as fresh. A broker that is merely busy (a flood) forwards everything,
-  late but whole, so a logger loses nothing. The sender's clock and the broker's are the same on
+  late but whole, so a logger loses nothing; one that is behind *and* stalls cannot tell its backlog
+  from frames held through a stop, and drops (and counts) what the stall made older than the bound. The sender's clock and the broker's are the same on
   loopback; with ``allow_remote`` they are two machines' clocks, which must agree to well within the
   bound (NTP: milliseconds);
 * **queues** for a reader that is behind up to :data:`rideblend_vbus.channel.QUEUE_BYTES` per
