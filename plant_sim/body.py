@@ -196,6 +196,11 @@ class Body:
         if self.keep_road:
             self.road_chunks.append(ch)
 
+    def cover(self, n: int) -> None:
+        """Load road chunks (as :meth:`step` would on its way) until boundary ``n`` is in one."""
+        while self._chunk_b0 + self._chunk_len <= n:
+            self._load_chunk()
+
     def step(self, tgt_f_n: float, start_f_n: float, tgt_r_n: float, start_r_n: float) -> None:
         """Advance one period with the axle forces (N); updates the IMU sample at the new boundary."""
         cz = cp = 0j

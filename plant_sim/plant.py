@@ -24,20 +24,25 @@ class Plant:
 
     Before a step, feed requests to ``inverters[i]`` (``receive``/``accept``) with ``now_ns``;
     after it, ``imu_zb_ddot_mps2``, ``imu_pitch_rate_radps`` are the IMU sample at ``t_s`` and
-    ``speed_mps`` the ESC speed. ``record=True`` keeps per-step data for :meth:`ground_truth`.
+    ``speed_mps`` the ESC speed. ``record=True`` keeps per-step data for :meth:`ground_truth`;
+    ``record="body"`` keeps only the four axle-force inputs of each period, enough for the body's
+    ground truth (:data:`BODY_KEYS`) at a fraction of the per-step cost (the SIL loop's choice).
     """
 
     def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, *, speed_mps: float | None = None,
-                 seed: int | None = 0, record: bool = False, x0_m: float | None = None) -> None:
+                 seed: int | None = 0, record: bool | str = False, x0_m: float | None = None) -> None:
+        if record not in (False, True, "body"):
+            raise ValueError(f"record must be False, True or 'body', got {record!r}")
         self.cfg = cfg
-        self.body = Body(cfg, road, speed_mps, seed, x0_m, keep_road=record)
+        self.body = Body(cfg, road, speed_mps, seed, x0_m, keep_road=bool(record))
         self.inverters = tuple(Inverter(cfg.inverter, cfg.sim.period_s, w) for w in WHEELS)
         self.period_ns = cfg.sim.period_ns
         self._inv_rw = 1.0 / cfg.vehicle.wheel_radius_m
         mass = cfg.sim.vehicle_mass_kg if cfg.sim.vehicle_mass_kg is not None else cfg.vehicle.total_mass_kg
         self._dv_per_n = cfg.sim.period_s / mass
         self.speed_delta_mps = 0.0
-        self.record = record
+        self.record = bool(record)
+        self._record_all = record is True
         self._rec: list[tuple] = []
         self.imu_zb_ddot_mps2 = self.body.imu_zb_ddot_mps2
         self.imu_pitch_rate_radps = self.body.imu_pitch_rate_radps
@@ -77,24 +82,29 @@ class Plant:
         self.speed_delta_mps += (fl.torque_nm + fr.torque_nm + rl.torque_nm + rr.torque_nm) * k * self._dv_per_n
         self.imu_zb_ddot_mps2 = body.imu_zb_ddot_mps2
         self.imu_pitch_rate_radps = body.imu_pitch_rate_radps
-        if self.record:
+        if not self.record:
+            return
+        if not self._record_all:
+            self._rec.append((tf, sf, tr, sr))
+        else:
             self._rec.append((tf, sf, tr, sr, self.imu_zb_ddot_mps2, self.imu_pitch_rate_radps, self.speed_delta_mps,
-                              *(i.torque_nm for i in self.inverters),
-                              *((i.req_torque_nm if i.last_accept_ns is not None else math.nan) for i in self.inverters),
-                              *(float(i.req_enable) for i in self.inverters),
-                              *(i.state for i in self.inverters), *(i.temp_degc for i in self.inverters),
-                              *(i.tq_avail_nm for i in self.inverters), *(i.faults for i in self.inverters)))
+                                  *(i.torque_nm for i in self.inverters),
+                                  *((i.req_torque_nm if i.last_accept_ns is not None else math.nan) for i in self.inverters),
+                                  *(float(i.req_enable) for i in self.inverters),
+                                  *(i.state for i in self.inverters), *(i.temp_degc for i in self.inverters),
+                                  *(i.tq_avail_nm for i in self.inverters), *(i.faults for i in self.inverters)))
 
     def rejected(self) -> dict[str, int]:
         """Rejected torque requests per reason, summed over the four inverters."""
         return {r: sum(i.rejected[r] for i in self.inverters) for r in REJECT_REASONS}
 
     def ground_truth(self) -> dict[str, np.ndarray]:
-        """Per-step ground truth at the boundaries 1..n (needs record=True)."""
+        """Per-step ground truth at the boundaries 1..n (needs ``record``); with ``record="body"``
+        only the body's (:data:`BODY_KEYS`, and the tyre loads of the unsprung model)."""
         if not self.record:
             raise ValueError("ground_truth needs Plant(record=True)")
         n = len(self._rec)
-        cols = 7 + 4 * 7
+        cols = 7 + 4 * 7 if self._record_all else 4
         rec = np.array(self._rec, dtype=float).reshape(n, cols)
         u = rec[:, :4]
         body = self.body
@@ -105,15 +115,25 @@ class Plant:
         a = body.a_last
         f_last = np.stack([u[:, 0] + (u[:, 1] - u[:, 0]) * a, u[:, 2] + (u[:, 3] - u[:, 2]) * a], axis=1)
         acc = road["acc"] + re_product(drv.c_acc, q) + f_last @ body.cm.acc_F
-        tq = rec[:, 7:11]
         out = {
             "t_s": np.arange(1, n + 1) * self.cfg.sim.period_s,
             "zb_ddot_mps2": acc,
             "pitch_rate_radps": road["pitch_rate"] + re_product(drv.c_pr, q),
-            "imu_zb_ddot_mps2": rec[:, 4],
-            "imu_pitch_rate_radps": rec[:, 5],
             "road_front_m": road["road_front_m"],
             "road_rear_m": road["road_rear_m"],
+        }
+        if drv.c_tyre is not None:
+            dyn = (road["tyre"] + re_product(drv.c_tyre, q)).T
+            out["tyre_load_dyn_n"] = dyn
+            static = static_tyre_load_n(self.cfg.vehicle)
+            out["tyre_load_n"] = dyn + np.array(static)[None, :]
+            out["contact_lost"] = out["tyre_load_n"] < 0.0
+        if not self._record_all:
+            return out
+        tq = rec[:, 7:11]
+        out.update({
+            "imu_zb_ddot_mps2": rec[:, 4],
+            "imu_pitch_rate_radps": rec[:, 5],
             "torque_actual_nm": tq,
             "torque_req_nm": rec[:, 11:15],
             "enable_req": rec[:, 15:19],
@@ -124,14 +144,38 @@ class Plant:
             "tq_avail_nm": rec[:, 27:31],
             "inverter_faults": rec[:, 31:35].astype(np.uint8),
             "speed_delta_mps": rec[:, 6],
-        }
-        if drv.c_tyre is not None:
-            dyn = (road["tyre"] + re_product(drv.c_tyre, q)).T
-            out["tyre_load_dyn_n"] = dyn
-            static = static_tyre_load_n(self.cfg.vehicle)
-            out["tyre_load_n"] = dyn + np.array(static)[None, :]
-            out["contact_lost"] = out["tyre_load_n"] < 0.0
+        })
         return out
+
+
+def passive_ground_truth(cfg: PlantConfig, road: iso8608.RoadProfile, n_steps: int, *, speed_mps: float | None = None,
+                         seed: int | None = 0, x0_m: float | None = None) -> dict[str, np.ndarray]:
+    """What :meth:`Plant.ground_truth` gives (``record="body"``) after ``n_steps`` periods in which no
+    motor applied torque (a passive controller), without stepping the loop: the body is linear and the
+    axle forces are zero, so its response is the road's part alone, which the plant computes in
+    vectorised chunks anyway (the same chunks, in the same order, from the same seeded noise: equal
+    to the stepped loop's to the bit, tests/test_plant.py)."""
+    if n_steps < 0:
+        raise ValueError(f"n_steps must be >= 0, got {n_steps}")
+    body = Body(cfg, road, speed_mps, seed, x0_m, keep_road=True)
+    body.cover(n_steps)
+    drv = body.driver
+    road_part = {key: np.concatenate([np.asarray(ch[key]) for ch in body.road_chunks], axis=-1)[..., 1 : n_steps + 1]
+                 for key in ("acc", "pitch_rate", "road_front_m", "road_rear_m",
+                             *(("tyre",) if drv.c_tyre is not None else ()))}
+    out = {"t_s": np.arange(1, n_steps + 1) * cfg.sim.period_s, "zb_ddot_mps2": road_part["acc"],
+           "pitch_rate_radps": road_part["pitch_rate"], "road_front_m": road_part["road_front_m"],
+           "road_rear_m": road_part["road_rear_m"]}
+    if drv.c_tyre is not None:
+        dyn = road_part["tyre"].T
+        out["tyre_load_dyn_n"] = dyn
+        out["tyre_load_n"] = dyn + np.array(static_tyre_load_n(cfg.vehicle))[None, :]
+        out["contact_lost"] = out["tyre_load_n"] < 0.0
+    return out
+
+
+#: What :meth:`Plant.ground_truth` returns with ``record="body"`` (beside the unsprung model's tyre loads).
+BODY_KEYS = ("t_s", "zb_ddot_mps2", "pitch_rate_radps", "road_front_m", "road_rear_m")
 
 
 def static_tyre_load_n(p: VehicleParams) -> tuple[float, float]:

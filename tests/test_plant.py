@@ -337,3 +337,53 @@ def test_config_errors_name_the_parameter(key, value, param):
     with pytest.raises(PlantConfigError, match=param.replace(".", r"\.")) as exc:
         load_plant_config(**{key: value})
     assert isinstance(exc.value, ValueError) and exc.value.parameter == param
+
+
+def _stepped_body_truth(cfg, road, n, record, torque_nm=0.0):
+    p = Plant(cfg, road, speed_mps=20.0, seed=3, record=record)
+    for i in range(n):
+        if torque_nm:
+            for inv, sign in zip(p.inverters, (1, 1, -1, -1)):
+                inv.accept(True, sign * torque_nm * math.sin(0.01 * i), p.now_ns)
+        p.step()
+    return p.ground_truth()
+
+
+@pytest.mark.parametrize("model", ["rigid", "unsprung"])
+def test_lean_body_record_equals_the_full_record(model):
+    """record="body" keeps four numbers a period instead of 35; what it gives must be the full
+    record's body truth to the bit (the same arrays computed from the same inputs), with torque applied."""
+    cfg = load_plant_config(sim__model=model)
+    road = make_road(cfg, 4.0, 20.0, 3, 4.0)
+    lean = _stepped_body_truth(cfg, road, 1200, "body", torque_nm=400.0)
+    full = _stepped_body_truth(cfg, road, 1200, True, torque_nm=400.0)
+    assert set(lean) < set(full)
+    for key in lean:
+        np.testing.assert_array_equal(lean[key], full[key], err_msg=key)
+    assert np.ptp(full["torque_actual_nm"]) > 100.0  # the motors did act on the body
+
+
+@pytest.mark.parametrize("model", ["rigid", "unsprung"])
+def test_passive_ground_truth_equals_the_stepped_plant_without_torque(model):
+    """The passive car's truth without stepping: equal to the bit to a plant stepped with no request,
+    over more than one road chunk (n not a multiple of the chunk length)."""
+    from plant_sim.plant import passive_ground_truth
+    cfg = load_plant_config(sim__model=model)
+    n = 2 * cfg.sim.chunk_periods + 123
+    road = make_road(cfg, 4.0, 20.0, 3, n * cfg.sim.period_s + 1.0)
+    stepped = _stepped_body_truth(cfg, road, n, "body")
+    direct = passive_ground_truth(cfg, road, n, speed_mps=20.0, seed=3)
+    assert set(direct) == set(stepped)
+    for key in direct:
+        np.testing.assert_array_equal(direct[key], stepped[key], err_msg=key)
+    assert len(direct["t_s"]) == n
+
+
+def test_plant_record_and_passive_steps_refuse_bad_values():
+    from plant_sim.plant import passive_ground_truth
+    cfg = load_plant_config()
+    road = make_road(cfg, 4.0, 20.0, 3, 2.0)
+    with pytest.raises(ValueError, match="record must be"):
+        Plant(cfg, road, record="all")
+    with pytest.raises(ValueError, match="n_steps must be >= 0, got -1"):
+        passive_ground_truth(cfg, road, -1)

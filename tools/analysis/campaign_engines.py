@@ -103,10 +103,11 @@ def derating_s(torque_nm: np.ndarray, period_s: float, inv) -> float:
 
 
 @functools.lru_cache(maxsize=2)
-def _passive_sil(road_k: float, speed_mps: float, seconds: float, seed: int, model: str, mass_scale: float):
-    from rideblend_analysis.sil import run_sil
-    return run_sil(road_k, speed_mps, seconds, seed, gain_mode="fixed", kp=0.0, model=model, law="p",
-                   vehicle=vehicle_for(mass_scale))
+def _passive_sil(road_k: float, speed_mps: float, seconds: float, seed: int, model: str,
+                 mass_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, body acceleration) of the point's passive twin: the SIL loop at Kp = 0 (sil.run_passive)."""
+    from rideblend_analysis.sil import run_passive
+    return run_passive(road_k, speed_mps, seconds, seed, model=model, vehicle=vehicle_for(mass_scale))
 
 
 def fixed_law_scale(pt: Point) -> float | None:
@@ -144,8 +145,9 @@ def sil_point(pt: Point) -> dict:
     pcfg = load_plant_config(vehicle=p, sim__model=pt.model)
     out = empty_figures()
     fs = 1.0 / pcfg.sim.period_s
-    aw = [iso2631.aw_from_time(r.zb_ddot_mps2, fs, discard_s=pt.settle_s) for r in (passive, closed)]
-    rms = [float(np.sqrt(np.mean(r.zb_ddot_mps2[_after(r.t_s, pt.settle_s)] ** 2))) for r in (passive, closed)]
+    runs = (passive, (closed.t_s, closed.zb_ddot_mps2))
+    aw = [iso2631.aw_from_time(zb, fs, discard_s=pt.settle_s) for _, zb in runs]
+    rms = [float(np.sqrt(np.mean(zb[_after(t, pt.settle_s)] ** 2))) for t, zb in runs]
     out.update(aw_open_mps2=aw[0], aw_closed_mps2=aw[1], aw_decrease_pct=100.0 * (1.0 - aw[1] / aw[0]),
                rms_open_mps2=rms[0], rms_closed_mps2=rms[1], rms_decrease_pct=100.0 * (1.0 - rms[1] / rms[0]))
     n = len(closed.torque_front_nm)

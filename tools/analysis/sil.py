@@ -19,7 +19,7 @@ from firmware_py.calibration import load_calibration
 from plant_sim import iso2631, iso8608
 from plant_sim.body import make_road, road_band_hz, road_dx_m
 from plant_sim.config import PlantConfig, load_plant_config
-from plant_sim.plant import Plant
+from plant_sim.plant import Plant, passive_ground_truth
 from plant_sim.vehicle import VehicleParams
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.e2e import COUNTER_MODULO
@@ -60,7 +60,8 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
     pcfg = load_plant_config(vehicle=vehicle) if model is None else load_plant_config(vehicle=vehicle, sim__model=model)
     if road is None:
         road = make_road(pcfg, road_k, speed_mps, seed, seconds)
-    plant = Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record=record)
+    # the result needs the body's ground truth only: the lean record ("body") costs a fraction per step
+    plant = Plant(pcfg, road, speed_mps=speed_mps, seed=seed, record="body" if record else False)
     state = core.make_state(cal)
     inp = core.Inputs()
     period_ns = pcfg.sim.period_ns
@@ -126,6 +127,19 @@ def run_sil(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0,
         t, acc = np.empty(0), np.empty(0)
     return SilResult(t, acc, np.array(tq_front, dtype=float), np.array(k_hat, dtype=float),
                      np.array(kp_log, dtype=float), wall, seconds, states)
+
+
+def run_passive(road_k: float = 3.0, speed_mps: float = 30.0, seconds: float = 30.0, seed: int = 1,
+                model: str | None = None, vehicle: VehicleParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, true body acceleration) of :func:`run_sil` with a passive controller (the ``p`` law at
+    Kp = 0, which requests exactly 0 Nm every cycle), without running the loop: with no torque the
+    body's response is the road's alone (:func:`plant_sim.plant.passive_ground_truth`), equal to the
+    stepped loop's to the bit (tests/test_sil.py) at a small part of its cost."""
+    pcfg = load_plant_config(vehicle=vehicle) if model is None else load_plant_config(vehicle=vehicle, sim__model=model)
+    road = make_road(pcfg, road_k, speed_mps, seed, seconds)
+    n_steps = int(round(seconds / pcfg.sim.period_s))
+    gt = passive_ground_truth(pcfg, road, n_steps, speed_mps=speed_mps, seed=seed)
+    return gt["t_s"], gt["zb_ddot_mps2"]
 
 
 def step_road(pcfg: PlantConfig, k1: float, k2: float, switch_s: float, seconds: float,
