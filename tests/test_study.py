@@ -108,6 +108,20 @@ def test_time_domain_aw_matches_frequency_domain(k, kp):
     assert aw_t == pytest.approx(aw_f, rel=0.03)
 
 
+def test_time_response_on_shared_inputs_equals_its_own():
+    """Points on one road share its wheel inputs (time_inputs, computed once): the response must be
+    the one time_response computes by itself, to the bit, for any gain."""
+    import numpy as np
+    road = study.study_road(4.0, 20.0, 5, 4.0, 200.0)
+    inputs = study.time_inputs(*road, 20.0, P.wheelbase_m, 4.0)
+    for kp in (0.0, 150.0):
+        own = study.time_response(P, 4.0, kp, 20.0, 5, duration_s=4.0, road=road)
+        shared = study.time_response(P, 4.0, kp, 20.0, 5, duration_s=4.0, road=road, inputs=inputs)
+        np.testing.assert_array_equal(shared.zb_ddot_mps2, own.zb_ddot_mps2)
+        np.testing.assert_array_equal(shared.t_s, own.t_s)
+        assert len(own.t_s) == round(4.0 / road[1]) + 1
+
+
 def test_other_speeds_classes_and_gains_work():
     s = study.road_study(P, 6.5, [37.0, 80.0], speed_mps=12.0, with_time=False, grids=GRIDS)
     assert [r.kp for r in s.rows] == [0.0, 37.0, 80.0]

@@ -56,9 +56,12 @@ def _grids() -> study.Grids:
     return study.Grids.default()
 
 
-@functools.lru_cache(maxsize=4)
-def _study_road(k: float, speed_mps: float, seed: int):
-    return study.study_road(k, speed_mps, seed, study.TIME_RESPONSE_S, study.RMS_BANDWIDTH_HZ)
+@functools.lru_cache(maxsize=2)
+def _study_road(k: float, speed_mps: float, seed: int, wheelbase_m: float):
+    """The study's road of a point and its wheel inputs: shared by the points on one road (gains,
+    loads), whose time responses differ only after them (2 kept: ~20 MB each at the study's rate)."""
+    road = study.study_road(k, speed_mps, seed, study.TIME_RESPONSE_S, study.RMS_BANDWIDTH_HZ)
+    return road, study.time_inputs(*road, speed_mps, wheelbase_m)
 
 
 def force_figures(force_n: np.ndarray, p: VehicleParams) -> dict:
@@ -85,7 +88,8 @@ def model_point(pt: Point) -> dict:
                force_front_rms_n=0.0, force_front_max_n=0.0, frac_above_cont=0.0, frac_above_peak=0.0,
                torque_cmd_max_nm=0.0)
     if pt.kp > 0:
-        tr = study.time_response(p, pt.road_k, pt.kp, pt.speed_mps, pt.seed, road=_study_road(pt.road_k, pt.speed_mps, pt.seed))
+        road, inputs = _study_road(pt.road_k, pt.speed_mps, pt.seed, p.wheelbase_m)
+        tr = study.time_response(p, pt.road_k, pt.kp, pt.speed_mps, pt.seed, road=road, inputs=inputs)
         out.update(force_figures(tr.force_front_n, p))
         out["torque_cmd_max_nm"] = out["force_front_max_n"] * p.wheel_radius_m / MOTORS_PER_AXLE
     return out

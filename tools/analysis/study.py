@@ -162,6 +162,12 @@ def study_road(k: float, speed_mps: float, seed: int, duration_s: float, bandwid
     return iso8608.generate_road(k, n_steps * dx, dx, seed, n_max_cpm=bandwidth_hz / speed_mps), dt
 
 
+def time_inputs(profile: iso8608.RoadProfile, dt_s: float, speed_mps: float, wheelbase_m: float,
+                duration_s: float = TIME_RESPONSE_S) -> tuple[np.ndarray, np.ndarray]:
+    """The (z, z_dot) wheel inputs of :func:`time_response` (``duration_s`` at ``dt_s``, both ends included)."""
+    return road_time_inputs(profile, speed_mps, wheelbase_m, dt_s, int(round(duration_s / dt_s)) + 1)
+
+
 def time_response(
     p: VehicleParams,
     k: float,
@@ -171,14 +177,18 @@ def time_response(
     duration_s: float = TIME_RESPONSE_S,
     bandwidth_hz: float = RMS_BANDWIDTH_HZ,
     road: tuple[iso8608.RoadProfile, float] | None = None,
+    inputs: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TimeResponse:
-    """30 s closed-loop response (ideal F_xf = -Kp z_b_ddot, as in the paper) on an Eq. (44) road."""
+    """30 s closed-loop response (ideal F_xf = -Kp z_b_ddot, as in the paper) on an Eq. (44) road.
+
+    ``inputs``: :func:`time_inputs` of this road, speed, wheelbase and duration, when the caller
+    runs several gains or loads on one road (they do not depend on either; the interpolation costs
+    about a third of a run at the study's sampling rate)."""
     profile, dt = road if road is not None else study_road(k, speed_mps, seed, duration_s, bandwidth_hz)
-    n = int(round(duration_s / dt)) + 1
-    z, zdot = road_time_inputs(profile, speed_mps, p.wheelbase_m, dt, n)
+    z, zdot = inputs if inputs is not None else time_inputs(profile, dt, speed_mps, p.wheelbase_m, duration_s)
     model = discretize_road_model(state_space(p, kp, "accel"), dt)
     acc = simulate_road(model, z, zdot)[:, 0]
-    return TimeResponse(np.arange(n) * dt, z[:, 0], acc, -kp * acc, kp, dt)
+    return TimeResponse(np.arange(len(acc)) * dt, z[:, 0], acc, -kp * acc, kp, dt)
 
 
 # --- the study -----------------------------------------------------------------------------
@@ -251,6 +261,7 @@ def road_study(
     kps = sorted({0.0, *map(float, kps)})
     cont_n, peak_n = axle_force_limits_n(p)
     road = study_road(k, speed_mps, seed, TIME_RESPONSE_S, RMS_BANDWIDTH_HZ) if with_time else None
+    inputs = time_inputs(*road, speed_mps, p.wheelbase_m) if road is not None else None
     rows: list[StudyRow] = []
     times: dict[float, TimeResponse] = {}
     # Both conventions differ by a constant factor of power: compute physical once, scale.
@@ -259,7 +270,7 @@ def road_study(
         aw, rms = aw_rms(p, k, speed_mps, kp, iso8608.PHYSICAL, grids)
         row = StudyRow(kp, aw, aw * paper_scale, rms, rms * paper_scale)
         if with_time and kp > 0:
-            tr = time_response(p, k, kp, speed_mps, seed, road=road)
+            tr = time_response(p, k, kp, speed_mps, seed, road=road, inputs=inputs)
             force = np.abs(tr.force_front_n)
             row.force_front_rms_n = float(np.sqrt(np.mean(force**2)))
             row.force_front_max_n = float(force.max())
