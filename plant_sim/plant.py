@@ -31,7 +31,7 @@ class Plant:
 
     def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, *, speed_mps: float | None = None,
                  seed: int | None = 0, record: bool | str = False, x0_m: float | None = None) -> None:
-        if record not in (False, True, "body"):
+        if not (record is False or record is True or record == "body"):  # identity: 1 or np.True_ is no bool here
             raise ValueError(f"record must be False, True or 'body', got {record!r}")
         self.cfg = cfg
         self.body = Body(cfg, road, speed_mps, seed, x0_m, keep_road=bool(record))
@@ -102,7 +102,7 @@ class Plant:
         """Per-step ground truth at the boundaries 1..n (needs ``record``); with ``record="body"``
         only the body's (:data:`BODY_KEYS`, and the tyre loads of the unsprung model)."""
         if not self.record:
-            raise ValueError("ground_truth needs Plant(record=True)")
+            raise ValueError("ground_truth needs Plant(record=True) or Plant(record='body')")
         n = len(self._rec)
         cols = 7 + 4 * 7 if self._record_all else 4
         rec = np.array(self._rec, dtype=float).reshape(n, cols)

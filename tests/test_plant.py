@@ -343,8 +343,12 @@ def _stepped_body_truth(cfg, road, n, record, torque_nm=0.0):
     p = Plant(cfg, road, speed_mps=20.0, seed=3, record=record)
     for i in range(n):
         if torque_nm:
-            for inv, sign in zip(p.inverters, (1, 1, -1, -1)):
-                inv.accept(True, sign * torque_nm * math.sin(0.01 * i), p.now_ns)
+            # front and rear on different waveforms (not rear = -front), so a record that mixes up
+            # the axles' or the start/target forces gives another body truth
+            front = torque_nm * math.sin(0.01 * i)
+            rear = 0.5 * torque_nm * math.cos(0.023 * i)
+            for inv, tq in zip(p.inverters, (front, front, rear, rear)):
+                inv.accept(True, tq, p.now_ns)
         p.step()
     return p.ground_truth()
 
@@ -355,9 +359,11 @@ def test_lean_body_record_equals_the_full_record(model):
     record's body truth to the bit (the same arrays computed from the same inputs), with torque applied."""
     cfg = load_plant_config(sim__model=model)
     road = make_road(cfg, 4.0, 20.0, 3, 4.0)
+    from plant_sim.plant import BODY_KEYS
     lean = _stepped_body_truth(cfg, road, 1200, "body", torque_nm=400.0)
     full = _stepped_body_truth(cfg, road, 1200, True, torque_nm=400.0)
-    assert set(lean) < set(full)
+    tyre = {"tyre_load_dyn_n", "tyre_load_n", "contact_lost"} if model == "unsprung" else set()
+    assert set(lean) == set(BODY_KEYS) | tyre and set(lean) < set(full)
     for key in lean:
         np.testing.assert_array_equal(lean[key], full[key], err_msg=key)
     assert np.ptp(full["torque_actual_nm"]) > 100.0  # the motors did act on the body
@@ -383,7 +389,8 @@ def test_plant_record_and_passive_steps_refuse_bad_values():
     from plant_sim.plant import passive_ground_truth
     cfg = load_plant_config()
     road = make_road(cfg, 4.0, 20.0, 3, 2.0)
-    with pytest.raises(ValueError, match="record must be"):
-        Plant(cfg, road, record="all")
+    for bad in ("all", 1, np.True_):  # 1 == True, but it is no bool: refused, never a silent lean record
+        with pytest.raises(ValueError, match="record must be"):
+            Plant(cfg, road, record=bad)
     with pytest.raises(ValueError, match="n_steps must be >= 0, got -1"):
         passive_ground_truth(cfg, road, -1)

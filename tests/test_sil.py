@@ -150,12 +150,14 @@ def test_unsprung_model_sil_matches_its_own_prediction():
                          [("rigid", 3.0, 30.0, 1, 1.0), ("unsprung", 5.0, 15.0, 2, 1.0), ("rigid", 4.0, 25.0, 3, 1.25)])
 def test_passive_run_equals_the_loop_at_kp_0(model, road_k, speed_mps, seed, mass_scale):
     """A campaign's passive twin is computed without the loop (sil.run_passive): it must be the SIL
-    loop at Kp = 0 to the bit, since that loop requests exactly 0 Nm (checked here too)."""
-    from plant_sim.vehicle import with_overrides
-    base = load_vehicle_params()
-    vehicle = base if mass_scale == 1.0 else with_overrides(base, sprung_mass_kg=base.sprung_mass_kg * mass_scale)
-    loop = sil.run_sil(road_k, speed_mps, 4.0, seed, gain_mode="fixed", kp=0.0, law="p", model=model, vehicle=vehicle)
+    loop at Kp = 0 to the bit, since that loop requests exactly 0 Nm (checked here too). 5.2 s: past
+    the first road chunk ([sim] chunk_periods), which the plant loads on its way."""
+    from rideblend_analysis.campaign_engines import vehicle_for
+    vehicle = vehicle_for(mass_scale)  # a load case: sprung mass and pitch inertia scaled
+    seconds = 5.2
+    assert seconds / load_plant_config().sim.period_s > load_plant_config().sim.chunk_periods
+    loop = sil.run_sil(road_k, speed_mps, seconds, seed, gain_mode="fixed", kp=0.0, law="p", model=model, vehicle=vehicle)
     assert np.all(loop.torque_front_nm == 0.0)
-    t_s, zb = sil.run_passive(road_k, speed_mps, 4.0, seed, model=model, vehicle=vehicle)
+    t_s, zb = sil.run_passive(road_k, speed_mps, seconds, seed, model=model, vehicle=vehicle)
     np.testing.assert_array_equal(t_s, loop.t_s)
     np.testing.assert_array_equal(zb, loop.zb_ddot_mps2)

@@ -120,6 +120,11 @@ def test_time_response_on_shared_inputs_equals_its_own():
         np.testing.assert_array_equal(shared.zb_ddot_mps2, own.zb_ddot_mps2)
         np.testing.assert_array_equal(shared.t_s, own.t_s)
         assert len(own.t_s) == round(4.0 / road[1]) + 1
+    # the inputs given are the ones used: a flat road moves nothing
+    flat = tuple(np.zeros_like(a) for a in inputs)
+    assert not np.any(study.time_response(P, 4.0, 150.0, 20.0, 5, duration_s=4.0, road=road, inputs=flat).zb_ddot_mps2)
+    with pytest.raises(ValueError, match="inputs: .* samples, expected"):
+        study.time_response(P, 4.0, 150.0, 20.0, 5, duration_s=3.0, road=road, inputs=inputs)
 
 
 def test_other_speeds_classes_and_gains_work():

@@ -340,14 +340,18 @@ _ECHO_CHILD = textwrap.dedent("""
     bus = can.Bus(interface="rideblend", channel=sys.argv[1])
     print("ready", flush=True)
     n = 0
+    stop = "timeout"
     while True:
         m = bus.recv(5.0)
-        if m is None or (m.arbitration_id == 0x7FF and not m.is_extended_id):
+        if m is None:
+            break
+        if m.arbitration_id == 0x7FF and not m.is_extended_id:
+            stop = "stop"
             break
         bus.send(m)
         n += 1
     bus.shutdown()
-    print("echoed", n, flush=True)
+    print("echoed", n, stop, flush=True)
 """)
 
 
@@ -391,7 +395,8 @@ def test_two_processes_5000_frames_no_loss_identical(max_frame_age_s):
             while len(got) < len(sent) and (r := bus.recv(3.0)) is not None:
                 got.append(r)
             bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))
-            echoed = int(_wait_line(child, "echoed").split()[1])
+            _, echoed, stop = _wait_line(child, "echoed", timeout_s=15.0).split()
+            echoed = int(echoed)
             assert child.wait(5) == 0
         finally:
             if child.poll() is None:
@@ -400,13 +405,14 @@ def test_two_processes_5000_frames_no_loss_identical(max_frame_age_s):
             child.stderr.close()
         dropped = broker.frames_dropped_stale
     if max_frame_age_s is None:
-        assert dropped == 0
+        assert dropped == 0 and stop == "stop"
         assert echoed == len(sent)
         assert len(got) == len(sent)
         assert all(_same_frame(g, m) for g, m in zip(got, sent))
     else:  # on either leg (to the child, back from it): nothing lost that is not counted
         assert echoed <= len(sent)
-        assert len(got) + dropped == len(sent), (len(got), dropped)
+        # the stop frame is a frame too: a stall can drop it (the child then ends on its timeout)
+        assert len(got) + dropped == len(sent) + (stop == "timeout"), (len(got), dropped, stop)
         assert _is_subsequence(got, sent)
 
 

@@ -59,9 +59,13 @@ def _grids() -> study.Grids:
 @functools.lru_cache(maxsize=2)
 def _study_road(k: float, speed_mps: float, seed: int, wheelbase_m: float):
     """The study's road of a point and its wheel inputs: shared by the points on one road (gains,
-    loads), whose time responses differ only after them (2 kept: ~20 MB each at the study's rate)."""
+    loads), whose time responses differ only after them (2 kept: ~32 MB each at the study's rate;
+    read-only, so no point can change what a later one on the same road is given)."""
     road = study.study_road(k, speed_mps, seed, study.TIME_RESPONSE_S, study.RMS_BANDWIDTH_HZ)
-    return road, study.time_inputs(*road, speed_mps, wheelbase_m)
+    inputs = study.time_inputs(*road, speed_mps, wheelbase_m)
+    for a in inputs:
+        a.setflags(write=False)
+    return road, inputs
 
 
 def force_figures(force_n: np.ndarray, p: VehicleParams) -> dict:
@@ -111,7 +115,10 @@ def _passive_sil(road_k: float, speed_mps: float, seconds: float, seed: int, mod
                  mass_scale: float) -> tuple[np.ndarray, np.ndarray]:
     """(t_s, body acceleration) of the point's passive twin: the SIL loop at Kp = 0 (sil.run_passive)."""
     from rideblend_analysis.sil import run_passive
-    return run_passive(road_k, speed_mps, seconds, seed, model=model, vehicle=vehicle_for(mass_scale))
+    out = run_passive(road_k, speed_mps, seconds, seed, model=model, vehicle=vehicle_for(mass_scale))
+    for a in out:
+        a.setflags(write=False)  # cached: shared by the points on this road
+    return out
 
 
 def fixed_law_scale(pt: Point) -> float | None:

@@ -185,10 +185,16 @@ def time_response(
     runs several gains or loads on one road (they do not depend on either; the interpolation costs
     about a third of a run at the study's sampling rate)."""
     profile, dt = road if road is not None else study_road(k, speed_mps, seed, duration_s, bandwidth_hz)
-    z, zdot = inputs if inputs is not None else time_inputs(profile, dt, speed_mps, p.wheelbase_m, duration_s)
+    n = int(round(duration_s / dt)) + 1
+    if inputs is None:
+        z, zdot = time_inputs(profile, dt, speed_mps, p.wheelbase_m, duration_s)
+    else:
+        z, zdot = inputs
+        if len(z) != n or len(zdot) != n:
+            raise ValueError(f"inputs: {len(z)} samples, expected {n} ({duration_s:g} s at {dt:g} s, both ends)")
     model = discretize_road_model(state_space(p, kp, "accel"), dt)
     acc = simulate_road(model, z, zdot)[:, 0]
-    return TimeResponse(np.arange(len(acc)) * dt, z[:, 0], acc, -kp * acc, kp, dt)
+    return TimeResponse(np.arange(n) * dt, z[:, 0], acc, -kp * acc, kp, dt)
 
 
 # --- the study -----------------------------------------------------------------------------
@@ -261,7 +267,7 @@ def road_study(
     kps = sorted({0.0, *map(float, kps)})
     cont_n, peak_n = axle_force_limits_n(p)
     road = study_road(k, speed_mps, seed, TIME_RESPONSE_S, RMS_BANDWIDTH_HZ) if with_time else None
-    inputs = time_inputs(*road, speed_mps, p.wheelbase_m) if road is not None else None
+    inputs = time_inputs(*road, speed_mps, p.wheelbase_m) if road is not None and any(kp > 0 for kp in kps) else None
     rows: list[StudyRow] = []
     times: dict[float, TimeResponse] = {}
     # Both conventions differ by a constant factor of power: compute physical once, scale.
