@@ -129,7 +129,10 @@ def test_realtime_run_completes_within_2pp(tmp_path):
 
 
 def test_log_is_complete_after_sigterm(tmp_path):
-    with Broker(port=0) as broker:
+    # a burst from the process that runs the broker's thread: under load its frames can wait longer
+    # than the stale bound (MAX_FRAME_AGE_S) and be dropped, counted (tests/test_vbus.py's flood);
+    # this test is about the recorder's log, so the bound is off
+    with Broker(port=0, max_frame_age_s=None) as broker:
         log = tmp_path / "r.log"
         ready = tmp_path / "ready"
         rec = subprocess.Popen(hil.rideblend_argv("record", str(log), "-i", "rideblend", "-c", broker.channel,

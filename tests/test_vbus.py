@@ -259,9 +259,10 @@ def test_recv_timeout_is_honoured(broker):
         assert 0.15 <= time.monotonic() - t0 < 1.0
 
 
-def test_shutdown_flushes_everything_sent(broker):
-    """LINGER is 0, yet frames sent right before shutdown() still arrive (flush round-trip)."""
-    with RideblendBus(broker.channel) as rx:
+def test_shutdown_flushes_everything_sent():
+    """Frames sent right before shutdown() still arrive (flush round-trip). A burst: the stale bound
+    is off (as in the flood test's first case), this test is about the shutdown."""
+    with start_broker(port=0, max_frame_age_s=None) as broker, RideblendBus(broker.channel) as rx:
         tx = RideblendBus(broker.channel)
         sent = _frames(3000)
         for m in sent:
