@@ -106,28 +106,7 @@ class Plant:
         n = len(self._rec)
         cols = 7 + 4 * 7 if self._record_all else 4
         rec = np.array(self._rec, dtype=float).reshape(n, cols)
-        u = rec[:, :4]
-        body = self.body
-        q = body.force_response(u)[:, 1:]
-        drv = body.driver
-        road = {key: np.concatenate([np.asarray(ch[key]) for ch in body.road_chunks], axis=-1)[..., 1 : n + 1]
-                for key in ("acc", "pitch_rate", "road_front_m", "road_rear_m", *(("tyre",) if drv.c_tyre is not None else ()))}
-        a = body.a_last
-        f_last = np.stack([u[:, 0] + (u[:, 1] - u[:, 0]) * a, u[:, 2] + (u[:, 3] - u[:, 2]) * a], axis=1)
-        acc = road["acc"] + re_product(drv.c_acc, q) + f_last @ body.cm.acc_F
-        out = {
-            "t_s": np.arange(1, n + 1) * self.cfg.sim.period_s,
-            "zb_ddot_mps2": acc,
-            "pitch_rate_radps": road["pitch_rate"] + re_product(drv.c_pr, q),
-            "road_front_m": road["road_front_m"],
-            "road_rear_m": road["road_rear_m"],
-        }
-        if drv.c_tyre is not None:
-            dyn = (road["tyre"] + re_product(drv.c_tyre, q)).T
-            out["tyre_load_dyn_n"] = dyn
-            static = static_tyre_load_n(self.cfg.vehicle)
-            out["tyre_load_n"] = dyn + np.array(static)[None, :]
-            out["contact_lost"] = out["tyre_load_n"] < 0.0
+        out = _body_truth(self.cfg, self.body, n, rec[:, :4])
         if not self._record_all:
             return out
         tq = rec[:, 7:11]
@@ -159,15 +138,29 @@ def passive_ground_truth(cfg: PlantConfig, road: iso8608.RoadProfile, n_steps: i
         raise ValueError(f"n_steps must be >= 0, got {n_steps}")
     body = Body(cfg, road, speed_mps, seed, x0_m, keep_road=True)
     body.cover(n_steps)
+    return _body_truth(cfg, body, n_steps, None)
+
+
+def _body_truth(cfg: PlantConfig, body: Body, n: int, u: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The body's ground truth at the boundaries 1..n: the road's part (from the body's kept road
+    chunks) plus the response to the period inputs ``u`` (n, 4: target and start force of each axle);
+    ``u`` None: no axle force (the road's part alone)."""
     drv = body.driver
-    road_part = {key: np.concatenate([np.asarray(ch[key]) for ch in body.road_chunks], axis=-1)[..., 1 : n_steps + 1]
-                 for key in ("acc", "pitch_rate", "road_front_m", "road_rear_m",
-                             *(("tyre",) if drv.c_tyre is not None else ()))}
-    out = {"t_s": np.arange(1, n_steps + 1) * cfg.sim.period_s, "zb_ddot_mps2": road_part["acc"],
-           "pitch_rate_radps": road_part["pitch_rate"], "road_front_m": road_part["road_front_m"],
-           "road_rear_m": road_part["road_rear_m"]}
-    if drv.c_tyre is not None:
-        dyn = road_part["tyre"].T
+    road = {key: np.concatenate([np.asarray(ch[key]) for ch in body.road_chunks], axis=-1)[..., 1 : n + 1]
+            for key in ("acc", "pitch_rate", "road_front_m", "road_rear_m", *(("tyre",) if drv.c_tyre is not None else ()))}
+    acc, pitch_rate, tyre = road["acc"], road["pitch_rate"], road.get("tyre")
+    if u is not None:
+        q = body.force_response(u)[:, 1:]
+        a = body.a_last
+        f_last = np.stack([u[:, 0] + (u[:, 1] - u[:, 0]) * a, u[:, 2] + (u[:, 3] - u[:, 2]) * a], axis=1)
+        acc = acc + re_product(drv.c_acc, q) + f_last @ body.cm.acc_F
+        pitch_rate = pitch_rate + re_product(drv.c_pr, q)
+        if tyre is not None:
+            tyre = tyre + re_product(drv.c_tyre, q)
+    out = {"t_s": np.arange(1, n + 1) * cfg.sim.period_s, "zb_ddot_mps2": acc, "pitch_rate_radps": pitch_rate,
+           "road_front_m": road["road_front_m"], "road_rear_m": road["road_rear_m"]}
+    if tyre is not None:
+        dyn = tyre.T
         out["tyre_load_dyn_n"] = dyn
         out["tyre_load_n"] = dyn + np.array(static_tyre_load_n(cfg.vehicle))[None, :]
         out["contact_lost"] = out["tyre_load_n"] < 0.0
