@@ -20,7 +20,7 @@ import pytest
 from can import BusState
 
 from rideblend.bus import wait_stop_signal
-from rideblend_vbus import HEARTBEAT_PERIOD_S, MAX_FRAME_AGE_S, RideblendBus, start_broker
+from rideblend_vbus import HEARTBEAT_PERIOD_S, MAX_FRAME_AGE_S, Broker, RideblendBus, start_broker
 from rideblend_vbus.framing import encode_frame, restamp, decode_frame
 from vbus_support import BrokerProcess, RawPeer
 
@@ -389,3 +389,72 @@ def test_rideblend_bus_reports_the_connections_it_cut_off_when_it_stops():
         assert b._proc.wait(REPORT_WITHIN_S) == 0
         err = b._proc.stderr.read()
         assert "1 connections closed whose stream lost its framing" in err, err
+
+
+def _closed_by_broker(peer: RawPeer, timeout_s: float) -> bool:
+    """True if the broker closed *peer*'s connection (EOF) within *timeout_s*; what it reads before
+    (a heartbeat of an accepted connection) is skipped."""
+    peer.sock.settimeout(timeout_s)
+    try:
+        while peer.sock.recv(1 << 16):
+            pass
+    except socket.timeout:
+        return False
+    return True
+
+
+def test_broker_refuses_connections_beyond_its_limit_and_serves_the_others():
+    with start_broker(port=0, max_connections=2) as b:
+        with RideblendBus(b.channel) as tx, RideblendBus(b.channel) as rx:
+            with RawPeer(b.host, b.port) as third:
+                assert _closed_by_broker(third, REPORT_WITHIN_S)
+            assert b.connections_refused == 1
+            tx.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+            got = rx.recv(REPORT_WITHIN_S)
+            assert got is not None and got.arbitration_id == 0x123  # the two served still talk
+        # both closed: a new one is served again (not refused, not closed: it hears the heartbeat)
+        with RawPeer(b.host, b.port) as again:
+            assert again.recv(REPORT_WITHIN_S) is not None
+        assert b.connections_refused == 1
+
+
+@pytest.mark.parametrize("bad", [0, -1, True, 2.5, "4"])
+def test_broker_max_connections_must_be_a_positive_integer(bad):
+    with pytest.raises(ValueError, match=f"max_connections: must be an integer >= 1, got {bad!r}"):
+        Broker(port=0, max_connections=bad)
+
+
+def test_rideblend_bus_reports_the_connections_it_refused_when_it_stops():
+    with BrokerProcess(port=0, extra_args=("--max-connections", "1")) as b:
+        with RawPeer(b.host, b.port) as first, RawPeer(b.host, b.port) as second:
+            assert first.recv(REPORT_WITHIN_S) is not None  # served: a heartbeat
+            assert _closed_by_broker(second, REPORT_WITHIN_S)
+        b._proc.terminate()
+        assert b._proc.wait(REPORT_WITHIN_S) == 0
+        err = b._proc.stderr.read()
+        assert "1 connections refused beyond --max-connections 1" in err, err
+
+
+def test_rideblend_bus_names_its_flag_for_a_bad_connection_limit():
+    out = subprocess.run([sys.executable, "-m", "rideblend.bus", "--port", "0", "--max-connections", "0"],
+                         capture_output=True, text=True, timeout=60, env=CHILD_ENV)
+    assert out.returncode != 0
+    assert "--max-connections: must be an integer >= 1, got 0" in out.stderr, out.stderr
+
+
+def test_frames_nobody_reads_are_kept_up_to_a_bound_then_dropped_and_counted():
+    """A bus whose `state` is watched but that is never read keeps what it pumps for recv up to
+    pending_max (HWM_MSGS; 10 here), then drops the newer frames and counts them: bounded memory."""
+    with start_broker(port=0) as b, RideblendBus(b.channel) as tx, RideblendBus(b.channel) as rx:
+        rx.pending_max = 10
+        for i in range(50):
+            tx.send(can.Message(arbitration_id=0x200, data=i.to_bytes(2, "little"), is_extended_id=False))
+        tx.flush_tx_buffer()
+        deadline = time.monotonic() + REPORT_WITHIN_S
+        while rx.frames_dropped_unread < 40 and time.monotonic() < deadline:
+            assert rx.state == BusState.ACTIVE  # each look pumps what has arrived
+            time.sleep(0.01)
+        assert rx.frames_dropped_unread == 40
+        got = [rx.recv(0) for _ in range(11)]
+        assert [int.from_bytes(m.data, "little") for m in got[:10]] == list(range(10))  # the oldest, in order
+        assert got[10] is None

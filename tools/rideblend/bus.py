@@ -63,8 +63,13 @@ def run(args: argparse.Namespace) -> int:
             sock.setblocking(False)
         # refused here with this command's own flag in the message (the library names its keyword)
         normalise_host(args.host, args.allow_remote, opt_in="--allow-remote binds it, exposing the bus to other machines")
-        broker = vbus.Broker(args.host, args.port, allow_remote=args.allow_remote,
-                             max_frame_age_s=max_age_ms * 1e-3 if max_age_ms > 0 else None).start()
+        try:
+            broker = vbus.Broker(args.host, args.port, allow_remote=args.allow_remote,
+                                 max_frame_age_s=max_age_ms * 1e-3 if max_age_ms > 0 else None,
+                                 max_connections=args.max_connections)
+        except ValueError as exc:  # named by the library's keyword: give this command's flag
+            raise ValueError(str(exc).replace("max_connections", "--max-connections", 1)) from None
+        broker.start()
         try:
             old_fd = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
             for s in _STOP_SIGNALS:
@@ -88,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
             if broker.connections_closed_malformed:
                 log.warning("rideblend bus: %d connections closed whose stream lost its framing",
                             broker.connections_closed_malformed)
+            if broker.connections_refused:
+                log.warning("rideblend bus: %d connections refused beyond --max-connections %d",
+                            broker.connections_refused, broker.max_connections)
         print("rideblend bus: stopped", flush=True)
         return 0
     finally:
@@ -116,6 +124,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-frame-age-ms", type=float, default=vbus.MAX_FRAME_AGE_S * 1e3,
                    help=("drop frames older than this by their sender's clock (default %(default)g; 0: never). "
                          "With --allow-remote the machines' clocks must agree to well within it"))
+    p.add_argument("--max-connections", type=int, default=vbus.broker.MAX_CONNECTIONS,
+                   help=("connections served at once (default %(default)d); one more is closed and counted. "
+                         "Each may queue 2^20 frames for a slow reader, so this bounds the broker's memory"))
     p.set_defaults(func=run)
 
 

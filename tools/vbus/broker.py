@@ -29,7 +29,9 @@ every record it reads to every connection, the sender's own included (its echo),
   behind than that would get is dropped and counted (:attr:`Broker.frames_dropped_queue_full`),
   never blocking the other buses;
 * closes a connection whose stream lost its framing (a record length no bus sends), counted in
-  :attr:`Broker.connections_closed_malformed`.
+  :attr:`Broker.connections_closed_malformed`;
+* serves at most :data:`MAX_CONNECTIONS` connections at once (which bounds its queues' memory);
+  one more is closed on accept and counted in :attr:`Broker.connections_refused`.
 
 Why plain sockets and not a message library: on this 2-core machine a hop through ZeroMQ's I/O threads
 (the previous transport) cost ~4x a plain socket's (round trip through the broker 440 us against
@@ -54,7 +56,7 @@ from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, ch
 from .framing import (READ_BYTES, RecordReader, drain_backlog, encode_heartbeat, is_kind_frame, pack_records, probe_echo,
                       restamp, time_of)
 
-__all__ = ["HEARTBEAT_PERIOD_S", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
+__all__ = ["HEARTBEAT_PERIOD_S", "MAX_CONNECTIONS", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +73,10 @@ _ACCEPT_PAUSE_S = 0.5
 #: Well above the one-way latency under load (a few ms; HIL p99 below 10 ms beside two CPU-bound
 #: processes), so a live sender never loses a frame to it.
 MAX_FRAME_AGE_S = 0.1
+#: Connections the broker serves at once (:class:`Broker` ``max_connections``): a HIL run holds five,
+#: a campaign one bus per HIL point. Each may queue QUEUE_BYTES for a slow reader, so this bounds
+#: the broker's memory too (128 x 52 MB); a connection beyond it is closed at once and counted.
+MAX_CONNECTIONS = 128
 _EVENT_READ = selectors.EVENT_READ
 _EVENT_RW = selectors.EVENT_READ | selectors.EVENT_WRITE
 
@@ -99,14 +105,20 @@ class Broker:
     ``port=0`` picks a free port. Use :meth:`start` / :meth:`close`, or ``with Broker(...) as b:``.
     :attr:`channel` is the channel string. ``max_frame_age_s``: frames older than this by their
     sender time are dropped after a stall of the broker (module docstring; > 0, finite; None:
-    never). ``clock_s``: the broker's ``time.time()`` (for tests).
+    never). ``max_connections``: connections served at once (:data:`MAX_CONNECTIONS`; one more is
+    closed on accept and counted in :attr:`connections_refused`). ``clock_s``: the broker's
+    ``time.time()`` (for tests).
     """
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 max_frame_age_s: float | None = MAX_FRAME_AGE_S, clock_s=time.time) -> None:
+                 max_frame_age_s: float | None = MAX_FRAME_AGE_S, max_connections: int = MAX_CONNECTIONS,
+                 clock_s=time.time) -> None:
         if max_frame_age_s is not None and not (isinstance(max_frame_age_s, (int, float))
                                                 and 0 < max_frame_age_s < float("inf")):
             raise ValueError(f"max_frame_age_s: must be a finite number of seconds > 0 (or None), got {max_frame_age_s!r}")
+        if isinstance(max_connections, bool) or not isinstance(max_connections, int) or max_connections < 1:
+            raise ValueError(f"max_connections: must be an integer >= 1, got {max_connections!r}")
+        self.max_connections = max_connections
         self.host = normalise_host(host, allow_remote, opt_in="allow_remote=True binds it, exposing the bus to other machines")
         self.port = check_port(port, allow_zero=True)
         self.max_frame_age_s = max_frame_age_s
@@ -126,6 +138,8 @@ class Broker:
         self.frames_dropped_queue_full = 0
         #: connections closed because their stream lost its framing
         self.connections_closed_malformed = 0
+        #: connections closed on accept because max_connections were already served
+        self.connections_refused = 0
         self._last_stale_log_s = -1e9
         self._last_full_log_s = -1e9
         self._last_accept_log_s = -1e9
@@ -321,6 +335,15 @@ class Broker:
                     log.warning("rideblend bus broker on %s: accept failed (%s): not accepting for %.1f s",
                                 self.channel, exc, _ACCEPT_PAUSE_S)
                 return False
+            if len(conns) >= self.max_connections:
+                sock.close()
+                self.connections_refused += 1
+                now = time.monotonic()
+                if now - self._last_accept_log_s > 1.0:  # rate-limited: a connect loop must not flood the log
+                    self._last_accept_log_s = now
+                    log.warning("rideblend bus broker on %s: refused a connection: %d served already (%d refused so far)",
+                                self.channel, self.max_connections, self.connections_refused)
+                continue
             sock.setblocking(False)
             if sock.family != socket.AF_UNIX:
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -411,8 +434,9 @@ class Broker:
 
 
 def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 max_frame_age_s: float | None = MAX_FRAME_AGE_S) -> Broker:
+                 max_frame_age_s: float | None = MAX_FRAME_AGE_S, max_connections: int = MAX_CONNECTIONS) -> Broker:
     """Start a broker in a background thread; returns the started :class:`Broker` (``.channel``,
     ``.port``, ``.close()``, usable as a context manager). ``port=0``: any free port.
     """
-    return Broker(host, port, allow_remote=allow_remote, max_frame_age_s=max_frame_age_s).start()
+    return Broker(host, port, allow_remote=allow_remote, max_frame_age_s=max_frame_age_s,
+                  max_connections=max_connections).start()

@@ -17,6 +17,10 @@ a lost connection is made again (every :data:`RECONNECT_PERIOD_S` while the bus 
 receive, a send, or a look at ``state``), and once a broker on the same channel is heard the bus is
 ACTIVE again. Frames sent while there is no connection are dropped and counted
 (:attr:`RideblendBus.frames_dropped_disconnected`), as a CAN controller off the bus sends nothing.
+Frames read while the bus waits for something else (a flush's or shutdown's round trip, a look at
+``state``) are kept for :meth:`recv`, up to :data:`rideblend_vbus.channel.HWM_MSGS` (the broker's
+queue per connection); beyond that a bus nobody reads drops the newer ones and counts them
+(:attr:`RideblendBus.frames_dropped_unread`), as a CAN controller's full receive buffer does.
 The frames themselves are encoded by :mod:`rideblend_vbus.framing`.
 
 **Own echoes.** A bus with ``receive_own_messages`` gets every frame it sends back through the
@@ -113,6 +117,9 @@ class RideblendBus(BusABC):
     ``send`` is thread-safe (periodic tasks may send concurrently); receive from one thread.
     """
 
+    #: Received frames kept for :meth:`recv` at most while it is not called (module docstring).
+    pending_max = HWM_MSGS
+
     def __init__(
         self,
         channel: str | None = None,
@@ -174,6 +181,9 @@ class RideblendBus(BusABC):
         self._next_connect_ns = 0
         #: frames sent while the bus had no connection to the broker (dropped, as off the bus)
         self.frames_dropped_disconnected = 0
+        #: frames read for recv while HWM_MSGS were already kept unread (dropped: nobody reads this bus)
+        self.frames_dropped_unread = 0
+        self._last_unread_log_s = -1e9
         self._last_drop_log_s = -1e9
         try:
             try:
@@ -407,7 +417,7 @@ class RideblendBus(BusABC):
                 while self._queued():
                     frame, msg = self._take(self._rx.popleft())
                     if msg is not None:
-                        self._pending.append(msg)
+                        self._keep(msg)
                     elif frame is not None and frame.kind == KIND_PROBE:
                         if frame.sender_id == self._id and frame.nonce == nonce:
                             return True
@@ -506,7 +516,19 @@ class RideblendBus(BusABC):
         while self._queued():
             msg = self._take(self._rx.popleft())[1]
             if msg is not None:
-                self._pending.append(msg)
+                self._keep(msg)
+
+    def _keep(self, msg: Message) -> None:
+        """(Under _recv_lock.) Keep *msg* for recv, unless HWM_MSGS are kept already (then dropped, counted)."""
+        if len(self._pending) < self.pending_max:
+            self._pending.append(msg)
+            return
+        self.frames_dropped_unread += 1
+        now = time.monotonic()
+        if now - self._last_unread_log_s > 1.0:  # rate-limited: a flood must not flood the log
+            self._last_unread_log_s = now
+            log.warning("%s: %d received frames kept unread: newer ones dropped (%d so far)", self.channel,
+                        self.pending_max, self.frames_dropped_unread)
 
     # -- python-can API
 
