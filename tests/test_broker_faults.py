@@ -412,10 +412,16 @@ def test_broker_refuses_connections_beyond_its_limit_and_serves_the_others():
             tx.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
             got = rx.recv(REPORT_WITHIN_S)
             assert got is not None and got.arbitration_id == 0x123  # the two served still talk
+            # a bus that cannot get in says why, not "no bus here"
+            with pytest.raises(can.CanInitializationError, match="closed the connection without answering: "
+                                                                 "it may serve its --max-connections already"):
+                RideblendBus(b.channel, connect_timeout=0.5)
+            refused = b.connections_refused
+            assert refused >= 2
         # both closed: a new one is served again (not refused, not closed: it hears the heartbeat)
         with RawPeer(b.host, b.port) as again:
             assert again.recv(REPORT_WITHIN_S) is not None
-        assert b.connections_refused == 1
+        assert b.connections_refused == refused
 
 
 @pytest.mark.parametrize("bad", [0, -1, True, 2.5, "4"])

@@ -184,6 +184,7 @@ class RideblendBus(BusABC):
         #: frames read for recv while HWM_MSGS were already kept unread (dropped: nobody reads this bus)
         self.frames_dropped_unread = 0
         self._last_unread_log_s = -1e9
+        self._closed_by_broker = 0  # connections the broker ended (EOF) before the hello came back
         self._last_drop_log_s = -1e9
         try:
             try:
@@ -191,6 +192,10 @@ class RideblendBus(BusABC):
             except OSError:
                 self._set_sock(None)
             if self._sock is None or not self._round_trip(connect_timeout):
+                if self._closed_by_broker:
+                    raise CanInitializationError(
+                        f"the rideblend bus at {self.channel} closed the connection without answering: "
+                        "it may serve its --max-connections already")
                 raise CanInitializationError(
                     f"no rideblend bus at {self.channel} — start one with `rideblend bus"
                     + (f" --port {port}" if port != DEFAULT_PORT else "")
@@ -308,6 +313,7 @@ class RideblendBus(BusABC):
         except OSError:  # the connection is gone
             data = b""
         if not data:
+            self._closed_by_broker += 1
             self._lost()
             return
         try:
