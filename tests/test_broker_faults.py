@@ -394,13 +394,15 @@ def test_rideblend_bus_reports_the_connections_it_cut_off_when_it_stops():
 def _closed_by_broker(peer: RawPeer, timeout_s: float) -> bool:
     """True if the broker closed *peer*'s connection (EOF) within *timeout_s*; what it reads before
     (a heartbeat of an accepted connection) is skipped."""
-    peer.sock.settimeout(timeout_s)
+    deadline = time.monotonic() + timeout_s
     try:
-        while peer.sock.recv(1 << 16):
-            pass
+        while (left := deadline - time.monotonic()) > 0:  # a served peer hears heartbeats: no endless wait
+            peer.sock.settimeout(left)
+            if not peer.sock.recv(1 << 16):
+                return True
     except socket.timeout:
-        return False
-    return True
+        pass
+    return False
 
 
 def test_broker_refuses_connections_beyond_its_limit_and_serves_the_others():
@@ -413,7 +415,7 @@ def test_broker_refuses_connections_beyond_its_limit_and_serves_the_others():
             got = rx.recv(REPORT_WITHIN_S)
             assert got is not None and got.arbitration_id == 0x123  # the two served still talk
             # a bus that cannot get in says why, not "no bus here"
-            with pytest.raises(can.CanInitializationError, match="closed the connection without answering: "
+            with pytest.raises(can.CanInitializationError, match="closed the connection without a word: "
                                                                  "it may serve its --max-connections already"):
                 RideblendBus(b.channel, connect_timeout=0.5)
             refused = b.connections_refused
@@ -464,3 +466,56 @@ def test_frames_nobody_reads_are_kept_up_to_a_bound_then_dropped_and_counted():
         got = [rx.recv(0) for _ in range(11)]
         assert [int.from_bytes(m.data, "little") for m in got[:10]] == list(range(10))  # the oldest, in order
         assert got[10] is None
+
+
+def test_at_the_limit_a_new_connection_replaces_the_oldest_silent_one(monkeypatch):
+    """Slots held by sockets that never sent a record (no bus is silent: it sends its hello at once)
+    do not lock the buses out: at the limit the oldest silent one past the grace makes room."""
+    import rideblend_vbus.broker as broker_mod
+    monkeypatch.setattr(broker_mod, "_SILENT_GRACE_S", 0.05)
+    with start_broker(port=0, max_connections=2) as b:
+        with RawPeer(b.host, b.port) as idle_old, RawPeer(b.host, b.port) as idle_new:
+            assert idle_old.recv(REPORT_WITHIN_S) is not None  # both served (a heartbeat)...
+            assert idle_new.recv(REPORT_WITHIN_S) is not None
+            time.sleep(0.1)  # ...and silent past the grace
+            with RideblendBus(b.channel) as bus:  # gets in: the oldest silent one made room
+                assert bus.state == BusState.ACTIVE
+                assert _closed_by_broker(idle_old, REPORT_WITHIN_S)
+                assert b.connections_closed_silent == 1 and b.connections_refused == 0
+                time.sleep(0.1)
+                with RawPeer(b.host, b.port) as third:  # the other silent one makes room in turn
+                    assert _closed_by_broker(idle_new, REPORT_WITHIN_S)
+                    assert third.recv(REPORT_WITHIN_S) is not None
+                assert b.connections_closed_silent == 2
+                # the bus (heard) is never the one to go, nor a silent peer within the grace: refused
+                monkeypatch.setattr(broker_mod, "_SILENT_GRACE_S", 60.0)
+                with RawPeer(b.host, b.port) as fresh:
+                    assert fresh.recv(REPORT_WITHIN_S) is not None
+                    with RawPeer(b.host, b.port) as one_more:
+                        assert _closed_by_broker(one_more, REPORT_WITHIN_S)
+                assert b.connections_refused == 1
+                tx_ok = bus.state == BusState.ACTIVE
+            assert tx_ok
+
+
+def test_accept_takes_a_bounded_number_per_turn():
+    """A connect flood must not hold the forwarding loop in accept: at most _ACCEPTS_PER_TURN per
+    call (the level-triggered listener brings the rest on the next turns)."""
+    import selectors
+    import rideblend_vbus.broker as broker_mod
+    n = broker_mod._ACCEPTS_PER_TURN + 4
+    b = Broker(port=0)  # not started: its accept step alone, on a listener of our own
+    with socket.create_server(("127.0.0.1", 0), backlog=64) as listener, selectors.DefaultSelector() as sel:
+        listener.setblocking(False)
+        clients = [socket.create_connection(listener.getsockname()) for _ in range(n)]
+        try:
+            conns: dict = {}  # (a loopback connect returns once the kernel queued it for accept)
+            assert b._accept(sel, conns, listener)
+            assert len(conns) == broker_mod._ACCEPTS_PER_TURN
+            assert b._accept(sel, conns, listener)
+            assert len(conns) == n
+        finally:
+            for c in clients:
+                c.close()
+            for conn in conns.values():
+                conn.sock.close()

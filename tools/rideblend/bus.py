@@ -96,6 +96,9 @@ def run(args: argparse.Namespace) -> int:
             if broker.connections_refused:
                 log.warning("rideblend bus: %d connections refused beyond --max-connections %d",
                             broker.connections_refused, broker.max_connections)
+            if broker.connections_closed_silent:
+                log.warning("rideblend bus: %d silent connections closed at --max-connections %d to make room",
+                            broker.connections_closed_silent, broker.max_connections)
         print("rideblend bus: stopped", flush=True)
         return 0
     finally:
@@ -125,8 +128,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=("drop frames older than this by their sender's clock (default %(default)g; 0: never). "
                          "With --allow-remote the machines' clocks must agree to well within it"))
     p.add_argument("--max-connections", type=int, default=vbus.broker.MAX_CONNECTIONS,
-                   help=("connections served at once (default %(default)d); one more is closed and counted. "
-                         "Each may queue 2^20 frames for a slow reader, so this bounds the broker's memory"))
+                   help=("connections served at once (default %(default)d): at the limit a new one replaces the "
+                         "oldest that has sent nothing for 1 s, else it is closed; both counted. Each may queue 2^20 "
+                         "frames for a slow reader, so this caps the broker's queues"))
     p.set_defaults(func=run)
 
 

@@ -30,8 +30,10 @@ every record it reads to every connection, the sender's own included (its echo),
   never blocking the other buses;
 * closes a connection whose stream lost its framing (a record length no bus sends), counted in
   :attr:`Broker.connections_closed_malformed`;
-* serves at most :data:`MAX_CONNECTIONS` connections at once (which bounds its queues' memory);
-  one more is closed on accept and counted in :attr:`Broker.connections_refused`.
+* serves at most :data:`MAX_CONNECTIONS` connections at once (which caps its queues' memory); at
+  the limit a new one replaces the oldest that has sent nothing for a second since it was accepted
+  (:attr:`Broker.connections_closed_silent`), else it is closed on accept
+  (:attr:`Broker.connections_refused`). A peer that speaks the protocol can still hold slots.
 
 Why plain sockets and not a message library: on this 2-core machine a hop through ZeroMQ's I/O threads
 (the previous transport) cost ~4x a plain socket's (round trip through the broker 440 us against
@@ -73,10 +75,17 @@ _ACCEPT_PAUSE_S = 0.5
 #: Well above the one-way latency under load (a few ms; HIL p99 below 10 ms beside two CPU-bound
 #: processes), so a live sender never loses a frame to it.
 MAX_FRAME_AGE_S = 0.1
-#: Connections the broker serves at once (:class:`Broker` ``max_connections``): a HIL run holds five,
-#: a campaign one bus per HIL point. Each may queue QUEUE_BYTES for a slow reader, so this bounds
-#: the broker's memory too (128 x 52 MB); a connection beyond it is closed at once and counted.
+#: Connections the broker serves at once (:class:`Broker` ``max_connections``): a HIL run holds five
+#: (a campaign's HIL points have a broker each). Each may queue QUEUE_BYTES for a slow reader, so
+#: this caps the broker's queues at 128 x 52 MB. At the limit, a new connection takes the place of
+#: the oldest one that has sent nothing for _SILENT_GRACE_S since it was accepted (no bus is silent:
+#: it sends its hello at once), else it is closed at once; both are counted.
 MAX_CONNECTIONS = 128
+#: How long a connection may have sent nothing before a new one may take its place at the limit [s].
+_SILENT_GRACE_S = 1.0
+#: Connections accepted per listener and turn of the loop: a connect flood must not starve the
+#: forwarding (the listener is level-triggered: the rest are accepted on the next turns).
+_ACCEPTS_PER_TURN = 16
 _EVENT_READ = selectors.EVENT_READ
 _EVENT_RW = selectors.EVENT_READ | selectors.EVENT_WRITE
 
@@ -88,10 +97,12 @@ class BrokerBindError(OSError):
 class _Conn:
     """One bus's connection: its socket, its reader and what waits to be written to it."""
 
-    __slots__ = ("sock", "reader", "out", "echo")
+    __slots__ = ("sock", "reader", "out", "echo", "accepted_ns", "heard")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
+        self.accepted_ns = time.monotonic_ns()
+        self.heard = False  # it has sent a record (every bus sends its hello probe at once)
         self.echo = True  # send its own CAN frames back to it (its probes say otherwise)
         self.reader = RecordReader()
         # bytes not yet written, oldest first (one buffer: linear to drain); registered for
@@ -140,6 +151,9 @@ class Broker:
         self.connections_closed_malformed = 0
         #: connections closed on accept because max_connections were already served
         self.connections_refused = 0
+        #: connections closed at the limit to make room, having sent nothing since accepted
+        self.connections_closed_silent = 0
+        self._last_refuse_log_s = -1e9
         self._last_stale_log_s = -1e9
         self._last_full_log_s = -1e9
         self._last_accept_log_s = -1e9
@@ -281,6 +295,7 @@ class Broker:
                 if not data:
                     self._drop(sel, conns, conn)
                     continue
+                conn.heard = True
                 try:
                     records = conn.reader.feed(data)
                 except ValueError as exc:
@@ -322,8 +337,9 @@ class Broker:
             t_prev = time.monotonic_ns()  # the turn's end: a stop before the next turn is seen there
 
     def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], listener: socket.socket) -> bool:
-        """Accept what is waiting; False if an accept failed for want of resources (pause accepting)."""
-        while True:
+        """Accept what is waiting (up to _ACCEPTS_PER_TURN); False if an accept failed for want of
+        resources (pause accepting)."""
+        for _ in range(_ACCEPTS_PER_TURN):
             try:
                 sock, _ = listener.accept()
             except (BlockingIOError, InterruptedError):
@@ -335,12 +351,12 @@ class Broker:
                     log.warning("rideblend bus broker on %s: accept failed (%s): not accepting for %.1f s",
                                 self.channel, exc, _ACCEPT_PAUSE_S)
                 return False
-            if len(conns) >= self.max_connections:
+            if len(conns) >= self.max_connections and not self._evict_silent(sel, conns):
                 sock.close()
                 self.connections_refused += 1
                 now = time.monotonic()
-                if now - self._last_accept_log_s > 1.0:  # rate-limited: a connect loop must not flood the log
-                    self._last_accept_log_s = now
+                if now - self._last_refuse_log_s > 1.0:  # rate-limited: a connect loop must not flood the log
+                    self._last_refuse_log_s = now
                     log.warning("rideblend bus broker on %s: refused a connection: %d served already (%d refused so far)",
                                 self.channel, self.max_connections, self.connections_refused)
                 continue
@@ -350,6 +366,18 @@ class Broker:
             conn = _Conn(sock)
             conns[sock.fileno()] = conn
             sel.register(sock, _EVENT_READ)
+        return True
+
+    def _evict_silent(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> bool:
+        """At the limit: close the oldest connection that has sent nothing for _SILENT_GRACE_S since it was
+        accepted (True), to make room; False if there is none."""
+        oldest_ns = time.monotonic_ns() - round(_SILENT_GRACE_S * 1e9)
+        silent = [c for c in conns.values() if not c.heard and c.accepted_ns <= oldest_ns]
+        if not silent:
+            return False
+        self._drop(sel, conns, min(silent, key=lambda c: c.accepted_ns))
+        self.connections_closed_silent += 1
+        return True
 
     def _drop(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], conn: _Conn) -> None:
         fd = conn.sock.fileno()

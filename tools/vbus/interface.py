@@ -18,9 +18,10 @@ receive, a send, or a look at ``state``), and once a broker on the same channel 
 ACTIVE again. Frames sent while there is no connection are dropped and counted
 (:attr:`RideblendBus.frames_dropped_disconnected`), as a CAN controller off the bus sends nothing.
 Frames read while the bus waits for something else (a flush's or shutdown's round trip, a look at
-``state``) are kept for :meth:`recv`, up to :data:`rideblend_vbus.channel.HWM_MSGS` (the broker's
-queue per connection); beyond that a bus nobody reads drops the newer ones and counts them
-(:attr:`RideblendBus.frames_dropped_unread`), as a CAN controller's full receive buffer does.
+``state``) are kept for :meth:`recv`, up to :attr:`RideblendBus.pending_max` (2**16: 23 s of HIL
+traffic, ~20 MB of python-can messages); beyond that a bus nobody reads drops the newer ones and
+counts them (:attr:`RideblendBus.frames_dropped_unread`), as a CAN controller's full receive
+buffer does.
 The frames themselves are encoded by :mod:`rideblend_vbus.framing`.
 
 **Own echoes.** A bus with ``receive_own_messages`` gets every frame it sends back through the
@@ -117,8 +118,9 @@ class RideblendBus(BusABC):
     ``send`` is thread-safe (periodic tasks may send concurrently); receive from one thread.
     """
 
-    #: Received frames kept for :meth:`recv` at most while it is not called (module docstring).
-    pending_max = HWM_MSGS
+    #: Received frames kept for :meth:`recv` at most while it is not called (module docstring):
+    #: 2**16 (~300 bytes each as python-can messages).
+    pending_max = 1 << 16
 
     def __init__(
         self,
@@ -181,10 +183,14 @@ class RideblendBus(BusABC):
         self._next_connect_ns = 0
         #: frames sent while the bus had no connection to the broker (dropped, as off the bus)
         self.frames_dropped_disconnected = 0
-        #: frames read for recv while HWM_MSGS were already kept unread (dropped: nobody reads this bus)
+        #: frames read for recv while pending_max were already kept unread (dropped: nobody reads this bus)
         self.frames_dropped_unread = 0
         self._last_unread_log_s = -1e9
-        self._closed_by_broker = 0  # connections the broker ended (EOF) before the hello came back
+        #: connections that ended (EOF) before a byte came from the broker: a broker at its
+        #: --max-connections closes a new one so (or anything else that accepts and closes)
+        self._closed_unheard = 0
+        self._rx_bytes_on_conn = 0
+        self._last_reconnect_log_s = -1e9
         self._last_drop_log_s = -1e9
         try:
             try:
@@ -192,9 +198,9 @@ class RideblendBus(BusABC):
             except OSError:
                 self._set_sock(None)
             if self._sock is None or not self._round_trip(connect_timeout):
-                if self._closed_by_broker:
+                if self._closed_unheard:
                     raise CanInitializationError(
-                        f"the rideblend bus at {self.channel} closed the connection without answering: "
+                        f"the rideblend bus at {self.channel} closed the connection without a word: "
                         "it may serve its --max-connections already")
                 raise CanInitializationError(
                     f"no rideblend bus at {self.channel} — start one with `rideblend bus"
@@ -239,6 +245,7 @@ class RideblendBus(BusABC):
             self._poll.register(sock, select.POLLIN)
             self._polling_out = False
             self._connected_ns = time.monotonic_ns()
+            self._rx_bytes_on_conn = 0
 
     def _lost(self) -> None:
         """The connection is gone (under _recv_lock): close it; the next use makes a new one.
@@ -290,7 +297,10 @@ class RideblendBus(BusABC):
             self._set_sock(sock)
             # first on the new connection, before any frame: whether the broker echoes ours
             self._transmit([encode_probe(self._id, os.urandom(8), time.time(), echo=self._receive_own)])
-        log.info("%s: connected to the broker again", self.channel)
+        now_s = time.monotonic()
+        if now_s - self._last_reconnect_log_s > 1.0:  # rate-limited: a broker that refuses us is retried at 10 Hz
+            self._last_reconnect_log_s = now_s
+            log.info("%s: connected to the broker again", self.channel)
         return True
 
     def _try_repair(self) -> None:
@@ -313,9 +323,11 @@ class RideblendBus(BusABC):
         except OSError:  # the connection is gone
             data = b""
         if not data:
-            self._closed_by_broker += 1
+            if not self._rx_bytes_on_conn:
+                self._closed_unheard += 1
             self._lost()
             return
+        self._rx_bytes_on_conn += len(data)
         try:
             self._rx.extend(self._reader.feed(data))
         except ValueError as exc:
@@ -513,8 +525,9 @@ class RideblendBus(BusABC):
         silent_ns = time.monotonic_ns() - self._last_heard_ns
         if silent_ns > self._silence_ns and not self._broker_lost:
             self._broker_lost = True
-            log.warning("%s: no heartbeat from the broker for %.1f s: bus ERROR (is `rideblend bus` running?)",
-                        self.channel, silent_ns * 1e-9)
+            hint = ("it closes this bus's connections without a word: it may serve its --max-connections already"
+                    if self._closed_unheard else "is `rideblend bus` running?")
+            log.warning("%s: no heartbeat from the broker for %.1f s: bus ERROR (%s)", self.channel, silent_ns * 1e-9, hint)
         return self._broker_lost
 
     def _pump(self) -> None:
@@ -525,7 +538,7 @@ class RideblendBus(BusABC):
                 self._keep(msg)
 
     def _keep(self, msg: Message) -> None:
-        """(Under _recv_lock.) Keep *msg* for recv, unless HWM_MSGS are kept already (then dropped, counted)."""
+        """(Under _recv_lock.) Keep *msg* for recv, unless pending_max are kept already (then dropped, counted)."""
         if len(self._pending) < self.pending_max:
             self._pending.append(msg)
             return
