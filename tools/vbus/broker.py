@@ -21,9 +21,9 @@ every record it reads to every connection, the sender's own included (its echo),
   (:attr:`Broker.frames_dropped_stale`): frames held while the broker was stopped (SIGSTOP) would
   otherwise leave it restamped as fresh. A broker that is merely busy (a flood) forwards everything,
   late but whole, so a logger loses nothing; one that is behind *and* stalls cannot tell its backlog
-  from frames held through a stop, and drops (and counts) what the stall made older than the bound. The sender's clock and the broker's are the same on
-  loopback; with ``allow_remote`` they are two machines' clocks, which must agree to well within the
-  bound (NTP: milliseconds);
+  from frames held through a stop, and drops (and counts) what the stall made older than the bound.
+  The sender's clock and the broker's are the same on loopback; with ``allow_remote`` they are two
+  machines' clocks, which must agree to well within the bound (NTP: milliseconds);
 * **queues** for a reader that is behind up to :data:`rideblend_vbus.channel.QUEUE_BYTES` per
   connection (2**20 classic frames, a minute of HIL traffic nine times over); what a reader further
   behind than that would get is dropped and counted (:attr:`Broker.frames_dropped_queue_full`),
@@ -116,9 +116,9 @@ class Broker:
     ``port=0`` picks a free port. Use :meth:`start` / :meth:`close`, or ``with Broker(...) as b:``.
     :attr:`channel` is the channel string. ``max_frame_age_s``: frames older than this by their
     sender time are dropped after a stall of the broker (module docstring; > 0, finite; None:
-    never). ``max_connections``: connections served at once (:data:`MAX_CONNECTIONS`; one more is
-    closed on accept and counted in :attr:`connections_refused`). ``clock_s``: the broker's
-    ``time.time()`` (for tests).
+    never). ``max_connections``: connections served at once (:data:`MAX_CONNECTIONS`; one more
+    replaces the oldest silent one, :attr:`connections_closed_silent`, or is closed on accept,
+    :attr:`connections_refused`). ``clock_s``: the broker's ``time.time()`` (for tests).
     """
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,

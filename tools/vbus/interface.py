@@ -186,8 +186,8 @@ class RideblendBus(BusABC):
         #: frames read for recv while pending_max were already kept unread (dropped: nobody reads this bus)
         self.frames_dropped_unread = 0
         self._last_unread_log_s = -1e9
-        #: connections that ended (EOF) before a byte came from the broker: a broker at its
-        #: --max-connections closes a new one so (or anything else that accepts and closes)
+        #: connections in a row that ended (EOF) before a byte came from the broker: a broker at
+        #: its --max-connections closes a new one so (or anything else that accepts and closes)
         self._closed_unheard = 0
         self._rx_bytes_on_conn = 0
         self._last_reconnect_log_s = -1e9
@@ -327,6 +327,8 @@ class RideblendBus(BusABC):
                 self._closed_unheard += 1
             self._lost()
             return
+        if not self._rx_bytes_on_conn:
+            self._closed_unheard = 0  # heard on this connection: what came before is over
         self._rx_bytes_on_conn += len(data)
         try:
             self._rx.extend(self._reader.feed(data))
