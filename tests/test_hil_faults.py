@@ -1,6 +1,8 @@
 """Fault injection on the live virtual bus: plant and controller as separate processes (``-m hil``).
 
-Every test starts its own broker (``Broker(port=0)``), a realtime plant and a controller with its
+Every test starts its own broker (``rideblend bus`` in a process of its own, as ``rideblend hil`` runs it:
+a broker thread in this process would share its interpreter with the monitor, which parses every frame,
+and stalled 300 ms once beside two CPU-bound processes), a realtime plant and a controller with its
 default trigger (IMU-triggered with a timer watchdog; ``--gain-mode fixed --kp 300``), and watches the bus from the test process with a
 monitor connection (receive timestamps are the monitor's ``time.time()``). Faults are real:
 SIGKILL/SIGSTOP/SIGTERM of a process, and bad frames sent from a third bus connection. Every
@@ -27,7 +29,7 @@ from firmware_py.calibration import load_calibration
 from rideblend_dbc.codec import Codec
 from plant_sim.config import load_plant_config
 from rideblend import hil
-from rideblend_vbus import Broker
+from vbus_support import BrokerProcess
 
 pytestmark = pytest.mark.hil
 
@@ -174,7 +176,7 @@ class System:
 
     def __init__(self, workdir: Path) -> None:
         self.workdir = workdir
-        self.broker = Broker(port=0).start()
+        self.broker = BrokerProcess(port=0)
         self.channel = self.broker.channel
         self.bus_args = ["--interface", "rideblend", "--channel", self.channel]
         self.group = hil.ProcessGroup(workdir)
