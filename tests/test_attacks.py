@@ -17,9 +17,9 @@ import pytest
 
 from rideblend_dbc.codec import Codec
 from rideblend_dbc.enums import ControllerFault, InverterFault
-from rideblend_vbus import Broker
 from test_hil_faults import (ACTIVE, CAL, FAULT, IDS, INV_NAMES, PERIOD_S, PLANT, SCHED_SLACK_S, System,
                              torque_requests)
+from vbus_support import BrokerProcess
 
 pytestmark = pytest.mark.hil
 
@@ -183,7 +183,7 @@ def test_the_bus_killed_and_restarted_brings_the_system_back_to_active(system):
     host, port = s.broker.host, s.broker.port
     s.broker.close()
     time.sleep(LATCH_S * 1.5)
-    s.broker = Broker(host, port).start()
+    s.broker = BrokerProcess(host, port)  # a process of its own, as System starts it
     s.wait_active(5.0 + RECOVERY_S, m.mark())
     assert m.state() == ACTIVE
     for name in INV_NAMES:
