@@ -52,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     max_age_ms = args.max_frame_age_ms
     if not (math.isfinite(max_age_ms) and max_age_ms >= 0):
         raise ValueError(f"--max-frame-age-ms: must be >= 0 (0: never drop), got {max_age_ms!r}")
+    if args.max_connections < 1:  # (argparse made it an int) checked here: the message names this flag
+        raise ValueError(f"--max-connections: must be an integer >= 1, got {args.max_connections!r}")
     # Block the stop signals while the broker thread starts (threads inherit the mask), so they
     # are only ever delivered to this thread, never inside the proxy's poll.
     old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
@@ -63,13 +65,9 @@ def run(args: argparse.Namespace) -> int:
             sock.setblocking(False)
         # refused here with this command's own flag in the message (the library names its keyword)
         normalise_host(args.host, args.allow_remote, opt_in="--allow-remote binds it, exposing the bus to other machines")
-        try:
-            broker = vbus.Broker(args.host, args.port, allow_remote=args.allow_remote,
-                                 max_frame_age_s=max_age_ms * 1e-3 if max_age_ms > 0 else None,
-                                 max_connections=args.max_connections)
-        except ValueError as exc:  # named by the library's keyword: give this command's flag
-            raise ValueError(str(exc).replace("max_connections", "--max-connections", 1)) from None
-        broker.start()
+        broker = vbus.Broker(args.host, args.port, allow_remote=args.allow_remote,
+                             max_frame_age_s=max_age_ms * 1e-3 if max_age_ms > 0 else None,
+                             max_connections=args.max_connections).start()
         try:
             old_fd = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
             for s in _STOP_SIGNALS:
