@@ -529,3 +529,15 @@ def test_a_broker_whose_local_socket_name_is_held_refuses_to_start():
         squat.close()
     with Broker(port=port) as again:  # the TCP port was released by the refusal
         assert again.port == port
+
+
+def test_log_gate_opens_at_once_then_once_per_period():
+    """The one gate of the bus's rate-limited log lines (the clock passed in)."""
+    from rideblend_vbus.ratelimit import LogGate
+    now = [100.0]
+    gate = LogGate(1.0, clock_s=lambda: now[0])
+    seen = []
+    for t in (100.0, 100.5, 101.0, 101.01, 101.5, 102.0, 102.02, 105.0):
+        now[0] = t
+        seen.append(gate.due())
+    assert seen == [True, False, False, True, False, False, True, True]

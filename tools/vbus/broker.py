@@ -57,6 +57,7 @@ import time
 from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, check_port, local_address, normalise_host
 from .framing import (READ_BYTES, RecordReader, drain_backlog, encode_heartbeat, is_kind_frame, pack_records, probe_echo,
                       restamp, time_of)
+from .ratelimit import LogGate
 
 __all__ = ["HEARTBEAT_PERIOD_S", "MAX_CONNECTIONS", "MAX_FRAME_AGE_S", "Broker", "BrokerBindError", "start_broker"]
 
@@ -153,10 +154,10 @@ class Broker:
         self.connections_refused = 0
         #: connections closed at the limit to make room, having sent nothing since accepted
         self.connections_closed_silent = 0
-        self._last_refuse_log_s = -1e9
-        self._last_stale_log_s = -1e9
-        self._last_full_log_s = -1e9
-        self._last_accept_log_s = -1e9
+        self._refuse_log = LogGate()
+        self._stale_log = LogGate()
+        self._full_log = LogGate()
+        self._accept_log = LogGate()
 
     @property
     def channel(self) -> str:
@@ -345,18 +346,14 @@ class Broker:
             except (BlockingIOError, InterruptedError):
                 return True
             except OSError as exc:  # out of descriptors: refuse for a while, keep serving the others
-                now = time.monotonic()
-                if now - self._last_accept_log_s > 1.0:  # rate-limited
-                    self._last_accept_log_s = now
+                if self._accept_log.due():  # rate-limited
                     log.warning("rideblend bus broker on %s: accept failed (%s): not accepting for %.1f s",
                                 self.channel, exc, _ACCEPT_PAUSE_S)
                 return False
             if len(conns) >= self.max_connections and not self._evict_silent(sel, conns):
                 sock.close()
                 self.connections_refused += 1
-                now = time.monotonic()
-                if now - self._last_refuse_log_s > 1.0:  # rate-limited: a connect loop must not flood the log
-                    self._last_refuse_log_s = now
+                if self._refuse_log.due():  # rate-limited: a connect loop must not flood the log
                     log.warning("rideblend bus broker on %s: refused a connection: %d served already (%d refused so far)",
                                 self.channel, self.max_connections, self.connections_refused)
                 continue
@@ -424,17 +421,13 @@ class Broker:
 
     def _full(self, n_frames: int) -> None:
         self.frames_dropped_queue_full += n_frames
-        now = time.monotonic()
-        if n_frames and now - self._last_full_log_s > 1.0:  # rate-limited: a backlog must not flood the log
-            self._last_full_log_s = now
+        if n_frames and self._full_log.due():  # rate-limited: a backlog must not flood the log
             log.warning("rideblend bus broker on %s: a reader is %d bytes behind: frames dropped for it (%d so far)",
                         self.channel, QUEUE_BYTES, self.frames_dropped_queue_full)
 
     def _stale(self, age_s: float) -> None:
         self.frames_dropped_stale += 1
-        now = time.monotonic()
-        if now - self._last_stale_log_s > 1.0:  # rate-limited: a backlog must not flood the log
-            self._last_stale_log_s = now
+        if self._stale_log.due():  # rate-limited: a backlog must not flood the log
             log.warning("rideblend bus broker on %s: dropped a frame %.0f ms old by its sender's time (bound %.0f ms; "
                         "%d so far)", self.channel, age_s * 1e3, self.max_frame_age_s * 1e3, self.frames_dropped_stale)
 

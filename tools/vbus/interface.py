@@ -59,6 +59,7 @@ from .channel import (DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUE
                       parse_channel)
 from .framing import (KIND_FRAME, KIND_PROBE, READ_BYTES, DecodedFrame, RecordReader, decode_frame, drain_backlog, echo_of,
                       echo_tag, encode_frame, encode_probe, is_frame_from, pack_records)
+from .ratelimit import LogGate
 
 __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_LOG_CHANNEL", "DEFAULT_SILENCE_TIMEOUT_S",
            "RideblendBus"]
@@ -157,7 +158,7 @@ class RideblendBus(BusABC):
         self._echoed_seq = -1  # the last of our frames seen back through the broker
         #: frames that claimed this bus's sender id but that it did not send (delivered, is_rx=True)
         self.frames_with_own_id_not_sent = 0
-        self._last_forged_log_s = -1e9
+        self._forged_log = LogGate()
         self._pending: collections.deque[Message] = collections.deque()
         # frames sent inside batch(): transport frames waiting to leave as one message (under _send_lock)
         self._batch_depth = 0
@@ -165,7 +166,7 @@ class RideblendBus(BusABC):
         self._send_lock = threading.Lock()
         self._recv_lock = threading.RLock()
         self._bad_frames = 0
-        self._last_bad_log_s = -1e9
+        self._bad_log = LogGate()
         self.last_sent_time_s: float | None = None
         if fd:
             self._can_protocol = CanProtocol.CAN_FD
@@ -185,13 +186,13 @@ class RideblendBus(BusABC):
         self.frames_dropped_disconnected = 0
         #: frames read for recv while pending_max were already kept unread (dropped: nobody reads this bus)
         self.frames_dropped_unread = 0
-        self._last_unread_log_s = -1e9
+        self._unread_log = LogGate()
         #: connections in a row that ended (EOF) before a byte came from the broker: a broker at
         #: its --max-connections closes a new one so (or anything else that accepts and closes)
         self._closed_unheard = 0
-        self._rx_bytes_on_conn = 0
-        self._last_reconnect_log_s = -1e9
-        self._last_drop_log_s = -1e9
+        self._heard_on_conn = False  # a byte came on the connection in use
+        self._reconnect_log = LogGate()
+        self._drop_log = LogGate()
         try:
             try:
                 self._set_sock(self._connect(connect_timeout))
@@ -245,7 +246,7 @@ class RideblendBus(BusABC):
             self._poll.register(sock, select.POLLIN)
             self._polling_out = False
             self._connected_ns = time.monotonic_ns()
-            self._rx_bytes_on_conn = 0
+            self._heard_on_conn = False
 
     def _lost(self) -> None:
         """The connection is gone (under _recv_lock): close it; the next use makes a new one.
@@ -271,9 +272,7 @@ class RideblendBus(BusABC):
 
     def _drop_count(self, n: int) -> None:
         self.frames_dropped_disconnected += n
-        now = time.monotonic()
-        if now - self._last_drop_log_s > 1.0:  # rate-limited: a sender at 500 Hz must not flood the log
-            self._last_drop_log_s = now
+        if self._drop_log.due():  # rate-limited: a sender at 500 Hz must not flood the log
             log.warning("%s: no connection to the broker: frames dropped (%d so far)", self.channel,
                         self.frames_dropped_disconnected)
 
@@ -297,9 +296,7 @@ class RideblendBus(BusABC):
             self._set_sock(sock)
             # first on the new connection, before any frame: whether the broker echoes ours
             self._transmit([encode_probe(self._id, os.urandom(8), time.time(), echo=self._receive_own)])
-        now_s = time.monotonic()
-        if now_s - self._last_reconnect_log_s > 1.0:  # rate-limited: a broker that refuses us is retried at 10 Hz
-            self._last_reconnect_log_s = now_s
+        if self._reconnect_log.due():  # rate-limited: a broker that refuses us is retried at 10 Hz
             log.info("%s: connected to the broker again", self.channel)
         return True
 
@@ -323,13 +320,13 @@ class RideblendBus(BusABC):
         except OSError:  # the connection is gone
             data = b""
         if not data:
-            if not self._rx_bytes_on_conn:
+            if not self._heard_on_conn:
                 self._closed_unheard += 1
             self._lost()
             return
-        if not self._rx_bytes_on_conn:
+        if not self._heard_on_conn:
+            self._heard_on_conn = True
             self._closed_unheard = 0  # heard on this connection: what came before is over
-        self._rx_bytes_on_conn += len(data)
         try:
             self._rx.extend(self._reader.feed(data))
         except ValueError as exc:
@@ -454,9 +451,7 @@ class RideblendBus(BusABC):
 
     def _bad(self, exc: ValueError) -> None:
         self._bad_frames += 1
-        now = time.monotonic()
-        if now - self._last_bad_log_s > 1.0:  # rate-limited: a flood must not flood the log
-            self._last_bad_log_s = now
+        if self._bad_log.due():  # rate-limited: a flood must not flood the log
             log.warning("%s: dropped malformed transport frame (%s); %d so far", self.channel, exc, self._bad_frames)
 
     def _own_echo(self, raw: bytes) -> bool:
@@ -475,9 +470,7 @@ class RideblendBus(BusABC):
 
     def _not_sent(self) -> None:
         self.frames_with_own_id_not_sent += 1
-        now = time.monotonic()
-        if now - self._last_forged_log_s > 1.0:  # rate-limited: a flood must not flood the log
-            self._last_forged_log_s = now
+        if self._forged_log.due():  # rate-limited: a flood must not flood the log
             log.warning("%s: received a frame with this bus's sender id that it did not send (delivered as "
                         "received); %d so far", self.channel, self.frames_with_own_id_not_sent)
 
@@ -545,9 +538,7 @@ class RideblendBus(BusABC):
             self._pending.append(msg)
             return
         self.frames_dropped_unread += 1
-        now = time.monotonic()
-        if now - self._last_unread_log_s > 1.0:  # rate-limited: a flood must not flood the log
-            self._last_unread_log_s = now
+        if self._unread_log.due():  # rate-limited: a flood must not flood the log
             log.warning("%s: %d received frames kept unread: newer ones dropped (%d so far)", self.channel,
                         self.pending_max, self.frames_dropped_unread)
 
