@@ -146,10 +146,14 @@ class FrameWriter:
 
     def zero_torque(self) -> tuple[dict, dict]:
         """Enable = 0 and 0 Nm on both axles (the frames of every exit)."""
-        for d in (self.torque_front, self.torque_rear):
-            for k in d:
-                d[k] = 0 if k.endswith("_Enable") else 0.0
-        return self.torque_front, self.torque_rear
+        return self.zero_axle(self.torque_front), self.zero_axle(self.torque_rear)
+
+    @staticmethod
+    def zero_axle(signals: dict) -> dict:
+        """Enable = 0 and 0 Nm in one axle's request *signals* (in place; returned)."""
+        for k in signals:
+            signals[k] = 0 if k.endswith("_Enable") else 0.0
+        return signals
 
     def torque(self, out: Outputs) -> tuple[dict, dict]:
         """RB_TorqueReq_F/R: both motors of an axle get the axle's torque."""

@@ -32,8 +32,12 @@ Outside lockstep every received frame is judged by its bus timestamp against the
 so after a stall (SIGSTOP, a starved process) the backlog is dropped and the first cycle sees the
 timeout before anything is sent (the core also restarts its torque from 0 Nm after a gap longer than
 the IMU timeout). A cycle stalled between taking its data and sending (stopped inside the step)
-sends zero torque instead of the request it computed (``tx_stale``), so no request older than the
-IMU timeout leaves the controller.
+sends zero torque instead of the request it computed (``tx_stale``): each axle's frame is checked
+just before it is sent, against the time the cycle's first frame was taken off the bus, so no request
+computed from data older than the IMU timeout leaves the controller. The check also takes the
+cycle's own time: a timer cycle that runs late after a stall is stepped at its missed deadline, where
+the core cannot see the IMU timeout yet. What is left: a stop inside the few microseconds between the
+check and the bus's own ``send`` (nothing in a process can close that; the receiver would have to).
 
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
@@ -124,8 +128,12 @@ class Runner:
         self.overruns = 0
         self.tx_errors = 0
         self.tx_blocked = 0
-        #: torque requests replaced by zero torque because the cycle was stalled before it could send
+        #: torque request frames (one per axle) replaced by zero torque because the cycle was stalled
+        #: between taking its data and sending them
         self.tx_stale = 0
+        #: monotonic time at which this cycle's first input was taken off the bus (judged fresh), or the
+        #: cycle's start when nothing came: the age a request's data has when the request is sent
+        self._data_since_ns: int | None = None
         self._cycle_start_ns = 0
         self._stale_tx_ns = int(round(cal.monitor.imu_timeout_ms * 1e6))
         self.step_ns_last = 0
@@ -204,19 +212,27 @@ class Runner:
                 self._last_log_ns = now_ns
                 log.warning("send of the cycle's frames failed (%d so far): %s", self.tx_errors, exc)
 
+    def _send_torque(self, name: str, signals: dict, now_ns: int) -> None:
+        """Send one axle's request, or zero torque if its data is stale by now (outside lockstep).
+
+        Checked just before each axle's frame, not once per cycle: a process stopped or starved
+        anywhere between taking its data off the bus and this send (in the drain, in the step, between
+        the two axles) would otherwise send, after it resumes, a request computed from data older than
+        the IMU timeout.
+        """
+        if not self.lockstep and self.clock_ns() - self._cycle_start_ns > self._stale_tx_ns:
+            signals = self.writer.zero_axle(signals)
+            self.tx_stale += 1
+        self._send_safe(name, signals, now_ns)
+
     def _send_cycle_frames(self, out: core.Outputs, now_ns: int) -> None:
         front, rear = self.writer.torque(out)
-        if not self.lockstep and self.clock_ns() - self._cycle_start_ns > self._stale_tx_ns:
-            # stopped or starved between taking the data and sending (longer than the IMU timeout):
-            # the request was computed from data that is stale by now, so zero torque goes out instead
-            front, rear = self.writer.zero_torque()
-            self.tx_stale += 1
         # Timer/IMU trigger: torque first (least latency). Lockstep: torque last, because the plant
         # steps on the second torque frame; anything sent after it would race the plant's next
         # frames and the log order would differ from run to run.
         if not self.lockstep:
-            self._send_safe("RB_TorqueReq_F", front, now_ns)
-            self._send_safe("RB_TorqueReq_R", rear, now_ns)
+            self._send_torque("RB_TorqueReq_F", front, now_ns)
+            self._send_torque("RB_TorqueReq_R", rear, now_ns)
         if now_ns >= self._next_status_ns:
             self._next_status_ns = max(self._next_status_ns + self._status_period_ns, now_ns)
             self._send_safe("RB_Status", self.writer.status_signals(out), now_ns)
@@ -243,6 +259,8 @@ class Runner:
     def ingest(self, msg: can.Message) -> bool:
         """Decode one received frame into the Inputs; True if it was an accepted RB_IMU frame.
         Outside lockstep a frame older than its source's timeout (bus timestamp) is discarded."""
+        if self._data_since_ns is None:
+            self._data_since_ns = self.clock_ns()  # (before the age check: a stall after it counts too)
         return self.reader.ingest(msg, self.inputs, None if self.lockstep else self.wall_s())
 
     def _drain(self, one_imu_per_cycle: bool = False) -> None:
@@ -281,7 +299,17 @@ class Runner:
     # -- one cycle --------------------------------------------------------------------------
     def cycle(self, now_ns: int, lateness_ns: int = 0) -> core.Outputs:
         """Step the core with the Inputs gathered so far and send the outputs."""
-        self._cycle_start_ns = self.clock_ns()
+        # The request is as old as the oldest of: the first frame taken for it (a stall in the drain
+        # counts), the cycle's time now_ns (a timer cycle that runs late after a stall is stepped at
+        # its missed deadline, where the core cannot see the IMU timeout yet), and this call.
+        start = self.clock_ns()
+        since = self._data_since_ns
+        self._data_since_ns = None
+        if since is not None and since < start:
+            start = since
+        if not self.lockstep and now_ns < start:
+            start = now_ns
+        self._cycle_start_ns = start
         inp = self.inputs
         inp.overrun = self._overrun_flag
         self._overrun_flag = False

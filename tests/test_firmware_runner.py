@@ -430,15 +430,19 @@ class ScriptedPlant:
             self.sent.append((self.clock.t, s))
 
 
-def test_after_a_stall_the_backlog_is_discarded_and_nothing_is_enabled_before_the_recovery_window():
+@pytest.mark.parametrize("trigger", ["imu", "timer"])
+def test_after_a_stall_the_backlog_is_discarded_and_nothing_is_enabled_before_the_recovery_window(trigger):
     # The issue: SIGSTOP the controller 0.5 s, SIGCONT: it was still ACTIVE and within 3.5 ms sent 8
-    # Enable=1 frames (up to -515 Nm) computed from IMU samples 0.48-0.50 s old.
+    # Enable=1 frames (up to -515 Nm) computed from IMU samples 0.48-0.50 s old. On the timer the first
+    # cycle after the stop runs at its missed deadline, where the core cannot see the IMU timeout yet:
+    # it sent one Enable = 1 frame with the torque held from before the stop, until its send was judged
+    # by the cycle's time too.
     clock = FakeClock()
     cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
     plant = ScriptedPlant(clock, t_end_ns=clock.t + 2_000_000_000)
     stall_at = clock.t + 1_000_000_000
     plant.stall(stall_at, 500_000_000)
-    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+    with Runner(plant, cal, trigger=trigger, clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
         r.run(duration_s=1.9)
         snap = r.snapshot()
     before = [(t, s) for t, s in plant.sent if t < stall_at]
@@ -478,8 +482,66 @@ def test_a_cycle_stalled_between_its_data_and_its_send_sends_zero_torque(monkeyp
     with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
         r.run(duration_s=1.2)
         snap = r.snapshot()
-    assert snap["tx_stale"] == 1
+    assert snap["tx_stale"] == 2  # the cycle's front and rear request
     stalled = [s for t, s in plant.sent if stall["at"] + 20_000_000 <= t < stall["at"] + 21_000_000]
     assert stalled and stalled[0]["RB_TorqueReq_F_Enable"] == 0 and stalled[0]["RB_TorqueReq_F_Left"] == 0.0
     before = [s for t, s in plant.sent if t < stall["at"]]
     assert before[-1]["RB_TorqueReq_F_Enable"] == 1  # it was actuating just before
+
+
+def test_a_cycle_stalled_after_taking_its_imu_frame_before_its_step_sends_zero_torque(monkeypatch):
+    # CI found it in the attack test: SIGSTOP landed after the IMU frame had been judged fresh but before
+    # the cycle began (in the drain of the frames that came with it); after SIGCONT the cycle's clock
+    # started afresh and the request computed from the 0.5 s old sample went out with Enable = 1.
+    clock = FakeClock()
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    plant = ScriptedPlant(clock, t_end_ns=clock.t + 2_000_000_000)
+    stall = {"at": clock.t + 1_000_000_000, "done": False}
+    real_drain = Runner._drain
+
+    def drain(self, one_imu_per_cycle=False):
+        real_drain(self, one_imu_per_cycle)
+        if not stall["done"] and clock.t >= stall["at"] and self.inputs.imu_new:
+            stall["done"] = True
+            clock.t += 500_000_000  # stopped here, between the fresh IMU frame and the step
+
+    monkeypatch.setattr(Runner, "_drain", drain)
+    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+        r.run(duration_s=1.9)
+        snap = r.snapshot()
+    assert stall["done"]
+    before = [s for t, s in plant.sent if t < stall["at"]]
+    assert before[-1]["RB_TorqueReq_F_Enable"] == 1  # it was actuating just before
+    after = [(t, s) for t, s in plant.sent if t >= stall["at"] + 500_000_000]
+    assert after[0][1]["RB_TorqueReq_F_Enable"] == 0 and after[0][1]["RB_TorqueReq_F_Left"] == 0.0, after[0]
+    assert snap["tx_stale"] == 2  # the front and the rear request of that one cycle
+
+
+def test_a_stall_between_the_two_axles_sends_the_rear_request_as_zero_torque():
+    # each axle's frame is judged when it is sent: stopped right after the front frame left, the rear
+    # frame computed before the stop must not go out after it
+    clock = FakeClock()
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    rear: list[tuple[int, dict]] = []
+
+    class Plant(ScriptedPlant):
+        stalled = False
+
+        def send(self, msg, timeout=None):
+            super().send(msg, timeout)
+            if msg.arbitration_id == CODEC.spec("RB_TorqueReq_R").frame_id:
+                rear.append((self.clock.t, CODEC.decode(msg.arbitration_id, msg.data).signals))
+            elif (msg.arbitration_id == CODEC.spec("RB_TorqueReq_F").frame_id and not self.stalled
+                  and self.clock.t >= self.t0 + 1_000_000_000):
+                self.stalled = True
+                self.clock.t += 20_000_000  # stopped between the two axles
+
+    plant = Plant(clock, t_end_ns=clock.t + 2_000_000_000)
+    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+        r.run(duration_s=1.2)
+        snap = r.snapshot()
+    assert plant.stalled and snap["tx_stale"] == 1
+    t_stop = plant.t0 + 1_000_000_000
+    stalled = [s for t, s in rear if t >= t_stop][0]
+    assert stalled["RB_TorqueReq_R_Enable"] == 0 and stalled["RB_TorqueReq_R_Left"] == 0.0, stalled
+    assert [s for t, s in rear if t < t_stop][-1]["RB_TorqueReq_R_Enable"] == 1
