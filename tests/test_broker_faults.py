@@ -138,6 +138,55 @@ def test_a_broker_that_did_not_stall_forwards_late_frames_whole_restamped():
         start_broker(port=0, max_frame_age_s=0.0)
 
 
+def test_a_stall_inside_a_turn_after_its_last_check_still_marks_the_backlog_stale(monkeypatch):
+    """CI found it (the SIGSTOP test below failed 2 in 7 beside two CPU hogs): a broker stopped inside a
+    turn after its last check -- in the write of what it forwarded -- set its 'last seen running' time
+    at the turn's end, after the stop, so the stop was never seen and the frames sent meanwhile were
+    forwarded 2 s late, stamped fresh. Here the stop is a 2 s jump of the broker's clocks inside that
+    write (its monotonic clock and its time.time() both move, as in a real stop)."""
+    import types
+
+    import rideblend_vbus.broker as broker_mod
+
+    off_ns = [0]
+    fake_time = types.SimpleNamespace(**{k: getattr(time, k) for k in dir(time) if not k.startswith("_")})
+    fake_time.monotonic_ns = lambda: time.monotonic_ns() + off_ns[0]
+    monkeypatch.setattr(broker_mod, "time", fake_time)
+    armed = [False]
+    real_broadcast = Broker._broadcast
+
+    def broadcast(self, sel, conns, data, n_frames, skip=None, only=None):
+        real_broadcast(self, sel, conns, data, n_frames, skip=skip, only=only)
+        if armed[0] and n_frames:  # (not the heartbeat: a stop there is seen by the wait's check)
+            armed[0] = False
+            off_ns[0] += 2_000_000_000  # stopped right after writing the frame it forwarded
+
+    monkeypatch.setattr(Broker, "_broadcast", broadcast)
+    b = Broker(port=0, clock_s=lambda: time.time() + off_ns[0] * 1e-9).start()
+    try:
+        with RideblendBus(b.channel) as rx:
+            pub = RawPeer(b.host, b.port)
+            try:
+                def frame(arb: int) -> bytes:  # sent "during the stop": 2 s old by the broker's clocks
+                    return encode_frame(can.Message(arbitration_id=arb, data=b"\x01", is_extended_id=False),
+                                        b"F" * 8, time.time())
+
+                armed[0] = True  # (after the buses' hellos, which are forwarded writes too)
+                pub.send(frame(0x100))
+                first = rx.recv(REPORT_WITHIN_S)
+                assert first is not None and first.arbitration_id == 0x100 and not armed[0]
+                pub.send(*(frame(0x101) for _ in range(4)))
+                deadline = time.monotonic() + REPORT_WITHIN_S
+                while b.frames_dropped_stale < 4 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                assert b.frames_dropped_stale == 4
+                assert rx.recv(0.2) is None  # none of them forwarded
+            finally:
+                pub.close()
+    finally:
+        b.close()
+
+
 # ------------------------------------------------------------------ multi-process
 
 

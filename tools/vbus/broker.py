@@ -335,7 +335,12 @@ class Broker:
                         self._broadcast(sel, conns, pack_records(out), len(out), skip=conn)
                         if probes:
                             self._broadcast(sel, conns, pack_records(probes), 0, only=conn)
-            t_prev = time.monotonic_ns()  # the turn's end: a stop before the next turn is seen there
+            # the turn's end: a stop before the next turn is seen there; one inside this turn after its
+            # last check (in a write, say) is seen here, not overwritten by the new time
+            t_end = time.monotonic_ns()
+            if bound_ns is not None and t_end - t_prev > bound_ns:
+                stale_before_s = clock_s() - max_age
+            t_prev = t_end
 
     def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], listener: socket.socket) -> bool:
         """Accept what is waiting (up to _ACCEPTS_PER_TURN); False if an accept failed for want of
