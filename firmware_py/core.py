@@ -46,7 +46,11 @@ class Inputs:
     counter must repeat it, or two senders share the ID; None: not compared). ``*_e2e_ok`` is the codec's CRC verdict (a bad
     CRC reaches the receive checks, which count it). ``inv_age_ns`` is how long before this cycle the
     frame was on the bus (by its bus timestamp; 0 when unknown, and in lockstep): the torque check
-    compares an inverter's TqActual with what was requested before its frame was sent. ``rej_*`` are frames
+    compares an inverter's TqActual with what was requested before its frame was sent; ``imu_age_ns``
+    is the same for the RB_IMU frame, so the IMU timeout runs from when the sample was on the bus, not from
+    when it was taken off it. ``withheld``: the shell sent zero torque instead of the last cycle's request
+    (its data had gone stale before it could be sent), so the inverters hold 0 Nm and the command starts
+    again from there. ``rej_*`` are frames
     the shell rejected before they could be given to a source, counted this cycle: wrong DLC, unknown
     ID, not a classic 11-bit data frame (``rej_frame_kind``), older than the source's timeout
     (``rej_stale``), or on an ID only the controller transmits (``rej_foreign``: another sender).
@@ -55,9 +59,9 @@ class Inputs:
     """
 
     __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2", "imu_pitch_rate_radps",
-                 "imu_data", "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps", "speed_data",
+                 "imu_data", "imu_age_ns", "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps", "speed_data",
                  "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm", "inv_tq_actual_nm", "inv_data",
-                 "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun")
+                 "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun", "withheld")
 
     def __init__(self) -> None:
         self.imu_new = False
@@ -67,6 +71,7 @@ class Inputs:
         self.imu_zb_ddot_mps2 = 0.0
         self.imu_pitch_rate_radps = 0.0
         self.imu_data: object = None
+        self.imu_age_ns = 0
         self.speed_new = False
         self.speed_e2e_ok = True
         self.speed_counter = 0
@@ -86,6 +91,7 @@ class Inputs:
         self.rej_stale = 0
         self.rej_foreign = 0
         self.overrun = False
+        self.withheld = False
 
     def clear(self) -> None:
         """Reset the per-cycle flags and counts (values are left as they are)."""
@@ -98,6 +104,7 @@ class Inputs:
         self.rej_stale = 0
         self.rej_foreign = 0
         self.overrun = False
+        self.withheld = False
 
 
 class Outputs:
@@ -180,6 +187,8 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     mon = state.monitor
     mon.update(inputs, now_ns, limiter.derated, est.clamped)
     if mon.drop_torque:  # a foreign sender on our IDs: no ramp, request nothing from now on
+        limiter.torque_nm = 0.0
+    elif inputs.withheld:  # the inverters were sent 0 Nm instead of the last request: ramp from there
         limiter.torque_nm = 0.0
 
     law = state.law

@@ -31,13 +31,23 @@ Outside lockstep every received frame is judged by its bus timestamp against the
 (``wall_s``): a frame older than its source's receive timeout is stale and discarded, never replayed,
 so after a stall (SIGSTOP, a starved process) the backlog is dropped and the first cycle sees the
 timeout before anything is sent (the core also restarts its torque from 0 Nm after a gap longer than
-the IMU timeout). A cycle stalled between taking its data and sending (stopped inside the step)
-sends zero torque instead of the request it computed (``tx_stale``): each axle's frame is checked
-just before it is sent, against the time the cycle's first frame was taken off the bus, so no request
-computed from data older than the IMU timeout leaves the controller. The check also takes the
-cycle's own time: a timer cycle that runs late after a stall is stepped at its missed deadline, where
-the core cannot see the IMU timeout yet. What is left: a stop inside the few microseconds between the
-check and the bus's own ``send`` (nothing in a process can close that; the receiver would have to).
+the IMU timeout; the IMU timeout runs from when the sample was on the bus, not from when it was
+taken off it). Then, just before each axle's torque frame is sent, a request that asks for torque
+(Enable = 1 or a nonzero torque) goes out as zero torque instead (counted in ``tx_stale``) if
+
+* more than the IMU timeout has passed, on the monotonic clock, since the oldest of: the first frame
+  taken for this cycle, the cycle's start and the cycle's own time (a timer cycle that runs late after
+  a stall is stepped at its missed deadline, where the core cannot see the IMU timeout yet): the
+  process was stopped or starved inside the cycle -- in the drain, in the step, between the axles;
+* or the core still permits torque and the sample it holds has, since the core judged it, grown
+  older than the IMU timeout (a stop shorter than the timeout, after the core judged a sample already
+  old: one held through an IMU dropout, or one taken off the bus late).
+
+The next step then starts again from the 0 Nm the inverters were sent (``Inputs.withheld``), never
+from the request that was withheld. A request that withdraws torque after an IMU timeout (the core no
+longer permits: a ramp at the rate limit towards 0 from what the inverters hold, sent without a stall)
+is left as it is. What is left: a stop inside the few microseconds between that check and the bus's
+own ``send`` (nothing in a process can close that; the receiver's own request timeout has to).
 
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
@@ -128,11 +138,11 @@ class Runner:
         self.overruns = 0
         self.tx_errors = 0
         self.tx_blocked = 0
-        #: torque request frames (one per axle) replaced by zero torque because the cycle was stalled
-        #: between taking its data and sending them
+        #: torque request frames (one per axle) that asked for torque from data older than the IMU
+        #: timeout when they were to be sent (a stalled or starved process), sent as zero torque instead
         self.tx_stale = 0
-        #: monotonic time at which this cycle's first input was taken off the bus (judged fresh), or the
-        #: cycle's start when nothing came: the age a request's data has when the request is sent
+        #: monotonic time the first frame of this cycle was taken off the bus (accepted or not; None
+        #: until one is): with the cycle's start and time, the data's age when a request is sent
         self._data_since_ns: int | None = None
         self._cycle_start_ns = 0
         self._stale_tx_ns = int(round(cal.monitor.imu_timeout_ms * 1e6))
@@ -213,16 +223,22 @@ class Runner:
                 log.warning("send of the cycle's frames failed (%d so far): %s", self.tx_errors, exc)
 
     def _send_torque(self, name: str, signals: dict, now_ns: int) -> None:
-        """Send one axle's request, or zero torque if its data is stale by now (outside lockstep).
+        """Send one axle's request, or zero torque if it asks for torque from data stale by now
+        (outside lockstep; module docstring).
 
-        Checked just before each axle's frame, not once per cycle: a process stopped or starved
-        anywhere between taking its data off the bus and this send (in the drain, in the step, between
-        the two axles) would otherwise send, after it resumes, a request computed from data older than
-        the IMU timeout.
+        Checked just before each axle's frame, not once per cycle: a process stopped between the two
+        axles would otherwise send the second one, after it resumes, from data older than the timeout.
         """
-        if not self.lockstep and self.clock_ns() - self._cycle_start_ns > self._stale_tx_ns:
-            signals = self.writer.zero_axle(signals)
-            self.tx_stale += 1
+        if not self.lockstep and any(v != 0 for v in signals.values()):  # (Enable = 0, 0 Nm: nothing to judge)
+            now = self.clock_ns()
+            limit = self._stale_tx_ns
+            mon = self.state.monitor
+            # stopped inside this cycle, or (while the core still permits torque on its sample) the sample
+            # it holds has grown older than the IMU timeout since the core judged it
+            if now - self._cycle_start_ns > limit or (mon.permitted and now - mon.rx_imu.last_ns > limit):
+                signals = self.writer.zero_axle(signals)
+                self.tx_stale += 1
+                self.inputs.withheld = True  # the next step starts again from the 0 Nm actually sent
         self._send_safe(name, signals, now_ns)
 
     def _send_cycle_frames(self, out: core.Outputs, now_ns: int) -> None:
@@ -299,9 +315,10 @@ class Runner:
     # -- one cycle --------------------------------------------------------------------------
     def cycle(self, now_ns: int, lateness_ns: int = 0) -> core.Outputs:
         """Step the core with the Inputs gathered so far and send the outputs."""
-        # The request is as old as the oldest of: the first frame taken for it (a stall in the drain
-        # counts), the cycle's time now_ns (a timer cycle that runs late after a stall is stepped at
-        # its missed deadline, where the core cannot see the IMU timeout yet), and this call.
+        # What this cycle's request is judged from when it is sent (with the held IMU sample's time):
+        # the first frame taken for it (a stall in the drain counts), the cycle's time now_ns (a timer
+        # cycle that runs late after a stall is stepped at its missed deadline, where the core cannot
+        # see the IMU timeout yet), and this call.
         start = self.clock_ns()
         since = self._data_since_ns
         self._data_since_ns = None

@@ -194,7 +194,10 @@ class Monitor:
         if verdict != ACCEPT:
             # an E2E-bad frame is live bad data (the receive check set the E2E bit); a repeat is stale
             return rx.e2e_bit if verdict == BAD else -1
-        rx.refresh(now_ns)
+        # the sample is as old as its time on the bus (0 when unknown, and in lockstep): a frame taken
+        # off the bus late must not have its age start again, nor be held a whole timeout more
+        age = inp.imu_age_ns
+        rx.refresh(now_ns - age if 0 < age <= rx.timeout_ns else now_ns)
         cal = self.cal
         diag = self.diag
         status = inp.imu_status
