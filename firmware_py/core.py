@@ -46,11 +46,12 @@ class Inputs:
     counter must repeat it, or two senders share the ID; None: not compared). ``*_e2e_ok`` is the codec's CRC verdict (a bad
     CRC reaches the receive checks, which count it). ``inv_age_ns`` is how long before this cycle the
     frame was on the bus (by its bus timestamp; 0 when unknown, and in lockstep): the torque check
-    compares an inverter's TqActual with what was requested before its frame was sent; ``imu_age_ns``
-    is the same for the RB_IMU frame, so the IMU timeout runs from when the sample was on the bus, not from
-    when it was taken off it. ``withheld``: the shell sent zero torque instead of the last cycle's request
-    (its data had gone stale before it could be sent), so the inverters hold 0 Nm and the command starts
-    again from there. ``rej_*`` are frames
+    compares an inverter's TqActual with what was requested before its frame was sent. ``imu_age_ns``:
+    how long before ``now_ns`` the shell took the RB_IMU frame off the bus (0 in lockstep and SIL), so
+    the IMU timeout runs from then, not from the cycle that used it (a stop in between does not make the
+    sample look younger). ``withheld_front``/``withheld_rear``: the shell sent 0 Nm instead of that
+    axle's last request (its data had gone stale before it could be sent), so the inverters hold 0 Nm and
+    the command starts again from there. ``rej_*`` are frames
     the shell rejected before they could be given to a source, counted this cycle: wrong DLC, unknown
     ID, not a classic 11-bit data frame (``rej_frame_kind``), older than the source's timeout
     (``rej_stale``), or on an ID only the controller transmits (``rej_foreign``: another sender).
@@ -61,7 +62,8 @@ class Inputs:
     __slots__ = ("imu_new", "imu_e2e_ok", "imu_counter", "imu_status", "imu_zb_ddot_mps2", "imu_pitch_rate_radps",
                  "imu_data", "imu_age_ns", "speed_new", "speed_e2e_ok", "speed_counter", "speed_mps", "speed_data",
                  "inv_new", "inv_e2e_ok", "inv_counter", "inv_state", "inv_tq_avail_nm", "inv_tq_actual_nm", "inv_data",
-                 "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun", "withheld")
+                 "inv_age_ns", "rej_dlc", "rej_unknown_id", "rej_frame_kind", "rej_stale", "rej_foreign", "overrun",
+                 "withheld_front", "withheld_rear")
 
     def __init__(self) -> None:
         self.imu_new = False
@@ -91,7 +93,8 @@ class Inputs:
         self.rej_stale = 0
         self.rej_foreign = 0
         self.overrun = False
-        self.withheld = False
+        self.withheld_front = False
+        self.withheld_rear = False
 
     def clear(self) -> None:
         """Reset the per-cycle flags and counts (values are left as they are)."""
@@ -104,7 +107,8 @@ class Inputs:
         self.rej_stale = 0
         self.rej_foreign = 0
         self.overrun = False
-        self.withheld = False
+        self.withheld_front = False
+        self.withheld_rear = False
 
 
 class Outputs:
@@ -188,8 +192,12 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     mon.update(inputs, now_ns, limiter.derated, est.clamped)
     if mon.drop_torque:  # a foreign sender on our IDs: no ramp, request nothing from now on
         limiter.torque_nm = 0.0
-    elif inputs.withheld:  # the inverters were sent 0 Nm instead of the last request: ramp from there
+    elif inputs.withheld_front or inputs.withheld_rear:
+        # the inverters were sent 0 Nm instead of the last request: ramp from there, and compare what
+        # they report with what they were sent
         limiter.torque_nm = 0.0
+        if inputs.withheld_front:
+            mon.history.amend_last(0.0)
 
     law = state.law
     scale = state.scale

@@ -87,7 +87,6 @@ class FrameReader:
             inp.imu_e2e_ok = e2e_ok
             inp.imu_counter = d.counter
             inp.imu_data = msg.data
-            inp.imu_age_ns = age_ns
             st = sig.get("RB_IMU_Status", ImuStatus.FAULT)  # (the codec fills every signal)
             inp.imu_status = int(st) if st == st else _IMU_STATUS_SNA
             zb = sig.get("RB_IMU_ZbDdot", math.nan)

@@ -31,23 +31,28 @@ Outside lockstep every received frame is judged by its bus timestamp against the
 (``wall_s``): a frame older than its source's receive timeout is stale and discarded, never replayed,
 so after a stall (SIGSTOP, a starved process) the backlog is dropped and the first cycle sees the
 timeout before anything is sent (the core also restarts its torque from 0 Nm after a gap longer than
-the IMU timeout; the IMU timeout runs from when the sample was on the bus, not from when it was
-taken off it). Then, just before each axle's torque frame is sent, a request that asks for torque
-(Enable = 1 or a nonzero torque) goes out as zero torque instead (counted in ``tx_stale``) if
+the IMU timeout; the IMU timeout runs from when the frame was taken off the bus, so a stop between
+then and its cycle does not make the sample look younger). Then, just before each axle's torque frame
+is sent, a request that asks for torque (Enable = 1 or a nonzero torque) goes out as 0 Nm instead
+(counted in ``tx_stale``) if
 
 * more than the IMU timeout has passed, on the monotonic clock, since the oldest of: the first frame
   taken for this cycle, the cycle's start and the cycle's own time (a timer cycle that runs late after
   a stall is stepped at its missed deadline, where the core cannot see the IMU timeout yet): the
   process was stopped or starved inside the cycle -- in the drain, in the step, between the axles;
-* or the core still permits torque and the sample it holds has, since the core judged it, grown
-  older than the IMU timeout (a stop shorter than the timeout, after the core judged a sample already
-  old: one held through an IMU dropout, or one taken off the bus late).
+* or the core still permits torque and the sample its law holds (the last one it judged good) was on
+  the bus more than the IMU timeout plus one period ago: a stop shorter than the timeout after the core
+  judged a sample that was already old (held through an IMU dropout, or taken off the bus late). The
+  period is the slack of a core that judged the sample just in time; with it, a plain dropout keeps
+  its withdrawal ramp unless the bus delivered the IMU frames more than a period late.
 
-The next step then starts again from the 0 Nm the inverters were sent (``Inputs.withheld``), never
-from the request that was withheld. A request that withdraws torque after an IMU timeout (the core no
-longer permits: a ramp at the rate limit towards 0 from what the inverters hold, sent without a stall)
-is left as it is. What is left: a stop inside the few microseconds between that check and the bus's
-own ``send`` (nothing in a process can close that; the receiver's own request timeout has to).
+The next step then starts again from the 0 Nm the inverters were sent (``Inputs.withheld_front`` /
+``withheld_rear``; the torque check compares with that too), never from the request that was
+withheld. The ramp that withdraws torque after an IMU timeout (the core no longer permits: rate-limited
+towards 0 from what the inverters hold) is judged by the first rule only. What is left: a stop inside
+the few microseconds between that check and the bus's own ``send`` (nothing in a process can close
+that; the receiver's own request timeout has to); a frame without a bus timestamp (python-can's 0.0)
+is never judged by its age (:class:`~firmware_py.frames.FrameReader`).
 
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
@@ -138,14 +143,21 @@ class Runner:
         self.overruns = 0
         self.tx_errors = 0
         self.tx_blocked = 0
-        #: torque request frames (one per axle) that asked for torque from data older than the IMU
-        #: timeout when they were to be sent (a stalled or starved process), sent as zero torque instead
+        #: torque request frames (one per axle) that asked for torque from data too old by the time they
+        #: were to be sent (module docstring), sent as 0 Nm instead
         self.tx_stale = 0
         #: monotonic time the first frame of this cycle was taken off the bus (accepted or not; None
         #: until one is): with the cycle's start and time, the data's age when a request is sent
         self._data_since_ns: int | None = None
         self._cycle_start_ns = 0
         self._stale_tx_ns = int(round(cal.monitor.imu_timeout_ms * 1e6))
+        # a sample the core still acts on may be one period past the timeout when it is sent (a core that
+        # judged it just in time, then the step and the send): beyond that it was stopped in between
+        self._stale_held_ns = self._stale_tx_ns + self.period_ns
+        self._imu_readin_ns = 0  # when the last accepted RB_IMU frame was taken off the bus
+        self._imu_sample_ns = 0  # ... and when it was on the bus (taken off minus its bus age)
+        #: when the sample the law holds was on the bus (the last one the core judged good)
+        self._held_sample_ns: int | None = None
         self.step_ns_last = 0
         self.step_ns_max_window = 0
         self.step_ns_max = 0
@@ -223,22 +235,25 @@ class Runner:
                 log.warning("send of the cycle's frames failed (%d so far): %s", self.tx_errors, exc)
 
     def _send_torque(self, name: str, signals: dict, now_ns: int) -> None:
-        """Send one axle's request, or zero torque if it asks for torque from data stale by now
-        (outside lockstep; module docstring).
+        """Send one axle's request, or 0 Nm if it asks for torque from data stale by now (outside
+        lockstep; module docstring).
 
         Checked just before each axle's frame, not once per cycle: a process stopped between the two
         axles would otherwise send the second one, after it resumes, from data older than the timeout.
         """
         if not self.lockstep and any(v != 0 for v in signals.values()):  # (Enable = 0, 0 Nm: nothing to judge)
             now = self.clock_ns()
-            limit = self._stale_tx_ns
             mon = self.state.monitor
-            # stopped inside this cycle, or (while the core still permits torque on its sample) the sample
-            # it holds has grown older than the IMU timeout since the core judged it
-            if now - self._cycle_start_ns > limit or (mon.permitted and now - mon.rx_imu.last_ns > limit):
+            held = self._held_sample_ns
+            if (now - self._cycle_start_ns > self._stale_tx_ns
+                    or (mon.permitted and held is not None and now - held > self._stale_held_ns)):
                 signals = self.writer.zero_axle(signals)
                 self.tx_stale += 1
-                self.inputs.withheld = True  # the next step starts again from the 0 Nm actually sent
+                # the next step starts again from the 0 Nm actually sent
+                if name == "RB_TorqueReq_F":
+                    self.inputs.withheld_front = True
+                else:
+                    self.inputs.withheld_rear = True
         self._send_safe(name, signals, now_ns)
 
     def _send_cycle_frames(self, out: core.Outputs, now_ns: int) -> None:
@@ -275,9 +290,17 @@ class Runner:
     def ingest(self, msg: can.Message) -> bool:
         """Decode one received frame into the Inputs; True if it was an accepted RB_IMU frame.
         Outside lockstep a frame older than its source's timeout (bus timestamp) is discarded."""
+        t = self.clock_ns()
         if self._data_since_ns is None:
-            self._data_since_ns = self.clock_ns()  # (before the age check: a stall after it counts too)
-        return self.reader.ingest(msg, self.inputs, None if self.lockstep else self.wall_s())
+            self._data_since_ns = t  # (before the age check: a stall after it counts too)
+        wall = None if self.lockstep else self.wall_s()
+        ok = self.reader.ingest(msg, self.inputs, wall)
+        if ok and wall is not None:
+            self._imu_readin_ns = t
+            ts = msg.timestamp
+            age_s = wall - ts if ts > 0.0 else 0.0  # (0.0: no timestamp; False for NaN)
+            self._imu_sample_ns = t - int(age_s * 1e9) if age_s > 0.0 else t
+        return ok
 
     def _drain(self, one_imu_per_cycle: bool = False) -> None:
         """Ingest the frames queued now, within a time budget (a flood must not stretch the cycle:
@@ -328,10 +351,16 @@ class Runner:
             start = now_ns
         self._cycle_start_ns = start
         inp = self.inputs
+        if inp.imu_new and not self.lockstep:
+            # the IMU timeout runs from when the frame was taken off the bus (a timer cycle stepped at its
+            # deadline took it later: from the deadline then, as before)
+            inp.imu_age_ns = max(0, now_ns - self._imu_readin_ns)
         inp.overrun = self._overrun_flag
         self._overrun_flag = False
         t0 = time.monotonic_ns()
         _, out = core.step(self.state, inp, now_ns)
+        if inp.imu_new and self.state.monitor.imu_good and not self.lockstep:
+            self._held_sample_ns = self._imu_sample_ns  # the sample the law acts on from now on
         dt = time.monotonic_ns() - t0
         inp.clear()
         self.cycles += 1

@@ -489,6 +489,32 @@ def test_a_cycle_stalled_between_its_data_and_its_send_sends_zero_torque(monkeyp
     assert before[-1]["RB_TorqueReq_F_Enable"] == 1  # it was actuating just before
 
 
+def test_a_cycle_stalled_after_taking_its_imu_frame_before_its_step_sends_zero_torque(monkeypatch):
+    # CI found it in the attack test: SIGSTOP landed after the IMU frame had been judged fresh but before
+    # the cycle began (in the drain of the frames that came with it); after SIGCONT the request computed
+    # from the 0.5 s old sample went out with Enable = 1.
+    clock = FakeClock()
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    plant = ScriptedPlant(clock, t_end_ns=clock.t + 2_000_000_000)
+    stall = {"at": clock.t + 1_000_000_000, "done": False}
+    real_drain = Runner._drain
+
+    def drain(self, one_imu_per_cycle=False):
+        real_drain(self, one_imu_per_cycle)
+        if not stall["done"] and clock.t >= stall["at"] and self.inputs.imu_new:
+            stall["done"] = True
+            clock.t += 500_000_000  # stopped here, between the fresh IMU frame and the step
+
+    monkeypatch.setattr(Runner, "_drain", drain)
+    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+        r.run(duration_s=1.9)
+    assert stall["done"]
+    before = [s for t, s in plant.sent if t < stall["at"]]
+    assert before[-1]["RB_TorqueReq_F_Enable"] == 1  # it was actuating just before
+    after = [(t, s) for t, s in plant.sent if t >= stall["at"] + 500_000_000]
+    assert after[0][1]["RB_TorqueReq_F_Enable"] == 0 and after[0][1]["RB_TorqueReq_F_Left"] == 0.0, after[0]
+
+
 def test_a_stall_between_the_two_axles_sends_the_rear_request_as_zero_torque():
     # each axle's frame is judged when it is sent: stopped right after the front frame left, the rear
     # frame computed before the stop must not go out after it

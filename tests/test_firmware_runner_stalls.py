@@ -1,11 +1,13 @@
 """Stalls of the controller process at any point of its cycle, injected on a fake clock (no sleeps).
 
-The invariant: no RB_TorqueReq frame that asks for torque (Enable = 1 or nonzero torque) leaves
-computed from an RB_IMU sample whose bus timestamp is older than ``monitor.imu_timeout_ms`` when it
-is sent -- after one long stop anywhere, after several stops each shorter than the timeout, during
-an IMU dropout (firmware_py/runner.py, module docstring). These tests came from a review that
-attacked the first version of the check: it judged the request from the cycle alone, so a sample
-held through a dropout, or one taken off the bus already 8 ms old, could add its age to the stop's.
+The invariant (:func:`violations`): no RB_TorqueReq frame that asks for torque (Enable = 1 or nonzero
+torque) leaves computed from an RB_IMU sample whose bus timestamp is older than
+``monitor.imu_timeout_ms`` when it is sent, except the withdrawal ramp after an IMU timeout -- after
+one long stop anywhere, after stops each shorter than the timeout, during an IMU dropout
+(firmware_py/runner.py, module docstring). The clock here stands still while the process works;
+tests/test_firmware_runner_timing.py adds bus latency and processing time. These tests came from a
+review that attacked the first form of the rules: it judged the request from the cycle alone, so a
+sample held through a dropout, or one taken off the bus already 8 ms old, could add its age to a stop's.
 """
 from __future__ import annotations
 
@@ -54,6 +56,9 @@ class Plant(ScriptedPlant):
         super().__init__(clock, t_end_ns)
         self.torque = []  # (t, id, signals, data_age_ns)
         self.used_ts = None
+        #: whether the core permitted torque in the step before each torque frame (None: not watched)
+        self.permitted: bool | None = None
+        self.permitted_at = []  # one per entry of torque
 
     def wall_s(self):
         self.clock.point("wall")
@@ -70,6 +75,7 @@ class Plant(ScriptedPlant):
             wall = self.WALL0_S + (self.clock.t - self.t0) * 1e-9
             age = None if self.used_ts is None else int(round((wall - self.used_ts) * 1e9))
             self.torque.append((self.clock.t, msg.arbitration_id, s, age))
+            self.permitted_at.append(self.permitted)
         self.clock.point("after-send")  # stop after the frame has left
 
 
@@ -90,8 +96,10 @@ def run(trigger="imu", stalls=None, arm_after_ns=1_000_000_000, duration_s=1.3, 
         return ok
 
     def step(st, inp, now_ns):
-        plant.used_ts = state["last_imu_ts"]
         r = real_step(st, inp, now_ns)
+        if st.monitor.imu_good:  # the sample the law acts on from now on
+            plant.used_ts = state["last_imu_ts"]
+        plant.permitted = st.monitor.permitted
         clock.point("after-step")
         return r
 
@@ -109,19 +117,19 @@ def run(trigger="imu", stalls=None, arm_after_ns=1_000_000_000, duration_s=1.3, 
 
 def violations(plant, limit_ns=TIMEOUT_NS):
     """Torque frames that ask for torque from a sample older than *limit_ns* when sent, except a
-    withdrawal: a smaller torque than the axle's previous frame, sent within *limit_ns* of it (the
-    inverters still hold that one: the core's rate-limited ramp towards 0 after an IMU timeout)."""
+    withdrawal: while the core no longer permits torque (as watched by :func:`run`), a torque not above
+    the axle's previous frame (the core's rate-limited ramp towards 0 after an IMU timeout). A frame
+    whose step was not watched counts as permitted."""
     out = []
-    prev: dict[int, tuple[int, float]] = {}
-    for t, fid, s, age in plant.torque:
+    prev: dict[int, float] = {}
+    for (t, fid, s, age), permitted in zip(plant.torque, plant.permitted_at):
         p = "RB_TorqueReq_F_" if fid == F_ID else "RB_TorqueReq_R_"
         tq = abs(s[p + "Left"])
         active = s[p + "Enable"] == 1 or s[p + "Left"] != 0.0 or s[p + "Right"] != 0.0
-        t_prev, tq_prev = prev.get(fid, (None, 0.0))
-        withdrawing = t_prev is not None and t - t_prev <= limit_ns and tq < tq_prev
+        withdrawing = permitted is False and tq <= prev.get(fid, 0.0)
         if active and age is not None and age > limit_ns and not withdrawing:
             out.append((t, p, s[p + "Enable"], s[p + "Left"], age))
-        prev[fid] = (t, tq)
+        prev[fid] = tq
     return out
 
 

@@ -194,10 +194,9 @@ class Monitor:
         if verdict != ACCEPT:
             # an E2E-bad frame is live bad data (the receive check set the E2E bit); a repeat is stale
             return rx.e2e_bit if verdict == BAD else -1
-        # the sample is as old as its time on the bus (0 when unknown, and in lockstep): a frame taken
-        # off the bus late must not have its age start again, nor be held a whole timeout more
-        age = inp.imu_age_ns
-        rx.refresh(now_ns - age if 0 < age <= rx.timeout_ns else now_ns)
+        # the sample is as old as the time the shell took it off the bus (imu_age_ns before now_ns; 0 in
+        # lockstep): a stop between then and this cycle must not make it look younger
+        rx.refresh(now_ns - inp.imu_age_ns)
         cal = self.cal
         diag = self.diag
         status = inp.imu_status

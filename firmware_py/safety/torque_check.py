@@ -44,6 +44,12 @@ class TorqueHistory:
         if self.count < HISTORY_SLOTS:
             self.count += 1
 
+    def amend_last(self, front_nm: float) -> None:
+        """The last request recorded was not sent: *front_nm* was (the shell withheld it)."""
+        if self.count:
+            self.torque_nm[(self.head - 1) % HISTORY_SLOTS] = front_nm
+            self.records += 1  # (the ring changed: the cached answer is void)
+
     def range_nm(self, t_from_ns: int, t_to_ns: int) -> tuple[float, float]:
         """(min, max) front request in force during [t_from, t_to]: every request made in it and the one
         in force when it began (0 before the first request). The answer depends on nothing else, so the

@@ -1,0 +1,273 @@
+"""The stale-request rules of the runner against a fake clock with bus latency and processing time.
+
+Where tests/test_firmware_runner_stalls.py stops the process at chosen points, these runs also give
+the bus a latency and the step a processing time (a real clock moves while the core works), and judge
+every torque frame strictly (:func:`strict_violations`): no request for torque from a sample older than
+the IMU timeout when sent, except a withdrawal (the core no longer permits, the torque not above the
+axle's previous frame). They came from a second review of the rules (firmware_py/runner.py, module
+docstring), each reproducing what an earlier form of them got wrong.
+"""
+from __future__ import annotations
+
+import math
+
+import can
+import pytest
+
+from firmware_py import core as core_mod
+from firmware_py.runner import Runner
+from test_firmware_runner_stalls import CODEC, F_ID, IMU_ID, R_ID, TIMEOUT_NS, Plant, StallClock, violations
+from test_firmware_support import cal_with
+
+CAL = cal_with(gain=dict(mode="fixed", kp_initial=2000.0))  # ~726 Nm: several rate-limit steps high
+STEP_NM = CAL.limits.max_torque_rate_nm_per_s * CAL.control.period_s  # 200 Nm per cycle
+OFF = 1_000_000_000
+
+
+class LPlant(Plant):
+    """Plant whose frames are delivered latency_ns after their bus timestamp; optional IMU dropout
+    from imu_off_ns; optional IMU status from a time (imu_status_from = (t_ns, status)); ts_mode
+    'bus' | 'zero' | 'nan' (the timestamps the frames carry)."""
+
+    latency_ns = 0
+    imu_off_ns = None
+    imu_status_from = None
+    ts_mode = "bus"
+
+    def __init__(self, clock, t_end_ns):
+        super().__init__(clock, t_end_ns)
+        self._gen = {}
+        self._stall_win = None
+
+    def _generate_until(self, t_ns):
+        while self.t0 + self.n * 2_000_000 <= min(t_ns, self.t_end):
+            t = self.t0 + self.n * 2_000_000
+            ts = self.WALL0_S + (t - self.t0) * 1e-9
+            if self.ts_mode == "zero":
+                ts = 0.0
+            elif self.ts_mode == "nan":
+                ts = math.nan
+            frames = []
+            if self.n % 5 == 0:
+                frames.append(("ESC_VehSpeed", {"ESC_VehSpeed_Speed": 30.0}))
+            if self.n % 10 == 0:
+                for w in ("FL", "FR", "RL", "RR"):
+                    m = f"INV_{w}_Status"
+                    act = self.front_nm if w[0] == "F" else -self.front_nm
+                    if self._stall_win and self._stall_win[0] <= t < self._stall_win[1]:
+                        act = 0.0  # the inverters dropped the request when it timed out (during the stop)
+                    frames.append((m, {f"{m}_State": 2, f"{m}_TqActual": act, f"{m}_TqAvail": 1500.0,
+                                       f"{m}_Temp": 40.0, f"{m}_Faults": 0}))
+            status = 0
+            if self.imu_status_from is not None and t >= self.imu_status_from[0]:
+                status = self.imu_status_from[1]
+            if self.imu_off_ns is None or t < self.imu_off_ns:
+                frames.append(("RB_IMU", {"RB_IMU_Status": status, "RB_IMU_ZbDdot": -2.0 + 0.01 * math.sin(self.n),
+                                          "RB_IMU_PitchRate": 0.0}))
+            for name, sig in frames:
+                msg = can.Message(arbitration_id=self.codec.spec(name).frame_id, timestamp=ts,
+                                  data=self.codec.encode(name, sig), is_extended_id=False)
+                self._gen[id(msg)] = t
+                self.queue.append((t + self.latency_ns, msg))
+            self.n += 1
+
+    def _gen_time(self, msg):
+        return self._gen.get(id(msg))
+
+
+def run2(trigger="imu", *, latency_ns=0, step_ns=0, imu_off_ns=None, imu_status_from=None, ts_mode="bus",
+         duration_s=1.2, cal=None, patch=None, stall=None, oversleep=None, kp=300.0):
+    """Returns (plant, runner snapshot, records, runner). records: per torque frame
+    (t, fid, signals, sample_age_ns at send or None, permitted_at_step)."""
+    clock = StallClock()
+    if oversleep:
+        clock.oversleep_ns = dict(oversleep)
+    cal = cal or cal_with(gain=dict(mode="fixed", kp_initial=kp))
+    plant = LPlant(clock, t_end_ns=clock.t + 10_000_000_000)
+    plant.latency_ns = latency_ns
+    plant.ts_mode = ts_mode
+    if imu_off_ns is not None:
+        plant.imu_off_ns = plant.t0 + imu_off_ns
+    if imu_status_from is not None:
+        plant.imu_status_from = (plant.t0 + imu_status_from[0], imu_status_from[1])
+    if stall:
+        plant.stall(plant.t0 + stall[0], stall[1])
+        plant._stall_win = (plant.t0 + stall[0] + 20_000_000, plant.t0 + stall[0] + stall[1] + 20_000_000)
+    st = {"pending_ts": None, "used_ts": None, "permitted": False, "used_gen_t": None, "pending_gen": None}
+    recs = []
+    real_ingest, real_step, real_send = Runner.ingest, core_mod.step, LPlant.send
+
+    def ingest(self, msg):
+        ok = real_ingest(self, msg)
+        if ok and msg.arbitration_id == IMU_ID:
+            st["pending_ts"] = msg.timestamp
+            st["pending_gen"] = plant._gen_time(msg)
+        return ok
+
+    def step(s, inp, now_ns):
+        r = real_step(s, inp, now_ns)
+        if s.monitor.imu_good:
+            st["used_ts"] = st["pending_ts"]
+            st["used_gen_t"] = st["pending_gen"]
+            ts = st["pending_ts"]
+            plant.used_ts = ts if ts and ts == ts else None  # (for violations() on plant.torque)
+        st["permitted"] = plant.permitted = s.monitor.permitted
+        clock.t += step_ns  # processing time of the step
+        return r
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id in (F_ID, R_ID):  # recorded when it leaves (before the after-send stop point)
+            s = CODEC.decode(msg.arbitration_id, msg.data).signals
+            g = st["used_gen_t"]
+            age = None if g is None else clock.t - g
+            recs.append((clock.t, msg.arbitration_id, s, age, st["permitted"]))
+        real_send(self, msg, timeout)
+
+    Runner.ingest, core_mod.step, LPlant.send = ingest, step, send
+    try:
+        if patch:
+            patch(clock, plant)
+        with Runner(plant, cal, trigger=trigger, clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+            r.run(duration_s=duration_s)
+            snap = r.snapshot()
+    finally:
+        Runner.ingest, core_mod.step, LPlant.send = real_ingest, real_step, real_send
+    return plant, snap, recs, r
+
+
+def strict_violations(recs, limit_ns=TIMEOUT_NS):
+    """Active frames from a sample older than limit_ns when sent, except while the core does not
+    permit and the torque is not above the axle's previous frame (a withdrawal ramp)."""
+    out = []
+    prev = {}
+    for t, fid, s, age, permitted in recs:
+        p = "RB_TorqueReq_F_" if fid == F_ID else "RB_TorqueReq_R_"
+        tq = abs(s[p + "Left"])
+        active = s[p + "Enable"] == 1 or s[p + "Left"] != 0.0
+        withdrawing = (not permitted) and tq <= prev.get(fid, 0.0)
+        if active and age is not None and age > limit_ns and not withdrawing:
+            out.append((t, p, s[p + "Enable"], round(s[p + "Left"], 1), age, permitted))
+        prev[fid] = tq
+    return out
+
+
+def front(recs):
+    return [(t, s["RB_TorqueReq_F_Enable"], s["RB_TorqueReq_F_Left"], age, perm)
+            for t, fid, s, age, perm in recs if fid == F_ID]
+
+
+def _drops(recs, t_from):
+    tq = [abs(x[2]) for x in front(recs) if x[0] >= t_from]
+    return max(a - b for a, b in zip(tq, tq[1:]))
+
+
+# -- a plain IMU dropout, no stall, a step that takes 0.3 ms: the ramp is kept (not cut to a step) ----
+@pytest.mark.parametrize("trigger,latency_ns", [("imu", 800_000), ("timer", 0)])
+def test_a_plain_dropout_with_a_real_step_time_keeps_its_withdrawal_ramp(trigger, latency_ns):
+    p, snap, recs, r = run2(trigger, duration_s=1.06, latency_ns=latency_ns, step_ns=300_000,
+                               imu_off_ns=OFF, cal=CAL)
+    assert max(abs(x[2]) for x in front(recs) if p.t0 + OFF - 10_000_000 <= x[0] < p.t0 + OFF) > 700.0
+    assert snap["tx_stale"] == 0
+    assert _drops(recs, p.t0 + OFF - 10_000_000) <= STEP_NM + 0.1
+
+
+# -- the sample's time is when it was taken off the bus, not the cycle's now_ns (a stop in between) ----
+def _drain_stops(stops_ns, when):
+    """Stop the process for stops_ns[i] at the end of the drain of the i-th IMU cycle for which when(clock, plant)."""
+    st = {"i": 0}
+    real_drain = Runner._drain
+
+    def patch(clock, plant):
+        def drain(self, one_imu_per_cycle=False):
+            real_drain(self, one_imu_per_cycle)
+            if st["i"] < len(stops_ns) and self.inputs.imu_new and when(clock, plant):
+                clock.t += stops_ns[st["i"]]  # starved after the IMU frame was judged, before t = clock()
+                st["i"] += 1
+        Runner._drain = drain
+    return st, patch, real_drain
+
+
+def test_an_8ms_stop_in_the_drain_before_a_dropout_asks_for_no_torque_from_an_old_sample():
+    st, patch, real = _drain_stops([8_000_000], lambda c, p: c.t >= p.t0 + OFF - 2_000_000)
+    try:
+        p, snap, recs, r = run2("imu", patch=patch, duration_s=1.06, imu_off_ns=OFF, cal=CAL)
+    finally:
+        Runner._drain = real
+    assert st["i"] == 1
+    assert violations(p) == []
+    assert strict_violations(recs) == []
+
+
+def test_two_7ms_stops_in_consecutive_drains_ask_for_no_torque_from_an_old_sample():
+    st, patch, real = _drain_stops([7_000_000, 7_000_000], lambda c, p: c.t >= p.t0 + OFF)
+    try:
+        p, snap, recs, r = run2("imu", patch=patch, duration_s=1.1, cal=CAL)
+    finally:
+        Runner._drain = real
+    assert st["i"] == 2
+    assert strict_violations(recs) == []
+
+
+# -- IMU Status = INIT: the core holds its last good sample; no torque is asked on it past the bound --
+@pytest.mark.parametrize("trigger", ["imu", "timer"])
+def test_an_imu_reporting_init_gets_no_torque_asked_on_its_last_good_sample(trigger):
+    p, snap, recs, r = run2(trigger, duration_s=1.3, imu_status_from=(OFF, 1), cal=CAL)
+    active = [x for x in front(recs) if x[0] >= p.t0 + OFF + 50_000_000 and x[1] == 1]
+    assert active == [], (snap["state"], len(active), active[-1])
+
+
+# -- timer, one wake-up 5 ms late, frames 4 ms late: nothing withheld, no IMU timeout ---------------
+def test_a_late_timer_wake_withholds_no_fresh_request_and_times_nothing_out():
+    st = {"done": False}
+
+    def patch(clock, plant):
+        real_sleep = clock.sleep
+
+        def sleep(s):
+            real_sleep(s)
+            if not st["done"] and clock.t >= plant.t0 + OFF:
+                st["done"] = True
+                clock.t += 5_000_000  # woken 5 ms late (half the timeout)
+        clock.sleep = sleep
+
+    p, snap, recs, r = run2("timer", patch=patch, duration_s=1.2, latency_ns=4_000_000, step_ns=300_000, cal=CAL)
+    withheld = [x for x in front(recs) if x[4] and x[1] == 0]
+    assert st["done"]
+    # the withheld request's sample was 5.3 ms old when it was to be sent
+    assert snap["tx_stale"] == 0, [(round(x[3] / 1e6, 2)) for x in withheld]
+    assert snap["RB_DiagRejects_Timeout"] == 0
+
+
+# -- a constant bus latency of 8.5 ms (each request from a sample < 10 ms old) arms -----------------
+@pytest.mark.parametrize("trigger,latency_ns", [("imu", 8_500_000), ("timer", 7_500_000)])
+def test_a_constant_bus_latency_below_the_timeout_arms(trigger, latency_ns):
+    p, snap, recs, r = run2(trigger, duration_s=1.0, latency_ns=latency_ns, step_ns=200_000)
+    assert max(x[3] for x in front(recs)[:-1] if x[3] is not None) < 10_000_000  # never an old sample
+    assert snap["state"] == "ACTIVE", (snap["state"], snap["RB_DiagRejects_Timeout"])
+
+
+# -- the torque check compares with the 0 Nm sent, not with the withheld request -----------------------
+def test_a_withheld_request_is_no_torque_mismatch():
+    st = {"phase": 0}
+    real_next, real_cycle = Runner._next_msg, Runner.cycle
+
+    def patch(clock, plant):
+        def next_msg(self, timeout_s):
+            if st["phase"] == 0 and self._held is None and clock.t >= plant.t0 + OFF + 10_000_000:
+                st["phase"] = 1
+                clock.t += 5_000_000  # frames come 5 ms late
+            return real_next(self, timeout_s)
+
+        def cycle(self, now_ns, lateness_ns=0):
+            if st["phase"] == 1 and self.inputs.imu_new:
+                st["phase"] = 2
+                clock.t += 6_000_000  # then a 6 ms stop (the project's own withheld scenario)
+            return real_cycle(self, now_ns, lateness_ns)
+        Runner._next_msg, Runner.cycle = next_msg, cycle
+
+    try:
+        p, snap, recs, r = run2("imu", patch=patch, duration_s=1.2, cal=CAL)
+    finally:
+        Runner._next_msg, Runner.cycle = real_next, real_cycle
+    assert snap["tx_stale"] == 2
+    assert snap["RB_DiagRejects3_Mismatch"] == 0
