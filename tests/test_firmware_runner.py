@@ -366,9 +366,20 @@ class ScriptedPlant:
     """A bus whose plant side is simulated on the fake clock: RB_IMU every 2 ms (speed every 10 ms,
     inverter status every 20 ms reporting the torque last requested of each motor), each frame stamped
     with the wall-clock time it was put on the bus. ``stall(at_ns, for_ns)``: the controller process is
-    stopped from ``at_ns`` for ``for_ns`` (the plant keeps sending; the backlog waits in the queue)."""
+    stopped from ``at_ns`` for ``for_ns`` (the plant keeps sending; the backlog waits in the queue).
+
+    Options (attributes, set before the run): ``latency_ns``, frames delivered that long after their
+    bus time; ``imu_off_ns``, the IMU silent from then (the other frames go on); ``imu_status_from``
+    (t_ns, status), the IMU's status from then; ``ts_mode`` "bus" | "zero" | "nan", the timestamps
+    the frames carry; ``inverters_idle`` (from_ns, to_ns), the inverters report 0 Nm then (they
+    dropped a request that timed out). :meth:`sent_at` is a frame's bus time."""
 
     WALL0_S = 1_700_000_000.0
+    latency_ns = 0
+    imu_off_ns: int | None = None
+    imu_status_from: tuple[int, int] | None = None
+    ts_mode = "bus"
+    inverters_idle: tuple[int, int] | None = None
 
     def __init__(self, clock, t_end_ns: int) -> None:
         from rideblend_dbc.codec import Codec
@@ -382,6 +393,7 @@ class ScriptedPlant:
         self.front_nm = 0.0
         self.sent: list[tuple[int, dict]] = []  # (time, RB_TorqueReq_F signals)
         self._stall: tuple[int, int] | None = None
+        self._bus_time: dict[int, int] = {}  # id(message) -> the time it was put on the bus
 
     def wall_s(self) -> float:
         return self.WALL0_S + (self.clock.t - self.t0) * 1e-9
@@ -389,24 +401,33 @@ class ScriptedPlant:
     def stall(self, at_ns: int, for_ns: int) -> None:
         self._stall = (at_ns, for_ns)
 
+    def sent_at(self, msg) -> int | None:
+        """The fake-clock time *msg* was put on the bus (None: not one of ours)."""
+        return self._bus_time.get(id(msg))
+
     def _generate_until(self, t_ns: int) -> None:
         while self.t0 + self.n * 2_000_000 <= min(t_ns, self.t_end):
             t = self.t0 + self.n * 2_000_000
-            ts = self.WALL0_S + (t - self.t0) * 1e-9
+            ts = {"bus": self.WALL0_S + (t - self.t0) * 1e-9, "zero": 0.0, "nan": math.nan}[self.ts_mode]
             frames = []
             if self.n % 5 == 0:
                 frames.append(("ESC_VehSpeed", {"ESC_VehSpeed_Speed": 30.0}))
             if self.n % 10 == 0:
+                idle = self.inverters_idle is not None and self.inverters_idle[0] <= t < self.inverters_idle[1]
                 for w in ("FL", "FR", "RL", "RR"):
                     m = f"INV_{w}_Status"
-                    act = self.front_nm if w[0] == "F" else -self.front_nm
+                    act = 0.0 if idle else (self.front_nm if w[0] == "F" else -self.front_nm)
                     frames.append((m, {f"{m}_State": 2, f"{m}_TqActual": act, f"{m}_TqAvail": 1500.0,
                                        f"{m}_Temp": 40.0, f"{m}_Faults": 0}))
-            frames.append(("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": -2.0 + 0.01 * math.sin(self.n),
-                                      "RB_IMU_PitchRate": 0.0}))
+            if self.imu_off_ns is None or t < self.imu_off_ns:
+                status = 0 if self.imu_status_from is None or t < self.imu_status_from[0] else self.imu_status_from[1]
+                frames.append(("RB_IMU", {"RB_IMU_Status": status, "RB_IMU_ZbDdot": -2.0 + 0.01 * math.sin(self.n),
+                                          "RB_IMU_PitchRate": 0.0}))
             for name, sig in frames:
-                self.queue.append((t, can.Message(arbitration_id=self.codec.spec(name).frame_id, timestamp=ts,
-                                                  data=self.codec.encode(name, sig), is_extended_id=False)))
+                msg = can.Message(arbitration_id=self.codec.spec(name).frame_id, timestamp=ts,
+                                  data=self.codec.encode(name, sig), is_extended_id=False)
+                self._bus_time[id(msg)] = t
+                self.queue.append((t + self.latency_ns, msg))
             self.n += 1
 
     def recv(self, timeout=None):

@@ -103,7 +103,18 @@ def run(trigger="imu", stalls=None, arm_after_ns=1_000_000_000, duration_s=1.3, 
         clock.point("after-step")
         return r
 
-    Runner.ingest, core_mod.step = ingest, step
+    snap, _ = run_runner(plant, cal, trigger, clock, duration_s, ((Runner, "ingest", ingest), (core_mod, "step", step)),
+                         patch)
+    return plant, snap, clock
+
+
+def run_runner(plant, cal, trigger, clock, duration_s, swaps, patch=None):
+    """Run a Runner on *plant* for *duration_s* of the fake *clock*, with each (object, name, value) of
+    *swaps* set for the run and restored after it, and *patch(clock, plant)* called first; returns
+    (snapshot, runner)."""
+    saved = [(obj, name, getattr(obj, name)) for obj, name, _ in swaps]
+    for obj, name, value in swaps:
+        setattr(obj, name, value)
     try:
         if patch:
             patch(clock, plant)
@@ -111,8 +122,9 @@ def run(trigger="imu", stalls=None, arm_after_ns=1_000_000_000, duration_s=1.3, 
             r.run(duration_s=duration_s)
             snap = r.snapshot()
     finally:
-        Runner.ingest, core_mod.step = real_ingest, real_step
-    return plant, snap, clock
+        for obj, name, value in saved:
+            setattr(obj, name, value)
+    return snap, r
 
 
 def violations(plant, limit_ns=TIMEOUT_NS):
@@ -133,16 +145,6 @@ def violations(plant, limit_ns=TIMEOUT_NS):
     return out
 
 
-class DropoutPlant(Plant):
-    """The IMU falls silent from imu_off_ns (speed and inverter frames go on)."""
-    imu_off_ns = None
-
-    def _generate_until(self, t_ns):
-        super()._generate_until(t_ns)
-        if self.imu_off_ns is not None:
-            self.queue = [(t, m) for t, m in self.queue if not (m.arbitration_id == IMU_ID and t >= self.imu_off_ns)]
-
-
 @pytest.mark.parametrize("trigger", ["imu", "timer"])
 def test_a_sample_held_through_an_imu_dropout_and_a_short_stop_asks_for_no_torque(trigger, monkeypatch):
     # The IMU goes silent (the case the safety layer exists for): the core holds the last sample, Enable = 1,
@@ -150,7 +152,7 @@ def test_a_sample_held_through_an_imu_dropout_and_a_short_stop_asks_for_no_torqu
     # right after now_ns was taken (here: at the start of the drain): judged from the cycle alone, a
     # request from a ~18 ms old sample went out with Enable = 1.
     clock = StallClock()
-    plant = DropoutPlant(clock, t_end_ns=clock.t + 3_000_000_000)
+    plant = Plant(clock, t_end_ns=clock.t + 3_000_000_000)
     plant.imu_off_ns = clock.t + 1_000_000_000
     cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
     last = {"ts": None, "t": None}
@@ -190,7 +192,7 @@ def test_an_imu_dropout_alone_withdraws_torque_by_the_ramp_and_replaces_no_reque
     # No stall: the core holds the sample until the IMU timeout (from the sample's time on the bus), then
     # ramps towards 0 at the rate limit from what the inverters hold. None of it is withheld.
     clock = StallClock()
-    plant = DropoutPlant(clock, t_end_ns=clock.t + 3_000_000_000)
+    plant = Plant(clock, t_end_ns=clock.t + 3_000_000_000)
     plant.imu_off_ns = clock.t + 1_000_000_000
     cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
     last = {"ts": None}

@@ -9,14 +9,11 @@ docstring), each reproducing what an earlier form of them got wrong.
 """
 from __future__ import annotations
 
-import math
-
-import can
 import pytest
 
 from firmware_py import core as core_mod
 from firmware_py.runner import Runner
-from test_firmware_runner_stalls import CODEC, F_ID, IMU_ID, R_ID, TIMEOUT_NS, Plant, StallClock, violations
+from test_firmware_runner_stalls import CODEC, F_ID, IMU_ID, R_ID, TIMEOUT_NS, Plant, StallClock, run_runner, violations
 from test_firmware_support import cal_with
 
 CAL = cal_with(gain=dict(mode="fixed", kp_initial=2000.0))  # ~726 Nm: several rate-limit steps high
@@ -24,66 +21,13 @@ STEP_NM = CAL.limits.max_torque_rate_nm_per_s * CAL.control.period_s  # 200 Nm p
 OFF = 1_000_000_000
 
 
-class LPlant(Plant):
-    """Plant whose frames are delivered latency_ns after their bus timestamp; optional IMU dropout
-    from imu_off_ns; optional IMU status from a time (imu_status_from = (t_ns, status)); ts_mode
-    'bus' | 'zero' | 'nan' (the timestamps the frames carry)."""
-
-    latency_ns = 0
-    imu_off_ns = None
-    imu_status_from = None
-    ts_mode = "bus"
-
-    def __init__(self, clock, t_end_ns):
-        super().__init__(clock, t_end_ns)
-        self._gen = {}
-        self._stall_win = None
-
-    def _generate_until(self, t_ns):
-        while self.t0 + self.n * 2_000_000 <= min(t_ns, self.t_end):
-            t = self.t0 + self.n * 2_000_000
-            ts = self.WALL0_S + (t - self.t0) * 1e-9
-            if self.ts_mode == "zero":
-                ts = 0.0
-            elif self.ts_mode == "nan":
-                ts = math.nan
-            frames = []
-            if self.n % 5 == 0:
-                frames.append(("ESC_VehSpeed", {"ESC_VehSpeed_Speed": 30.0}))
-            if self.n % 10 == 0:
-                for w in ("FL", "FR", "RL", "RR"):
-                    m = f"INV_{w}_Status"
-                    act = self.front_nm if w[0] == "F" else -self.front_nm
-                    if self._stall_win and self._stall_win[0] <= t < self._stall_win[1]:
-                        act = 0.0  # the inverters dropped the request when it timed out (during the stop)
-                    frames.append((m, {f"{m}_State": 2, f"{m}_TqActual": act, f"{m}_TqAvail": 1500.0,
-                                       f"{m}_Temp": 40.0, f"{m}_Faults": 0}))
-            status = 0
-            if self.imu_status_from is not None and t >= self.imu_status_from[0]:
-                status = self.imu_status_from[1]
-            if self.imu_off_ns is None or t < self.imu_off_ns:
-                frames.append(("RB_IMU", {"RB_IMU_Status": status, "RB_IMU_ZbDdot": -2.0 + 0.01 * math.sin(self.n),
-                                          "RB_IMU_PitchRate": 0.0}))
-            for name, sig in frames:
-                msg = can.Message(arbitration_id=self.codec.spec(name).frame_id, timestamp=ts,
-                                  data=self.codec.encode(name, sig), is_extended_id=False)
-                self._gen[id(msg)] = t
-                self.queue.append((t + self.latency_ns, msg))
-            self.n += 1
-
-    def _gen_time(self, msg):
-        return self._gen.get(id(msg))
-
-
 def run2(trigger="imu", *, latency_ns=0, step_ns=0, imu_off_ns=None, imu_status_from=None, ts_mode="bus",
-         duration_s=1.2, cal=None, patch=None, stall=None, oversleep=None, kp=300.0):
+         duration_s=1.2, cal=None, patch=None, stall=None, kp=300.0):
     """Returns (plant, runner snapshot, records, runner). records: per torque frame
     (t, fid, signals, sample_age_ns at send or None, permitted_at_step)."""
     clock = StallClock()
-    if oversleep:
-        clock.oversleep_ns = dict(oversleep)
     cal = cal or cal_with(gain=dict(mode="fixed", kp_initial=kp))
-    plant = LPlant(clock, t_end_ns=clock.t + 10_000_000_000)
+    plant = Plant(clock, t_end_ns=clock.t + 10_000_000_000)
     plant.latency_ns = latency_ns
     plant.ts_mode = ts_mode
     if imu_off_ns is not None:
@@ -92,16 +36,16 @@ def run2(trigger="imu", *, latency_ns=0, step_ns=0, imu_off_ns=None, imu_status_
         plant.imu_status_from = (plant.t0 + imu_status_from[0], imu_status_from[1])
     if stall:
         plant.stall(plant.t0 + stall[0], stall[1])
-        plant._stall_win = (plant.t0 + stall[0] + 20_000_000, plant.t0 + stall[0] + stall[1] + 20_000_000)
+        plant.inverters_idle = (plant.t0 + stall[0] + 20_000_000, plant.t0 + stall[0] + stall[1] + 20_000_000)
     st = {"pending_ts": None, "used_ts": None, "permitted": False, "used_gen_t": None, "pending_gen": None}
     recs = []
-    real_ingest, real_step, real_send = Runner.ingest, core_mod.step, LPlant.send
+    real_ingest, real_step, real_send = Runner.ingest, core_mod.step, Plant.send
 
     def ingest(self, msg):
         ok = real_ingest(self, msg)
         if ok and msg.arbitration_id == IMU_ID:
             st["pending_ts"] = msg.timestamp
-            st["pending_gen"] = plant._gen_time(msg)
+            st["pending_gen"] = plant.sent_at(msg)
         return ok
 
     def step(s, inp, now_ns):
@@ -123,15 +67,8 @@ def run2(trigger="imu", *, latency_ns=0, step_ns=0, imu_off_ns=None, imu_status_
             recs.append((clock.t, msg.arbitration_id, s, age, st["permitted"]))
         real_send(self, msg, timeout)
 
-    Runner.ingest, core_mod.step, LPlant.send = ingest, step, send
-    try:
-        if patch:
-            patch(clock, plant)
-        with Runner(plant, cal, trigger=trigger, clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
-            r.run(duration_s=duration_s)
-            snap = r.snapshot()
-    finally:
-        Runner.ingest, core_mod.step, LPlant.send = real_ingest, real_step, real_send
+    snap, r = run_runner(plant, cal, trigger, clock, duration_s,
+                         ((Runner, "ingest", ingest), (core_mod, "step", step), (Plant, "send", send)), patch)
     return plant, snap, recs, r
 
 
