@@ -13,7 +13,8 @@ a classic 11-bit data frame (CAN FD, error, remote, extended: ``rej_frame_kind``
 DLC, a frame on an ID the controller itself transmits (``rej_foreign``: someone else is sending as us;
 our own frames never come back, python-can marks any echo ``is_rx=False``), and a frame older than its
 source's timeout by its bus timestamp (``rej_stale``: a backlog after a stall is discarded, never
-replayed; a message without a timestamp, python-can's 0.0, is not judged by age).
+replayed; a message without a timestamp, python-can's 0.0, is not judged by age; one whose timestamp
+is no time -- NaN, infinite, negative -- is refused as stale).
 """
 from __future__ import annotations
 
@@ -72,9 +73,12 @@ class FrameReader:
         if now_wall_s is not None:
             # (after the format checks: a malformed frame is counted as malformed, however old)
             limit = self._max_age_s.get(fid)
-            if limit is not None and msg.timestamp > 0.0:  # 0.0: python-can's "no timestamp"
-                age_s = now_wall_s - msg.timestamp
-                if age_s > limit:  # (False for a NaN timestamp)
+            ts = msg.timestamp
+            if limit is not None and ts != 0.0:  # 0.0: python-can's "no timestamp"
+                age_s = now_wall_s - ts
+                # a timestamp that is no time (NaN, infinite, negative) gives no age: judged stale too,
+                # or a forged or broken one would carry a frame of any age past the check
+                if not (age_s <= limit and 0.0 < ts < math.inf):
                     inp.rej_stale += 1
                     return False
                 if age_s > 0.0:

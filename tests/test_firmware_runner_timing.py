@@ -208,3 +208,14 @@ def test_a_withheld_request_is_no_torque_mismatch():
         Runner._next_msg, Runner.cycle = real_next, real_cycle
     assert snap["tx_stale"] == 2
     assert snap["RB_DiagRejects3_Mismatch"] == 0
+
+
+# -- a timestamp that is no time gives no age: refused as stale (0.0, "no timestamp", is not judged) ----
+@pytest.mark.parametrize("ts_mode,refused", [("nan", True), ("zero", False)])
+def test_a_frame_whose_timestamp_is_no_time_is_refused_as_stale(ts_mode, refused):
+    p, snap, recs, r = run2("imu", duration_s=0.3, ts_mode=ts_mode, cal=CAL)
+    if refused:
+        assert snap["RB_DiagRejects3_Stale"] > 100 and snap["state"] != "ACTIVE"
+        assert all(x[1] == 0 and x[2] == 0.0 for x in front(recs))  # nothing asked on frames of unknown age
+    else:
+        assert snap["RB_DiagRejects3_Stale"] == 0 and snap["state"] == "ACTIVE"
