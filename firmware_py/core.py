@@ -189,15 +189,15 @@ def step(state: State, inputs: Inputs, now_ns: int) -> tuple[State, Outputs]:
     est = state.estimator
     limiter = state.limiter
     mon = state.monitor
-    mon.update(inputs, now_ns, limiter.derated, est.clamped)
-    if mon.drop_torque:  # a foreign sender on our IDs: no ramp, request nothing from now on
-        limiter.torque_nm = 0.0
-    elif inputs.withheld_front or inputs.withheld_rear:
-        # the inverters were sent 0 Nm instead of the last request: ramp from there, and compare what
-        # they report with what they were sent
+    if inputs.withheld_front or inputs.withheld_rear:
+        # the inverters were sent 0 Nm instead of the last request (or it did not leave): ramp from there,
+        # and compare what they report with what they were sent (before this cycle's torque check)
         limiter.torque_nm = 0.0
         if inputs.withheld_front:
             mon.history.amend_last(0.0)
+    mon.update(inputs, now_ns, limiter.derated, est.clamped)
+    if mon.drop_torque:  # a foreign sender on our IDs: no ramp, request nothing from now on
+        limiter.torque_nm = 0.0
 
     law = state.law
     scale = state.scale

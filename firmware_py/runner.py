@@ -41,13 +41,17 @@ is sent, a request that asks for torque (Enable = 1 or a nonzero torque) goes ou
   a stall is stepped at its missed deadline, where the core cannot see the IMU timeout yet): the
   process was stopped or starved inside the cycle -- in the drain, in the step, between the axles;
 * or the core still permits torque and the sample its law holds (the last one it judged good) was on
-  the bus more than the IMU timeout plus one period ago: a stop shorter than the timeout after the core
+  the bus more than the IMU timeout plus one period ago (two on the timer trigger, where a frame also
+  waits up to a period in the queue for its deadline): a stop shorter than the timeout after the core
   judged a sample that was already old (held through an IMU dropout, or taken off the bus late). The
   period is the slack of a core that judged the sample just in time; with it, a plain dropout keeps
-  its withdrawal ramp unless the bus delivered the IMU frames more than a period late.
+  its withdrawal ramp unless the IMU frames came about a period late (bus latency plus the step's
+  own time).
 
 The next step then starts again from the 0 Nm the inverters were sent (``Inputs.withheld_front`` /
-``withheld_rear``; the torque check compares with that too), never from the request that was
+``withheld_rear``, also after a torque frame whose send failed; the torque check compares the front
+inverters with that too -- it keeps the front request only, so a rear request withheld alone, by a stop
+between the axles, can count a mismatch on the rear inverters), never from the request that was
 withheld. The ramp that withdraws torque after an IMU timeout (the core no longer permits: rate-limited
 towards 0 from what the inverters hold) is judged by the first rule only. What is left: a stop inside
 the few microseconds between that check and the bus's own ``send`` (nothing in a process can close
@@ -152,8 +156,9 @@ class Runner:
         self._cycle_start_ns = 0
         self._stale_tx_ns = int(round(cal.monitor.imu_timeout_ms * 1e6))
         # a sample the core still acts on may be one period past the timeout when it is sent (a core that
-        # judged it just in time, then the step and the send): beyond that it was stopped in between
-        self._stale_held_ns = self._stale_tx_ns + self.period_ns
+        # judged it just in time, then the step and the send), on the timer two (a frame also waits up to
+        # a period in the queue for the deadline that takes it): beyond that it was stopped in between
+        self._stale_held_ns = self._stale_tx_ns + self.period_ns * (2 if trigger == "timer" else 1)
         self._imu_readin_ns = 0  # when the last accepted RB_IMU frame was taken off the bus
         self._imu_sample_ns = 0  # ... and when it was on the bus (taken off minus its bus age)
         #: when the sample the law holds was on the bus (the last one the core judged good)
@@ -209,7 +214,8 @@ class Runner:
         data = self.codec.encode(name, signals)
         self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
 
-    def _send_safe(self, name: str, signals: dict, now_ns: int) -> None:
+    def _send_safe(self, name: str, signals: dict, now_ns: int) -> bool:
+        """Send; a failure is counted and logged (at most once a second), never raised. True if sent."""
         try:
             self._send(name, signals)
         except (can.CanError, ValueError, OSError) as exc:
@@ -217,6 +223,8 @@ class Runner:
             if now_ns - self._last_log_ns >= _LOG_INTERVAL_NS:  # rate-limited: at most 1/s
                 self._last_log_ns = now_ns
                 log.warning("send %s failed (%d so far): %s", name, self.tx_errors, exc)
+            return False
+        return True
 
     def _send_outputs(self, out: core.Outputs, now_ns: int) -> None:
         if not self.lockstep:
@@ -241,6 +249,7 @@ class Runner:
         Checked just before each axle's frame, not once per cycle: a process stopped between the two
         axles would otherwise send the second one, after it resumes, from data older than the timeout.
         """
+        withheld = False
         if not self.lockstep and any(v != 0 for v in signals.values()):  # (Enable = 0, 0 Nm: nothing to judge)
             now = self.clock_ns()
             mon = self.state.monitor
@@ -249,12 +258,14 @@ class Runner:
                     or (mon.permitted and held is not None and now - held > self._stale_held_ns)):
                 signals = self.writer.zero_axle(signals)
                 self.tx_stale += 1
-                # the next step starts again from the 0 Nm actually sent
-                if name == "RB_TorqueReq_F":
-                    self.inputs.withheld_front = True
-                else:
-                    self.inputs.withheld_rear = True
-        self._send_safe(name, signals, now_ns)
+                withheld = True
+        # a request withheld, or one that did not leave (a failed send): the next step starts again from
+        # the 0 Nm the inverters hold (they drop a request that stops coming), not from this one
+        if (not self._send_safe(name, signals, now_ns) or withheld) and not self.lockstep:
+            if name == "RB_TorqueReq_F":
+                self.inputs.withheld_front = True
+            else:
+                self.inputs.withheld_rear = True
 
     def _send_cycle_frames(self, out: core.Outputs, now_ns: int) -> None:
         front, rear = self.writer.torque(out)

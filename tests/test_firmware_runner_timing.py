@@ -9,6 +9,8 @@ docstring), each reproducing what an earlier form of them got wrong.
 """
 from __future__ import annotations
 
+import random
+
 import pytest
 
 from firmware_py import core as core_mod
@@ -219,3 +221,137 @@ def test_a_frame_whose_timestamp_is_no_time_is_refused_as_stale(ts_mode, refused
         assert all(x[1] == 0 and x[2] == 0.0 for x in front(recs))  # nothing asked on frames of unknown age
     else:
         assert snap["RB_DiagRejects3_Stale"] == 0 and snap["state"] == "ACTIVE"
+
+
+# -- a plain IMU dropout on the timer, small bus latency, 0.3 ms step: the ramp is kept ----------------
+# (a review found it cut to a step: on the timer a frame also waits up to a period for its deadline)
+@pytest.mark.parametrize("latency_ns", [100_000, 500_000, 1_000_000])
+def test_a_plain_dropout_on_the_timer_with_some_latency_keeps_its_ramp(latency_ns):
+    p, snap, recs, r = run2("timer", duration_s=1.06, latency_ns=latency_ns, step_ns=300_000,
+                            imu_off_ns=OFF, cal=CAL)
+    assert max(abs(x[2]) for x in front(recs) if p.t0 + OFF - 10_000_000 <= x[0] < p.t0 + OFF) > 700.0
+    assert snap["tx_stale"] == 0, [(x[0] - p.t0 - OFF, x[1], round(x[2]), x[3], x[4])
+                                   for x in front(recs) if x[0] >= p.t0 + OFF][:8]
+    assert _drops(recs, p.t0 + OFF - 10_000_000) <= STEP_NM + 0.1
+
+
+# same, latency 0 but the plant's clock out of phase with the controller's timer (frames arrive just
+# after a deadline and wait 1.9 ms in the queue) -- the docstring's own argument for the IMU trigger
+def test_a_plain_dropout_on_the_timer_out_of_phase_keeps_its_ramp():
+    def patch(clock, plant):
+        plant.t0 += 100_000  # frames 0.1 ms after each timer deadline
+    p, snap, recs, r = run2("timer", duration_s=1.06, latency_ns=0, step_ns=300_000, imu_off_ns=OFF, cal=CAL,
+                            patch=patch)
+    assert snap["tx_stale"] == 0
+    assert _drops(recs, p.t0 + OFF - 10_000_000) <= STEP_NM + 0.1
+
+
+# IMU trigger for comparison (docstring: kept unless the frames come more than a period late)
+@pytest.mark.parametrize("latency_ns", [0, 1_000_000, 2_000_000])
+def test_a_plain_dropout_on_the_imu_trigger_with_some_latency_keeps_its_ramp(latency_ns):
+    p, snap, recs, r = run2("imu", duration_s=1.06, latency_ns=latency_ns, step_ns=500_000,
+                            imu_off_ns=OFF, cal=CAL)
+    assert snap["tx_stale"] == 0
+    assert _drops(recs, p.t0 + OFF - 10_000_000) <= STEP_NM + 0.1
+
+
+# -- normal operation: jittered latency 0..5 ms (in order) and step time 0..0.5 ms ----------------------
+class JPlant(Plant):
+    rng = None
+
+    def _generate_until(self, t_ns):
+        before = len(self.queue)
+        lat = self.latency_ns
+        self.latency_ns = 0
+        super()._generate_until(t_ns)
+        self.latency_ns = lat
+        # re-time the new frames: one latency per period's frames, never overtaking (a bus is in order)
+        last = self.queue[before - 1][0] if before else 0
+        out = self.queue[:before]
+        cur_t, cur_lat = None, 0
+        for t, msg in self.queue[before:]:
+            if t != cur_t:
+                cur_t, cur_lat = t, self.rng.randint(0, 5_000_000)
+            last = max(last, t + cur_lat)
+            out.append((last, msg))
+        self.queue[:] = out
+
+
+@pytest.mark.parametrize("trigger", ["imu", "timer"])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_jittered_latency_and_step_time_withholds_nothing_and_times_nothing_out(trigger, seed, monkeypatch):
+    rng = random.Random(seed)
+    JPlant.rng = rng
+    import test_firmware_runner_timing as tm  # (run2 builds its plant from this module's Plant)
+    from firmware_py import core as core_mod
+    monkeypatch.setattr(tm, "Plant", JPlant)
+    clk = {}
+    real_step = core_mod.step
+
+    def step(s, inp, now_ns):
+        r = real_step(s, inp, now_ns)
+        clk["c"].t += rng.randint(0, 500_000)  # processing time 0..0.5 ms
+        return r
+    monkeypatch.setattr(core_mod, "step", step)
+    p, snap, recs, r = run2(trigger, duration_s=1.5, cal=CAL, patch=lambda clock, plant: clk.update(c=clock))
+    assert snap["state"] == "ACTIVE"
+    assert snap["tx_stale"] == 0
+    assert snap["RB_DiagRejects_Timeout"] == 0
+    assert strict_violations(recs) == []
+
+
+# -- the torque check in the step right after a withheld request compares with the 0 Nm sent ----------
+@pytest.mark.parametrize("inverter_frame_next", [False, True])
+def test_the_step_after_a_withheld_request_compares_the_inverters_with_the_0nm_sent(inverter_frame_next):
+    """One request is withheld (by the runner's own rule (b) path, forced for one cycle); the inverters'
+    status frames report the 0 Nm they were sent. When those frames are checked in the very next step,
+    that step's torque check runs (Monitor.update) before core.step amends the history (amend_last)."""
+    st = {"done": False}
+    real_cycle = Runner.cycle
+
+    def patch(clock, plant):
+        def cycle(self, now_ns, lateness_ns=0):
+            # plant.n is the index of the next period's frames: % 10 == 0 -> they carry INV_xx_Status
+            due = (plant.n % 10 == 0) == inverter_frame_next
+            force = (not st["done"] and clock.t >= plant.t0 + OFF and self.inputs.imu_new and due
+                     and self.state.monitor.permitted)
+            if force:
+                st["done"] = True
+                saved, self._stale_held_ns = self._stale_held_ns, -(1 << 62)  # rule (b) fires this cycle
+            try:
+                return real_cycle(self, now_ns, lateness_ns)
+            finally:
+                if force:
+                    self._stale_held_ns = saved
+        Runner.cycle = cycle
+
+    try:
+        p, snap, recs, r = run2("imu", patch=patch, duration_s=1.1, cal=CAL)
+    finally:
+        Runner.cycle = real_cycle
+    assert st["done"] and snap["tx_stale"] == 2
+    assert snap["RB_DiagRejects3_Mismatch"] == 0
+
+
+# -- a torque frame whose send failed: the next step starts from the 0 Nm the inverters hold ------------
+def test_after_a_failed_torque_send_the_command_starts_again_from_zero():
+    import can
+
+    st = {"done": False}
+
+    def patch(clock, plant):
+        cls_send = type(plant).send  # (run2's recording wrapper)
+
+        def send(msg, timeout=None):
+            if (not st["done"] and msg.arbitration_id == F_ID and clock.t >= plant.t0 + OFF
+                    and CODEC.decode(F_ID, msg.data).signals["RB_TorqueReq_F_Enable"] == 1):
+                st["done"] = True
+                raise can.CanOperationError("[Errno 105] No buffer space available")  # it did not leave
+            return cls_send(plant, msg, timeout)
+        plant.send = send
+
+    p, snap, recs, r = run2("imu", patch=patch, duration_s=1.1, cal=CAL)
+    assert st["done"] and snap["tx_errors"] == 1
+    tq = [abs(x[2]) for x in front(recs) if x[0] >= p.t0 + OFF]
+    assert tq[0] <= STEP_NM + 0.1, tq[:3]  # from 0, not from the ~726 Nm that never left
+    assert max(tq) > 700.0  # and back up at the rate limit
