@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import socket
 
@@ -153,13 +154,16 @@ def test_a_stall_inside_a_turn_after_its_last_check_still_marks_the_backlog_stal
     fake_time.monotonic_ns = lambda: time.monotonic_ns() + off_ns[0]
     monkeypatch.setattr(broker_mod, "time", fake_time)
     armed = [False]
+    stopped = threading.Event()
     real_broadcast = Broker._broadcast
 
     def broadcast(self, sel, conns, data, n_frames, skip=None, only=None):
+        fire = armed[0] and n_frames  # (not the heartbeat: a stop there is seen by the wait's check)
+        armed[0] = armed[0] and not fire
         real_broadcast(self, sel, conns, data, n_frames, skip=skip, only=only)
-        if armed[0] and n_frames:  # (not the heartbeat: a stop there is seen by the wait's check)
-            armed[0] = False
+        if fire:
             off_ns[0] += 2_000_000_000  # stopped right after writing the frame it forwarded
+            stopped.set()
 
     monkeypatch.setattr(Broker, "_broadcast", broadcast)
     b = Broker(port=0, clock_s=lambda: time.time() + off_ns[0] * 1e-9).start()
@@ -174,7 +178,8 @@ def test_a_stall_inside_a_turn_after_its_last_check_still_marks_the_backlog_stal
                 armed[0] = True  # (after the buses' hellos, which are forwarded writes too)
                 pub.send(frame(0x100))
                 first = rx.recv(REPORT_WITHIN_S)
-                assert first is not None and first.arbitration_id == 0x100 and not armed[0]
+                assert first is not None and first.arbitration_id == 0x100
+                assert stopped.wait(REPORT_WITHIN_S)  # (the broker thread is past the "stop" now)
                 pub.send(*(frame(0x101) for _ in range(4)))
                 deadline = time.monotonic() + REPORT_WITHIN_S
                 while b.frames_dropped_stale < 4 and time.monotonic() < deadline:

@@ -356,8 +356,8 @@ class Broker:
                                 self.channel, exc, _ACCEPT_PAUSE_S)
                 return False
             if len(conns) >= self.max_connections and not self._evict_silent(sel, conns):
+                self.connections_refused += 1  # (counted first: whoever sees the close sees the count)
                 sock.close()
-                self.connections_refused += 1
                 if self._refuse_log.due():  # rate-limited: a connect loop must not flood the log
                     log.warning("rideblend bus broker on %s: refused a connection: %d served already (%d refused so far)",
                                 self.channel, self.max_connections, self.connections_refused)
@@ -377,8 +377,8 @@ class Broker:
         silent = [c for c in conns.values() if not c.heard and c.accepted_ns <= oldest_ns]
         if not silent:
             return False
+        self.connections_closed_silent += 1  # (counted first: whoever sees the close sees the count)
         self._drop(sel, conns, min(silent, key=lambda c: c.accepted_ns))
-        self.connections_closed_silent += 1
         return True
 
     def _drop(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], conn: _Conn) -> None:
