@@ -45,6 +45,9 @@ class FrameReader:
         self._own_ids = ALLOWED_TX_IDS
         ids = codec.frame_ids
         self._max_age_s = {ids[name]: age for name, age in (max_age_s or {}).items()}
+        #: how long the last frame that passed :meth:`ingest`'s age check had been on the bus (ns, by its
+        #: bus timestamp; 0 when unknown or not judged)
+        self.last_age_ns = 0
 
     def ingest(self, msg: can.Message, inp: Inputs, now_wall_s: float | None = None) -> bool:
         """Decode one received frame into ``inp``; True if it was an (accepted) RB_IMU frame.
@@ -83,6 +86,7 @@ class FrameReader:
                     return False
                 if age_s > 0.0:
                     age_ns = int(age_s * 1e9)
+        self.last_age_ns = age_ns
         name = d.name
         sig = d.signals
         e2e_ok = bool(d.e2e_ok)

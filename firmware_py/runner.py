@@ -53,10 +53,11 @@ The next step then starts again from the 0 Nm the inverters were sent (``Inputs.
 inverters with that too -- it keeps the front request only, so a rear request withheld alone, by a stop
 between the axles, can count a mismatch on the rear inverters), never from the request that was
 withheld. The ramp that withdraws torque after an IMU timeout (the core no longer permits: rate-limited
-towards 0 from what the inverters hold) is judged by the first rule only. What is left: a stop inside
-the few microseconds between that check and the bus's own ``send`` (nothing in a process can close
-that; the receiver's own request timeout has to); a frame without a bus timestamp (python-can's 0.0)
-is never judged by its age (:class:`~firmware_py.frames.FrameReader`).
+towards 0 from what the inverters hold) is judged by the first rule only. What no check before a send
+can close: a stop inside the send itself (microseconds of encoding and the write): the request may
+then leave late, so when the send took longer than the IMU timeout, 0 Nm for that axle follows it at
+once (counted in ``tx_late``). A frame without a bus timestamp (python-can's 0.0) is never judged by
+its age (:class:`~firmware_py.frames.FrameReader`).
 
 ``lockstep=True`` (``--lockstep``) is for deterministic HIL instead: one cycle per received
 RB_IMU frame (the plant paces the loop), with the cycle time ``now_ns`` taken as ``n * period``
@@ -150,6 +151,9 @@ class Runner:
         #: torque request frames (one per axle) that asked for torque from data too old by the time they
         #: were to be sent (module docstring), sent as 0 Nm instead
         self.tx_stale = 0
+        #: torque request frames whose send itself took longer than the IMU timeout (a stop inside it):
+        #: each followed at once by 0 Nm for that axle
+        self.tx_late = 0
         #: monotonic time the first frame of this cycle was taken off the bus (accepted or not; None
         #: until one is): with the cycle's start and time, the data's age when a request is sent
         self._data_since_ns: int | None = None
@@ -250,7 +254,8 @@ class Runner:
         axles would otherwise send the second one, after it resumes, from data older than the timeout.
         """
         withheld = False
-        if not self.lockstep and any(v != 0 for v in signals.values()):  # (Enable = 0, 0 Nm: nothing to judge)
+        judged = not self.lockstep and any(v != 0 for v in signals.values())  # (Enable = 0, 0 Nm: nothing to judge)
+        if judged:
             now = self.clock_ns()
             mon = self.state.monitor
             held = self._held_sample_ns
@@ -259,9 +264,17 @@ class Runner:
                 signals = self.writer.zero_axle(signals)
                 self.tx_stale += 1
                 withheld = True
+                judged = False
+        sent = self._send_safe(name, signals, now_ns)
+        if judged and sent and self.clock_ns() - now > self._stale_tx_ns:
+            # stopped inside the send itself, after the check: the request may have left late, so 0 Nm
+            # follows it at once (the one window no check before a send can close; counted)
+            self.tx_late += 1
+            self._send_safe(name, self.writer.zero_axle(signals), now_ns)
+            withheld = True
         # a request withheld, or one that did not leave (a failed send): the next step starts again from
         # the 0 Nm the inverters hold (they drop a request that stops coming), not from this one
-        if (not self._send_safe(name, signals, now_ns) or withheld) and not self.lockstep:
+        if (not sent or withheld) and not self.lockstep:
             if name == "RB_TorqueReq_F":
                 self.inputs.withheld_front = True
             else:
@@ -308,9 +321,7 @@ class Runner:
         ok = self.reader.ingest(msg, self.inputs, wall)
         if ok and wall is not None:
             self._imu_readin_ns = t
-            ts = msg.timestamp
-            age_s = wall - ts if ts > 0.0 else 0.0  # (0.0: no timestamp; False for NaN)
-            self._imu_sample_ns = t - int(age_s * 1e9) if age_s > 0.0 else t
+            self._imu_sample_ns = t - self.reader.last_age_ns
         return ok
 
     def _drain(self, one_imu_per_cycle: bool = False) -> None:
@@ -547,6 +558,7 @@ class Runner:
             "RB_DiagRejects3_Stale": d.stale, "RB_DiagRejects3_Foreign": d.foreign,
             "RB_DiagRejects3_FrameKind": d.frame_kind, "RB_DiagRejects3_Mismatch": d.mismatch,
             "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked, "tx_stale": self.tx_stale,
+            "tx_late": self.tx_late,
             "watchdog_cycles": self.watchdog_cycles,
             "step_us": self.step_percentiles_us(),
         }

@@ -8,6 +8,7 @@ plus the scheduling slack stated in tests/test_hil_faults.py (SCHED_SLACK_S).
 """
 from __future__ import annotations
 
+import json
 import signal
 import threading
 import time
@@ -59,15 +60,35 @@ def test_a_controller_stopped_for_half_a_second_never_acts_on_stale_data(system)
     # the first frame after the stop already says Enable = 0 and 0 Nm: it saw the timeout first
     t_first, first = after[0]
     assert t_first >= t_cont - 0.05
-    assert first["RB_TorqueReq_F_Enable"] == 0 and first["RB_TorqueReq_F_Left"] == 0.0, first
+    # (on failure: the last frames before the stop and the first after it, with their counters and bus
+    # times relative to SIGCONT -- a frame that continues the counter was in flight when the stop came)
+    around = [(round(1e3 * (f.t_s - t_cont), 2), f.counter, f.signals["RB_TorqueReq_F_Enable"],
+               round(f.signals["RB_TorqueReq_F_Left"], 1)) for f in m.frames() if f.ok and f.name == "RB_TorqueReq_F"
+              and t_stop - 0.02 <= f.t_s <= t_first + 0.01]
+    in_send = first["RB_TorqueReq_F_Enable"] == 1
+    if in_send:
+        # The one window no check before a send can close: the stop came inside the send of a request
+        # checked fresh just before (firmware_py/runner.py). Then 0 Nm must follow it at once, and the
+        # controller must have counted the late send (tx_late, checked at the end).
+        t_next, nxt = after[1]
+        assert nxt["RB_TorqueReq_F_Enable"] == 0 and nxt["RB_TorqueReq_F_Left"] == 0.0, (first, around)
+        assert t_next - t_first < 0.001, (first, around)
+        after = after[1:]
+        t_first = t_next
+    else:
+        assert first["RB_TorqueReq_F_Left"] == 0.0, (first, around)
     # no Enable = 1 before the full recovery window of fresh data
     enabled = [t for t, sig in after if sig["RB_TorqueReq_F_Enable"] == 1]
     assert enabled and enabled[0] - t_first >= RECOVERY_S - 0.005, (enabled[:1], t_first)
     # the backlog was discarded (counted), not replayed: at least the IMU frames older than 10 ms
     m.wait_until(lambda: m.rejects().get("Stale", 0) - stale_before >= 100, 2.0, s.group,
                  "RB_DiagRejects3_Stale to count the backlog")
-    print(f"first frame {1e3 * (t_first - t_cont):.1f} ms after SIGCONT (Enable 0), re-armed "
-          f"{1e3 * (enabled[0] - t_first):.1f} ms later; stale frames discarded "
+    if in_send:
+        s.group.stop(s.controller)  # its summary (stdout, at exit) says whether it counted the late send
+        summary = json.loads(s.controller.text("stdout").strip().splitlines()[-1])
+        assert summary["tx_late"] >= 1, summary
+    print(f"first frame {1e3 * (t_first - t_cont):.1f} ms after SIGCONT (Enable 0{', after one that left late' if in_send else ''}), "
+          f"re-armed {1e3 * (enabled[0] - t_first):.1f} ms later; stale frames discarded "
           f"{m.rejects()['Stale'] - stale_before}")
 
 

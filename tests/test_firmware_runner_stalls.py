@@ -348,3 +348,31 @@ def test_after_a_withheld_request_the_command_starts_again_from_the_zero_sent(mo
     after = front[i:i + 100]
     assert all(b - a <= step + 0.1 + 1e-9 for a, b in zip(after, after[1:])), after  # up at the rate limit
     assert max(after) > 0.0  # it did take up torque again
+
+
+def test_a_stop_inside_the_send_itself_is_followed_at_once_by_zero_torque():
+    # The one window no check before a send can close: stopped inside the send (here before the frame is
+    # written, so it leaves 20 ms late). The runner sees the send took longer than the timeout, counts
+    # it and sends 0 Nm for that axle at once; the next step starts from 0.
+    clock = StallClock()
+
+    class SlowSend(Plant):
+        stopped_at: int | None = None
+
+        def send(self, msg, timeout=None):
+            if (self.stopped_at is None and msg.arbitration_id == F_ID and clock.t >= self.t0 + 1_000_000_000
+                    and CODEC.decode(F_ID, msg.data).signals["RB_TorqueReq_F_Enable"] == 1):
+                self.stopped_at = clock.t
+                clock.t += 20_000_000  # stopped inside the send, before the write
+            super().send(msg, timeout)
+
+    plant = SlowSend(clock, t_end_ns=clock.t + 3_000_000_000)
+    cal = cal_with(gain=dict(mode="fixed", kp_initial=300.0))
+    with Runner(plant, cal, trigger="imu", clock_ns=clock, sleep_s=clock.sleep, wall_s=plant.wall_s) as r:
+        r.run(duration_s=1.2)
+        snap = r.snapshot()
+    assert plant.stopped_at is not None and snap["tx_late"] == 1
+    front = [(t, s) for t, fid, s, age in plant.torque if fid == F_ID and t >= plant.stopped_at]
+    (t_late, late), (t_zero, zero) = front[0], front[1]
+    assert late["RB_TorqueReq_F_Enable"] == 1  # the one that left late
+    assert t_zero == t_late and zero["RB_TorqueReq_F_Enable"] == 0 and zero["RB_TorqueReq_F_Left"] == 0.0
