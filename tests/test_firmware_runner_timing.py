@@ -153,6 +153,8 @@ def test_an_imu_reporting_init_gets_no_torque_asked_on_its_last_good_sample(trig
     p, snap, recs, r = run2(trigger, duration_s=1.3, imu_status_from=(OFF, 1), cal=CAL)
     active = [x for x in front(recs) if x[0] >= p.t0 + OFF + 50_000_000 and x[1] == 1]
     assert active == [], (snap["state"], len(active), active[-1])
+    # and the core itself says so: an IMU that gives no usable sample is timed out, not ACTIVE
+    assert snap["state"] == "DEGRADED" and snap["faults"] & 1, (snap["state"], snap["faults"])
 
 
 # -- timer, one wake-up 5 ms late, frames 4 ms late: nothing withheld, no IMU timeout ---------------

@@ -29,7 +29,9 @@ available torque; then the fault bits and the state machine (RB_Status_State)::
 Every window is a duration on the monotonic clock (``now_ns``), never a count of cycles: a burst of
 frames runs many cycles in one period and shortens none of them.
 * An IMU frame with Status = INIT keeps the source alive but carries no usable sample (no
-  fault bit, no good cycle). Repeated alive counters are stale data (see the receive checks).
+  fault bit, no good cycle); once the last good sample is older than the IMU timeout (taken off the
+  bus that long ago) the IMU counts as timed out (b0), so a law never acts on a sample held while the
+  sensor talks without one. Repeated alive counters are stale data (see the receive checks).
 
 Fault bits (RB_Status_Faults, :class:`rideblend_dbc.enums.ControllerFault`): degrading b0 IMU
 timeout, b1 IMU E2E (CRC or counter), b2 IMU range/SNA/NaN/bad status (of zb_ddot, and of the pitch rate under a law that reads it), b3 IMU frozen, b4 speed
@@ -58,6 +60,7 @@ N_INVERTERS = len(WHEELS)
 
 _F = ControllerFault
 # plain ints: the per-cycle bit arithmetic stays in C (IntFlag operators are Python code)
+F_IMU_TIMEOUT = _F.IMU_TIMEOUT.value
 F_IMU_E2E = _F.IMU_E2E.value
 F_IMU_RANGE = _F.IMU_RANGE.value
 F_IMU_FROZEN = _F.IMU_FROZEN.value
@@ -99,7 +102,7 @@ class Monitor:
 
     __slots__ = (
         "cal", "diag", "rx", "rx_imu", "rx_speed", "rx_inv", "state", "faults", "permitted", "latch_reason",
-        "imu_good", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
+        "imu_good", "good_sample_ns", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
         "prev_sample_counter", "jerk_max_step_mps2", "mean_ring", "mean_head", "mean_count", "mean_sum",
         "mean_max_sum",
         "speed_mps", "speed_low", "speed_lo_mps", "speed_hi_mps",
@@ -147,6 +150,8 @@ class Monitor:
         self.drop_torque = False
         self.latch_reason = ""
         self.imu_good = False
+        #: when the last good IMU sample was taken off the bus (None before the first)
+        self.good_sample_ns: int | None = None
         self.zb_ddot_mps2 = 0.0
         self.frozen_value = math.nan
         self.frozen_since_ns = 0
@@ -380,6 +385,11 @@ class Monitor:
                     rx.timeout_counted = True
                     diag.timeout += 1
                 silent |= rx.timeout_bit
+        # An IMU that talks but gives no usable sample (Status = INIT) is as good as silent once its last
+        # good sample is older than the timeout: the law would act on that sample for as long as it talks.
+        good = self.good_sample_ns
+        if good is not None and now_ns - good > self.imu_timeout_ns:
+            silent |= F_IMU_TIMEOUT
 
         # what may latch FAULT: data faults of a peer that talks, never silence (timeouts)
         latch_now = 0
@@ -388,6 +398,7 @@ class Monitor:
             r = self._imu(inp, now_ns)
             if r == 0:
                 self.imu_good = True
+                self.good_sample_ns = now_ns - inp.imu_age_ns  # (as the receive check's time)
             elif r > 0:
                 latch_now = r
         if inp.speed_new:
