@@ -127,22 +127,30 @@ def run_runner(plant, cal, trigger, clock, duration_s, swaps, patch=None):
     return snap, r
 
 
-def violations(plant, limit_ns=TIMEOUT_NS):
-    """Torque frames that ask for torque from a sample older than *limit_ns* when sent, except a
-    withdrawal: while the core no longer permits torque (as watched by :func:`run`), a torque not above
-    the axle's previous frame (the core's rate-limited ramp towards 0 after an IMU timeout). A frame
-    whose step was not watched counts as permitted."""
+def strict_violations(recs, limit_ns=TIMEOUT_NS):
+    """Of *recs* -- per torque frame (t, id, signals, age of the IMU sample the core used when it was
+    sent (None: unknown), whether the core permitted torque in its step) -- the frames that ask for
+    torque from a sample older than *limit_ns*, except a withdrawal: while the core no longer permits
+    torque, a torque not above the axle's previous frame (the core's rate-limited ramp towards 0 after
+    an IMU timeout)."""
     out = []
     prev: dict[int, float] = {}
-    for (t, fid, s, age), permitted in zip(plant.torque, plant.permitted_at):
+    for t, fid, s, age, permitted in recs:
         p = "RB_TorqueReq_F_" if fid == F_ID else "RB_TorqueReq_R_"
         tq = abs(s[p + "Left"])
         active = s[p + "Enable"] == 1 or s[p + "Left"] != 0.0 or s[p + "Right"] != 0.0
-        withdrawing = permitted is False and tq <= prev.get(fid, 0.0)
+        withdrawing = not permitted and tq <= prev.get(fid, 0.0)
         if active and age is not None and age > limit_ns and not withdrawing:
-            out.append((t, p, s[p + "Enable"], s[p + "Left"], age))
+            out.append((t, p, s[p + "Enable"], round(s[p + "Left"], 1), age, permitted))
         prev[fid] = tq
     return out
+
+
+def violations(plant, limit_ns=TIMEOUT_NS):
+    """:func:`strict_violations` of the frames *plant* recorded (a frame whose step was not watched
+    counts as permitted)."""
+    return strict_violations([(*rec, permitted is not False) for rec, permitted in zip(plant.torque, plant.permitted_at)],
+                             limit_ns)
 
 
 @pytest.mark.parametrize("trigger", ["imu", "timer"])

@@ -15,7 +15,8 @@ import pytest
 
 from firmware_py import core as core_mod
 from firmware_py.runner import Runner
-from test_firmware_runner_stalls import CODEC, F_ID, IMU_ID, R_ID, TIMEOUT_NS, Plant, StallClock, run_runner, violations
+from test_firmware_runner_stalls import (CODEC, F_ID, IMU_ID, R_ID, Plant, StallClock, run_runner, strict_violations,
+                                         violations)
 from test_firmware_support import cal_with
 
 CAL = cal_with(gain=dict(mode="fixed", kp_initial=2000.0))  # ~726 Nm: several rate-limit steps high
@@ -72,22 +73,6 @@ def run2(trigger="imu", *, latency_ns=0, step_ns=0, imu_off_ns=None, imu_status_
     snap, r = run_runner(plant, cal, trigger, clock, duration_s,
                          ((Runner, "ingest", ingest), (core_mod, "step", step), (Plant, "send", send)), patch)
     return plant, snap, recs, r
-
-
-def strict_violations(recs, limit_ns=TIMEOUT_NS):
-    """Active frames from a sample older than limit_ns when sent, except while the core does not
-    permit and the torque is not above the axle's previous frame (a withdrawal ramp)."""
-    out = []
-    prev = {}
-    for t, fid, s, age, permitted in recs:
-        p = "RB_TorqueReq_F_" if fid == F_ID else "RB_TorqueReq_R_"
-        tq = abs(s[p + "Left"])
-        active = s[p + "Enable"] == 1 or s[p + "Left"] != 0.0
-        withdrawing = (not permitted) and tq <= prev.get(fid, 0.0)
-        if active and age is not None and age > limit_ns and not withdrawing:
-            out.append((t, p, s[p + "Enable"], round(s[p + "Left"], 1), age, permitted))
-        prev[fid] = tq
-    return out
 
 
 def front(recs):
