@@ -229,3 +229,86 @@ def test_a_format_that_drops_frame_kinds_counts_them_unwritable(tmp_path):
     back = list(can.LogReader(tmp_path / "k.trc"))
     assert summary["frames"] == len(back) == 2  # the data frame and the 29-bit one
     assert summary["unwritable"] == 3  # error, remote, FD: counted, never silently lost
+
+
+class _FakeTime:
+    """A monotonic clock that only the recorder's sleeps move (ns), and the sleeps it was asked for."""
+
+    def __init__(self) -> None:
+        self.now_ns = 0
+        self.sleeps: list[float] = []
+
+    def clock_ns(self) -> int:
+        return self.now_ns
+
+    def sleep_s(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.now_ns += round(s * 1e9)
+
+
+def test_batch_recorder_sleeps_to_deadlines_and_never_waits_in_recv(tmp_path):
+    """--batch-ms: the recorder sleeps to absolute deadlines (every 10 ms here) and then takes what is
+    queued with recv(0) only -- never a blocking recv, so a frame that arrives wakes no one -- and every
+    frame queued meanwhile is written, in order."""
+    ft = _FakeTime()
+    arrivals = {1: [0x10, 0x11, 0x12], 3: [0x13]}  # the frames queued by the n-th wake-up
+    queue: list[can.Message] = []
+    wakes = 0
+    timeouts: list[float] = []
+    stop = record._StopFlag()
+
+    def recv(timeout: float):
+        nonlocal wakes
+        timeouts.append(timeout)
+        if not queue:
+            if len(ft.sleeps) != wakes:  # a new wake-up: what came meanwhile is queued now
+                wakes = len(ft.sleeps)
+                queue.extend(can.Message(arbitration_id=i, data=b"\x01", is_extended_id=False, timestamp=i)
+                             for i in arrivals.get(wakes, []))
+                if wakes >= 4:
+                    stop.stop = True
+            if not queue:
+                return None
+        return queue.pop(0)
+
+    path = tmp_path / "x.log"
+    summary = record.record(None, path, None, stop, recv=recv, batch_s=0.01,  # type: ignore[arg-type]
+                            clock_ns=ft.clock_ns, sleep_s=ft.sleep_s)
+    assert set(timeouts) == {0}, "a batching recorder only polls"
+    assert ft.sleeps == pytest.approx([0.01] * 4, abs=1e-12)  # one period each: deadlines, no drift
+    assert summary["frames"] == 4
+    assert [m.arbitration_id for m in can.LogReader(path)] == [0x10, 0x11, 0x12, 0x13]
+
+
+def test_batch_recorder_skips_deadlines_it_slept_through(tmp_path):
+    """A turn late by several periods (a stopped or starved recorder) is followed by one turn at once
+    (what queued meanwhile) and then the next deadline on the grid, not a burst of catch-up turns."""
+    ft = _FakeTime()
+    stop = record._StopFlag()
+    calls = 0
+
+    def recv(timeout: float):
+        nonlocal calls
+        calls += 1
+        if calls == 1:
+            ft.now_ns += 35_000_000  # the first turn's work took 3.5 periods
+        if calls == 3:
+            stop.stop = True
+        return None
+
+    record.record(None, tmp_path / "x.log", None, stop, recv=recv, batch_s=0.01,  # type: ignore[arg-type]
+                  clock_ns=ft.clock_ns, sleep_s=ft.sleep_s)
+    # 10 ms to the first deadline, 3.5 periods of work, one turn at once (no sleep), then the grid's
+    # next deadline at 50 ms, 5 ms away
+    assert calls == 4  # the three turns and the drain after the stop
+    assert ft.sleeps == pytest.approx([0.01, 0.005], abs=1e-12)
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "201", "inf"])
+def test_a_bad_batch_period_is_one_line_naming_the_flag(tmp_path, value):
+    proc = subprocess.run([sys.executable, "-m", "rideblend.cli", "record", "-f", str(tmp_path / "x.log"),
+                           "--batch-ms", value, "-i", "rideblend", "-c", "127.0.0.1:1"],
+                          capture_output=True, text=True, timeout=60, env=CHILD_ENV)
+    assert proc.returncode != 0
+    err = proc.stderr.strip()
+    assert err.splitlines() == [err] and err.startswith("error: --batch-ms: must be a finite number in [0, 200] ms"), err

@@ -205,7 +205,8 @@ def test_view_cli_errors_are_one_line(argv, message, tmp_path, monkeypatch, caps
 
 
 def test_hil_prints_the_attach_command_and_keeps_the_view_off_the_loops_cpu(capsys):
-    from rideblend.view.attach import attach_argv, attach_view, view_cpus
+    from rideblend.hil.processes import cpus_beside
+    from rideblend.view.attach import attach_argv, attach_view
 
     assert attach_argv("rideblend", "127.0.0.1:4000") == ["view", "-i", "rideblend", "-c", "127.0.0.1:4000"]
     assert attach_argv("socketcan", None) == ["view", "-i", "socketcan"]
@@ -214,10 +215,10 @@ def test_hil_prints_the_attach_command_and_keeps_the_view_off_the_loops_cpu(caps
     attach_view(False, False, None, None, "rideblend", "127.0.0.1:4000")  # -q: nothing
     assert capsys.readouterr().err == ""
     allowed = set(os.sched_getaffinity(0))
-    assert view_cpus(None) is None and view_cpus(allowed) is None  # unpinned run, or no CPU left: no pinning
+    assert cpus_beside(None) is None and cpus_beside(allowed) is None  # unpinned run, or no CPU left: no pinning
     if len(allowed) > 1:
         loop_cpu = {max(allowed)}
-        assert view_cpus(loop_cpu) == allowed - loop_cpu
+        assert cpus_beside(loop_cpu) == allowed - loop_cpu
 
 
 def test_hil_view_flag_reaches_the_config():

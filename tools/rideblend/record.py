@@ -17,12 +17,19 @@ On exit the recorder prints one JSON summary line on stdout (:func:`record` retu
 written, per kind, ``out_of_order`` (a frame stamped earlier than the one before it: a log that is
 not time-ordered says so), ``unwritable``, and on SocketCAN the receive buffer it got and the
 kernel's drop counter (``SO_RXQ_OVFL``): frames the kernel dropped because the recorder was slow.
+
+``--batch-ms MS`` reads the bus every MS ms (absolute deadlines, :class:`rideblend_dbc.timing.Pacer`)
+and writes what arrived since, instead of waking for every frame: a recorder on another core then
+costs the processes it records no wake-up (``rideblend hil`` records so, beside its loop's core). The
+log is the same: each frame keeps its bus timestamp (the embedded bus's broker stamp, SocketCAN's
+kernel stamp), whenever it is read.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import math
 import select
 import signal
 import socket
@@ -37,6 +44,7 @@ import can
 
 from rideblend.options import OptionError, add_bus_args, add_range_arg, bus_options, check_option, file_error_text
 from rideblend_dbc.busconfig import log_channel_name, open_bus
+from rideblend_dbc.timing import Pacer
 from rideblend_vbus import RideblendBus
 
 log = logging.getLogger(__name__)
@@ -45,6 +53,8 @@ log = logging.getLogger(__name__)
 FLUSH_INTERVAL_S = 0.2
 #: How long one receive call blocks [s]: bounds the reaction to a stop request (no spinning).
 RECV_TIMEOUT_S = 0.05
+#: Largest ``--batch-ms``: the flush interval (a reader of the log still sees at most that much missing).
+BATCH_MS_MAX = FLUSH_INTERVAL_S * 1e3
 #: Receive buffer asked of the kernel on SocketCAN [bytes]: ~1 s of the full HIL traffic at the
 #: kernel's per-frame accounting (a skb of ~1 KiB per CAN frame) on a 2800 frames/s bus, with a
 #: factor of ~3: the recorder runs niced and may be off the CPU for a while.
@@ -202,10 +212,13 @@ def open_writer(path: Path, flag: str = "-f") -> Any:
 
 
 def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFlag, channel_name: str | None = None,
-           recv: Callable[[float], can.Message | None] | None = None) -> dict[str, Any]:
+           recv: Callable[[float], can.Message | None] | None = None, batch_s: float = 0.0,
+           clock_ns: Callable[[], int] = time.monotonic_ns, sleep_s: Callable[[float], None] = time.sleep) -> dict[str, Any]:
     """Write every received frame to *path* with python-can's writer for its suffix until *stop* or
     *duration_s*; returns the summary (:func:`new_summary`'s keys). *recv* replaces ``bus.recv``.
-    Each frame's channel is written as :func:`log_channel_name` of its own (*channel_name* wins)."""
+    Each frame's channel is written as :func:`log_channel_name` of its own (*channel_name* wins).
+    ``batch_s`` > 0: sleep to a deadline every ``batch_s`` and write what is queued then (module
+    docstring, ``--batch-ms``) instead of blocking in ``recv`` (*clock_ns*, *sleep_s*: its pacing)."""
     recv = recv or bus.recv
     summary = new_summary()
     t_end = None if duration_s is None else time.monotonic() + duration_s
@@ -235,8 +248,13 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
 
     try:
         last_flush = time.monotonic()
+        pacer = Pacer(max(1, round(batch_s * 1e9)), clock_ns=clock_ns, sleep_s=sleep_s) if batch_s > 0 else None
         while not stop.stop and (t_end is None or time.monotonic() < t_end):
-            msg = recv(RECV_TIMEOUT_S)
+            if pacer is not None:
+                pacer.advance(pacer.wait())  # asleep, not in recv: the frames that come meanwhile wake no one
+                msg = recv(0)
+            else:
+                msg = recv(RECV_TIMEOUT_S)
             if msg is not None:
                 write(msg)
                 while (msg := recv(0)) is not None:  # drain whatever else is queued without waiting
@@ -278,6 +296,9 @@ def _run(args: argparse.Namespace) -> int:
     check_log_path(path, flag)
     if args.duration is not None:
         check_option("duration_s", args.duration)
+    if not (math.isfinite(args.batch_ms) and 0.0 <= args.batch_ms <= BATCH_MS_MAX):
+        raise OptionError(f"--batch-ms: must be a finite number in [0, {BATCH_MS_MAX:g}] ms (0: wake for every frame; "
+                          f"at most the log's flush interval), got {args.batch_ms:g}")
     log_channel_name(None, args.log_channel)  # a bad --log-channel is an error before the bus opens
     bus = open_bus(args.interface, args.channel, **{**bus_options(args), "receive_own_messages": False})
     stop = _StopFlag()
@@ -293,7 +314,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.ready_file:
             Path(args.ready_file).write_text("ready\n")
         summary = record(bus, path, args.duration, stop, args.log_channel,
-                         recv=drop_reader.recv if drop_reader else None)
+                         recv=drop_reader.recv if drop_reader else None, batch_s=args.batch_ms * 1e-3)
     finally:
         bus.shutdown()
     if drop_reader is not None:
@@ -319,5 +340,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_range_arg(p, "duration_s", "stop after this many seconds", default_text="until Ctrl-C/SIGTERM")
     p.add_argument("--log-channel", metavar="NAME", help="CAN interface name written in each log line (default: the "
                                                            "bus's own, can0 on the embedded bus)")
+    p.add_argument("--batch-ms", type=float, default=0.0, metavar="MS",
+                   help="read the bus every MS ms and write what arrived since, instead of waking for every frame "
+                        f"(a recorder that costs the processes it records no wake-up), [0, {BATCH_MS_MAX:g}] "
+                        "(default 0: wake for every frame, as candump)")
     p.add_argument("--ready-file", help=argparse.SUPPRESS)
     p.set_defaults(func=_run)

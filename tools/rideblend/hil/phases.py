@@ -17,12 +17,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rideblend.hil.config import HilConfig
-from rideblend.hil.processes import (STARTUP_TIMEOUT_S, Child, HilError, ProcessGroup, renice_below_us, rideblend_argv,
-                                     wait_for)
+from rideblend.hil.processes import (STARTUP_TIMEOUT_S, Child, HilError, ProcessGroup, cpus_beside, renice_below_us,
+                                     rideblend_argv, wait_for)
 from rideblend_dbc.codec import default_codec
 
 #: scheduling niceness of the recorder process (see run_phase)
 RECORDER_NICE = 10
+#: The recorder reads the bus every this many ms (``record --batch-ms``): it never wakes for a frame of
+#: the loop. The parent's log tail (PeerWatch) sees the traffic that much later, far inside its bounds.
+RECORDER_BATCH_MS = 10.0
 #: How long the recorder may take to write what the bus still queues for it after SIGTERM (s). A
 #: niced recorder beside two busy processes lags by seconds of traffic (it needed over 5 s here,
 #: the group's default grace, and was killed mid-log); past this the phase fails rather than keep
@@ -152,8 +155,9 @@ def run_phase(cfg: HilConfig, phase: str, group: ProcessGroup, bus_args: list[st
     log_path = log_dir / f"hil_{phase}.log"
     record_path = workdir / f"plant_{phase}.npz"
     ready = workdir / f"record_{phase}.ready"
-    rec = group.start(f"record_{phase}", rideblend_argv("record", str(log_path), *bus_args, "--ready-file", str(ready)),
-                      cpus=cfg.cpu_set)
+    rec = group.start(f"record_{phase}", rideblend_argv("record", str(log_path), *bus_args, "--ready-file", str(ready),
+                                                        "--batch-ms", f"{RECORDER_BATCH_MS:g}"),
+                      cpus=cpus_beside(cfg.cpu_set))
     wait_for(ready.exists, STARTUP_TIMEOUT_S, group, "the recorder to join the bus")
     # The recorder only has to keep up on average (the bus queues 2^20 frames for it): a lower
     # priority keeps it off the loop's critical path on a 2-core machine. Only once it is on the

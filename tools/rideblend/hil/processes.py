@@ -1,7 +1,8 @@
 """Child processes of a HIL run that are always stopped: start, watch, stop (SIGTERM, then SIGKILL).
 
 Every child also gets PR_SET_PDEATHSIG, so even a SIGKILL of the orchestrator leaves no orphan;
-the children run on the CPUs :func:`pick_cpus` chooses (one core by default, see there why).
+the children run on the CPUs :func:`pick_cpus` chooses (one core by default, see there why), the
+recorder and the live view beside them (:func:`cpus_beside`).
 """
 from __future__ import annotations
 
@@ -68,10 +69,11 @@ def pick_cpus(spec: str) -> set[int] | None:
     """CPU set for the HIL children: "one" (default) -> the last CPU we may use; "all" -> no pinning;
     or a comma list like "1" or "0,1".
 
-    Why one core: bus, plant, controller and recorder pass the loop along one after another (the
-    plant waits for the controller, which waits for the plant), so a second core buys nothing, while
-    every hand-over between cores costs a cross-core wake-up. Measured on this 2-core machine,
-    lockstep ran at 5.6-5.9x real time on one core against 2.8-4.4x spread over two.
+    Why one core: bus, plant and controller pass the loop along one after another (the plant waits
+    for the controller, which waits for the plant), so a second core buys nothing, while every
+    hand-over between cores costs a cross-core wake-up. Measured on this 2-core machine, lockstep ran
+    at 5.6-5.9x real time on one core against 2.8-4.4x spread over two. The recorder, which is not
+    in the loop, goes beside it (:func:`cpus_beside`).
     """
     if spec == "all":
         return None
@@ -85,6 +87,21 @@ def pick_cpus(spec: str) -> set[int] | None:
     if not cpus or not cpus <= set(allowed):
         raise OptionError(f"--cpus: CPUs {sorted(cpus)} not all available (allowed {allowed})")
     return cpus
+
+
+def cpus_beside(run_cpus: set[int] | None) -> set[int] | None:
+    """The CPUs a child that is not in the loop may use (the recorder, the live view): those the run's
+    loop children are not pinned to; None (no pinning) when the run is not pinned or leaves no CPU.
+
+    The recorder only has to keep up on average and reads in batches (``record --batch-ms``): asleep on
+    another core, it takes no CPU time from the loop's core and costs the broker no wake-up. Measured on
+    this 2-core machine (30 s lockstep, both phases, 5 runs each): median 7.2x real time (5.4-8.5x)
+    against 6.1x (4.9-6.9x) with the recorder on the loop's core, waking for every frame.
+    """
+    if not run_cpus:
+        return None
+    free = set(os.sched_getaffinity(0)) - run_cpus
+    return free or None
 
 
 def _child_setup(dies_with_parent: Callable[[], None], nice: int, cpus: set[int] | None) -> None:  # in the child

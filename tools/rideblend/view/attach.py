@@ -8,7 +8,6 @@ and a dead view fails nothing but itself (it is not watched by the run).
 """
 from __future__ import annotations
 
-import os
 import re
 import shlex
 import sys
@@ -30,20 +29,12 @@ def attach_argv(interface: str, channel: str | None) -> list[str]:
     return ["view", "-i", interface] + (["-c", channel] if channel else [])
 
 
-def view_cpus(run_cpus: set[int] | None) -> set[int] | None:
-    """The CPUs the view may use: those the run's children are not pinned to (None: no pinning)."""
-    if not run_cpus:
-        return None
-    free = set(os.sched_getaffinity(0)) - run_cpus
-    return free or None
-
-
 def attach_view(view: bool, progress: bool, run_cpus: set[int] | None, group: "ProcessGroup",
                 interface: str, channel: str | None) -> None:
     """With ``view``: start the view as a child of ``group`` on the run's bus and print its URL on stderr
     once it serves (from a thread: the run does not wait for the view to start); else print the command
     that attaches one (when ``progress``)."""
-    from rideblend.hil.processes import STARTUP_TIMEOUT_S, rideblend_argv  # rideblend.hil imports this module
+    from rideblend.hil.processes import STARTUP_TIMEOUT_S, cpus_beside, rideblend_argv  # rideblend.hil imports this module
 
     args = attach_argv(interface, channel)
     if not view:
@@ -51,7 +42,7 @@ def attach_view(view: bool, progress: bool, run_cpus: set[int] | None, group: "P
             print(f"live view: rideblend {shlex.join(args)}", file=sys.stderr, flush=True)
         return
     # niced only once it serves (as the recorder: a Python start-up niced beside busy processes is slow)
-    child = group.start("view", rideblend_argv(*args, "--no-browser", "--port", "0"), cpus=view_cpus(run_cpus))
+    child = group.start("view", rideblend_argv(*args, "--no-browser", "--port", "0"), cpus=cpus_beside(run_cpus))
     child.expected_exit = True  # a display: its end fails nothing
     threading.Thread(target=_announce, args=(child, STARTUP_TIMEOUT_S), name="rideblend-view-url",
                      daemon=True).start()
