@@ -228,10 +228,10 @@ class Codec:
         self._by_name: dict[str, MessageSpec] = {s.name: s for s in specs}
         self._by_id: dict[int, MessageSpec] = {s.frame_id: s for s in specs}
         self._tx_counter: dict[str, int] = {s.name: 0 for s in specs if s.e2e_base is not None}
-        # per message: every signal's (name, start bit, mask, length, signed) when all are Intel
-        # (little-endian) integers, else None (cantools packs it): the per-frame pack and unpack
-        self._intel: dict[str, tuple[tuple[str, int, int, int, bool], ...] | None] = {
-            s.name: _intel_layout(s.message) for s in specs}
+        # per message whose signals are all Intel (little-endian) integers: its application signals with
+        # their field and conversion, one tuple each (the per-frame pack and unpack, which read no
+        # attribute); None where cantools packs it
+        self._plan: dict[str, tuple[tuple, ...] | None] = {s.name: _plan(s, _intel_layout(s.message)) for s in specs}
         self._signals: dict[str, SignalSpec] = {sig.name: sig for s in specs for sig in s.signals}
         #: message name -> frame ID
         self.frame_ids: Mapping[str, int] = MappingProxyType({s.name: s.frame_id for s in specs})
@@ -358,6 +358,9 @@ class Codec:
         mname = spec.name
         if len(signals) != len(spec.signals):
             self._signal_set_error(spec, signals)
+        plan = self._plan[mname]
+        if plan is not None:
+            return self._encode_intel(spec, plan, signals, counter)
         raw: dict[str, int] = {}
         for sig in spec.signals:
             try:
@@ -365,12 +368,10 @@ class Codec:
             except KeyError:
                 self._signal_set_error(spec, signals)
             raw[sig.name] = self._to_raw(mname, sig, value)
-        layout = self._intel[mname]
         if spec.e2e_base is None:
             if counter is not None:
                 raise SignalSetError(mname, "<counter>", "given, but the message has no E2E counter")
-            return (_pack_intel(layout, raw, spec.dlc) if layout is not None
-                    else spec.message.encode(raw, scaling=False, strict=False))
+            return spec.message.encode(raw, scaling=False, strict=False)
         if counter is None:
             ctr = self._tx_counter[mname]
             self._tx_counter[mname] = (ctr + 1) & 0x0F
@@ -380,10 +381,48 @@ class Codec:
             ctr = counter
         raw[spec.crc_signal] = 0  # type: ignore[index]
         raw[spec.counter_signal] = ctr  # type: ignore[index]
-        payload = bytearray(_pack_intel(layout, raw, spec.dlc) if layout is not None
-                            else spec.message.encode(raw, scaling=False, strict=False))
+        payload = bytearray(spec.message.encode(raw, scaling=False, strict=False))
         payload[0] = e2e.compute_crc(payload, spec.e2e_base)
         return bytes(payload)
+
+    def _encode_intel(self, spec: MessageSpec, plan: tuple[tuple, ...], signals: Mapping[str, Any],
+                      counter: int | None) -> bytes:
+        """:meth:`encode` of an all-Intel message (its signals checked in number): the payload as one
+        little-endian integer, a plain finite number converted inline, anything else by :meth:`_to_raw`
+        (labels, NaN, infinities, range errors), so the bytes and the errors are the generic path's."""
+        mname = spec.name
+        v = 0
+        for sig, name, start, mask, _length, _signed, _sna, integral, scale, offset, lo, hi in plan:
+            try:
+                value = signals[name]
+            except KeyError:
+                self._signal_set_error(spec, signals)
+            t = type(value)
+            if t is float or t is int:
+                x = float(value)
+                if x - x == 0.0:  # finite (NaN and the infinities are the generic path's)
+                    raw = round(x) if integral else round((x - offset) / scale)
+                    if not lo <= raw <= hi:
+                        raw = self._to_raw(mname, sig, value)  # raises the range error
+                else:
+                    raw = self._to_raw(mname, sig, value)
+            else:
+                raw = self._to_raw(mname, sig, value)
+            v |= (raw & mask) << start
+        base = spec.e2e_base
+        if base is None:
+            if counter is not None:
+                raise SignalSetError(mname, "<counter>", "given, but the message has no E2E counter")
+            return v.to_bytes(spec.dlc, "little")
+        if counter is None:
+            ctr = self._tx_counter[mname]
+            self._tx_counter[mname] = (ctr + 1) & 0x0F
+        else:
+            if not (isinstance(counter, int) and 0 <= counter <= 15):
+                raise SignalRangeError(mname, spec.counter_signal or "", counter, 0, 15)
+            ctr = counter
+        payload = (v | ctr << 8).to_bytes(spec.dlc, "little")  # the counter in byte 1's low nibble, CRC 0
+        return bytes((e2e.compute_crc(payload, base),)) + payload[1:]
 
     @staticmethod
     def _to_raw(mname: str, sig: SignalSpec, value: Any) -> int:
@@ -437,14 +476,13 @@ class Codec:
         if len(data) != spec.dlc:
             return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC,
                            error=f"{spec.name}: DLC {len(data)}, expected {spec.dlc}")
-        layout = self._intel[spec.name]
-        if layout is not None:
-            unpacked = _unpack_intel(layout, data)
-        else:
-            try:
-                unpacked = spec.message.decode(data, decode_choices=False, scaling=False)
-            except Exception as exc:  # cantools should not fail on right-length data; never raise anyway
-                return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC, error=f"{spec.name}: {exc}")
+        plan = self._plan[spec.name]
+        if plan is not None:
+            return _decode_intel(spec, plan, data)
+        try:
+            unpacked = spec.message.decode(data, decode_choices=False, scaling=False)
+        except Exception as exc:  # cantools should not fail on right-length data; never raise anyway
+            return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC, error=f"{spec.name}: {exc}")
         counter: int | None = None
         e2e_ok: bool | None = None
         fault: DecodeFault | None = None
@@ -483,26 +521,45 @@ def _intel_layout(msg: Any) -> tuple[tuple[str, int, int, int, bool], ...] | Non
     return tuple(layout)
 
 
-def _pack_intel(layout: tuple[tuple[str, int, int, int, bool], ...], raw: Mapping[str, int], dlc: int) -> bytes:
-    """The payload of raw signal values (each within its field: the codec checks the range first), as
-    cantools' ``encode(raw, scaling=False)`` builds it: two's complement for signed signals, unused bits 0."""
-    v = 0
-    for name, start, mask, _length, _signed in layout:
-        v |= (raw[name] & mask) << start
-    return v.to_bytes(dlc, "little")
+def _plan(spec: MessageSpec, layout: tuple[tuple[str, int, int, int, bool], ...] | None) -> tuple[tuple, ...] | None:
+    """Every application signal of an all-Intel message as (spec, name, start bit, mask, length, signed,
+    SNA raw, integral, scale, offset, raw min, raw max); None for a message cantools packs."""
+    if layout is None:
+        return None
+    field = {name: (start, mask, length, signed) for name, start, mask, length, signed in layout}
+    return tuple((sig, sig.name, *field[sig.name], sig.sna_raw, sig.integral, sig.scale, sig.offset, sig.raw_min,
+                  sig.raw_max) for sig in spec.signals)
 
 
-def _unpack_intel(layout: tuple[tuple[str, int, int, int, bool], ...], data: bytes) -> dict[str, int]:
-    """Raw signal values of a payload of the message's length, as cantools' ``decode(data,
-    decode_choices=False, scaling=False)`` gives them (signed signals sign-extended)."""
+def _decode_intel(spec: MessageSpec, plan: tuple[tuple, ...], data: bytes) -> Decoded:
+    """:meth:`Codec.decode` of an all-Intel message whose length is checked: the same checks in the same
+    order (CRC, then each value's range), one little-endian integer unpacked field by field."""
+    counter: int | None = None
+    e2e_ok: bool | None = None
+    fault: DecodeFault | None = None
+    error: str | None = None
+    if spec.e2e_base is not None:
+        counter = data[1] & 0x0F
+        e2e_ok = e2e.compute_crc(data, spec.e2e_base) == data[0]
+        if not e2e_ok:
+            fault, error = DecodeFault.CRC, f"{spec.name}: bad CRC 0x{data[0]:02X}"
     v = int.from_bytes(data, "little")
-    out = {}
-    for name, start, mask, length, signed in layout:
+    values: dict[str, float | int] = {}
+    sna: list[str] | tuple = ()
+    for sig, name, start, mask, length, signed, sna_raw, integral, scale, offset, lo, hi in plan:
         r = (v >> start) & mask
         if signed and r >> (length - 1):
             r -= mask + 1
-        out[name] = r
-    return out
+        if r == sna_raw:
+            values[name] = math.nan
+            sna = [*sna, name]
+            continue
+        x = r if integral else r * scale + offset
+        values[name] = x
+        if fault is None and not lo <= r <= hi:
+            fault = DecodeFault.RANGE
+            error = f"{spec.name}: signal {name} value {x:g} outside [{sig.minimum:g}, {sig.maximum:g}]"
+    return Decoded(spec.frame_id, spec.name, values, counter, e2e_ok, fault, error, tuple(sna))
 
 
 def _fmt_id(frame_id: Any) -> str:

@@ -1,11 +1,12 @@
-"""The codec's own little-endian packer gives exactly cantools' bytes and values (the speed-up of issue 10).
+"""The codec's own little-endian packer gives exactly cantools' bytes, values and errors (the speed-up of issue 10).
 
 ``rideblend_dbc.codec`` packs and unpacks a message whose signals are all little-endian integers
-itself (one integer, shifts and masks) instead of calling cantools per frame. These tests hold it
-against cantools, the reference, on every message of the DBC: random raw values over each
-signal's whole field (not just its DBC range, so sign bits and top bits are exercised), random
-payloads, and whole ``encode``/``decode`` calls against a codec that uses cantools throughout.
-Exact equality: bytes are bytes, raw values are ints.
+itself (one integer, shifts and masks, from a per-message plan) instead of calling cantools per
+frame. These tests hold it against cantools, the reference, on every message of the DBC: the plan's
+fields against cantools' definitions, whole ``encode``/``decode`` calls against a codec that uses
+cantools throughout (in-range values, SNA, random payloads over whole fields, so sign bits and top
+bits are exercised), and every kind of bad value raising the same error. Exact equality: bytes are
+bytes, raw values are ints, errors are their messages.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ N_CASES = 300  # per message; ~13 messages -> a fraction of a second
 def codecs() -> tuple[Codec, Codec]:
     fast = Codec()
     ref = Codec()
-    ref._intel = dict.fromkeys(ref._intel)  # None everywhere: cantools packs and unpacks every frame
+    ref._plan = dict.fromkeys(ref._plan)  # None everywhere: cantools packs and unpacks every frame
     return fast, ref
 
 
@@ -34,34 +35,17 @@ def _messages(c: Codec):
 
 def test_every_message_of_the_dbc_takes_the_fast_path(codecs) -> None:
     fast, _ = codecs
-    assert all(fast._intel[s.name] is not None for s in _messages(fast))
+    assert all(fast._plan[s.name] is not None for s in _messages(fast))
 
 
-def test_pack_equals_cantools_over_whole_fields(codecs) -> None:
+def test_plan_fields_are_cantools_fields(codecs) -> None:
+    """Each application signal's (start, mask, length, signed) in the plan is cantools' definition."""
     fast, _ = codecs
-    rng = random.Random(10)
     for spec in _messages(fast):
-        layout = fast._intel[spec.name]
-        for _ in range(N_CASES):
-            raw = {}
-            for sig in spec.message.signals:
-                if sig.is_signed:
-                    raw[sig.name] = rng.randint(-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1)
-                else:
-                    raw[sig.name] = rng.randint(0, (1 << sig.length) - 1)
-            want = spec.message.encode(raw, scaling=False, strict=False)
-            assert codec_mod._pack_intel(layout, raw, spec.dlc) == want, (spec.name, raw)
-
-
-def test_unpack_equals_cantools_on_random_payloads(codecs) -> None:
-    fast, _ = codecs
-    rng = random.Random(11)
-    for spec in _messages(fast):
-        layout = fast._intel[spec.name]
-        for _ in range(N_CASES):
-            data = bytes(rng.getrandbits(8) for _ in range(spec.dlc))
-            want = spec.message.decode(data, decode_choices=False, scaling=False)
-            assert codec_mod._unpack_intel(layout, data) == dict(want), (spec.name, data.hex())
+        by_name = {sig.name: sig for sig in spec.message.signals}
+        for _sig, name, start, mask, length, signed, *_ in fast._plan[spec.name]:
+            c = by_name[name]
+            assert (start, mask, length, signed) == (c.start, (1 << c.length) - 1, c.length, c.is_signed), name
 
 
 def _physical(sig, rng: random.Random):
@@ -98,3 +82,41 @@ def test_encode_and_decode_equal_the_cantools_codec(codecs) -> None:
             assert (got.fault, got.error, got.counter, got.e2e_ok, got.sna) == \
                 (want.fault, want.error, want.counter, want.e2e_ok, want.sna)
             assert {k: repr(v) for k, v in got.signals.items()} == {k: repr(v) for k, v in want.signals.items()}
+
+
+def _bad_values(sig):
+    """Values encode must refuse or convert as the generic path does: out of range by a step and far,
+    infinities, NaN, labels (known or not), bool, an IntEnum-like int subclass, None, a string number."""
+    step = sig.scale
+    out = [sig.maximum + step, sig.minimum - step, sig.maximum + 1e6 * step, math.inf, -math.inf, math.nan,
+           True, False, None, "3", "SNA", "nope", sig.maximum + 0.49 * step, sig.minimum - 0.49 * step]
+    out += list(sig.labels)
+    return out
+
+
+def test_bad_values_give_the_generic_paths_error(codecs) -> None:
+    fast, ref = codecs
+    for spec in _messages(fast):
+        for sig in spec.signals:
+            base = {s.name: (s.minimum if not s.labels else next(iter(s.labels))) for s in spec.signals}
+            for bad in _bad_values(sig):
+                values = {**base, sig.name: bad}
+                got = want = None
+                try:
+                    got = fast.encode(spec.name, values, counter=3 if spec.e2e_base is not None else None)
+                except Exception as exc:  # noqa: BLE001 -- the exception itself is compared
+                    got = (type(exc), str(exc))
+                try:
+                    want = ref.encode(spec.name, values, counter=3 if spec.e2e_base is not None else None)
+                except Exception as exc:  # noqa: BLE001
+                    want = (type(exc), str(exc))
+                assert got == want, (spec.name, sig.name, bad)
+        # the signal set: missing, extra, and the codec's own fields
+        names = [s.name for s in spec.signals]
+        for values in ({n: 0 for n in names[1:]}, {**{n: 0 for n in names[1:]}, "Nope": 0}):
+            errs = []
+            for c in (fast, ref):
+                with pytest.raises(Exception) as info:
+                    c.encode(spec.name, values)
+                errs.append((info.type, str(info.value)))
+            assert errs[0] == errs[1], spec.name
