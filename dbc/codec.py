@@ -397,8 +397,7 @@ class Codec:
                 value = signals[name]
             except KeyError:
                 self._signal_set_error(spec, signals)
-            t = type(value)
-            if t is float or t is int:
+            if isinstance(value, (float, int)):  # (bool and IntEnum values too: float() of them is exact)
                 x = float(value)
                 if x - x == 0.0:  # finite (NaN and the infinities are the generic path's)
                     raw = round(x) if integral else round((x - offset) / scale)

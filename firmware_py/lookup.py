@@ -5,6 +5,8 @@ reference table is data in the calibration, never an ``if`` chain in the code.
 """
 from __future__ import annotations
 
+from bisect import bisect_left
+
 
 def interp1(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
     """Piecewise-linear interpolation of (xs, ys) at x, clamped outside [xs[0], xs[-1]]."""
@@ -13,9 +15,7 @@ def interp1(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
     n = len(xs)
     if x >= xs[n - 1]:
         return ys[n - 1]
-    i = 1
-    while xs[i] < x:
-        i += 1
+    i = bisect_left(xs, x, 1)  # the first breakpoint >= x after xs[0] (1 for NaN, as a scan), in C: no loop
     x0 = xs[i - 1]
     t = (x - x0) / (xs[i] - x0)
     return ys[i - 1] + t * (ys[i] - ys[i - 1])
@@ -28,9 +28,7 @@ def _locate(x: float, xs: tuple[float, ...]) -> tuple[int, float, bool]:
         return 0, 0.0, x < xs[0]
     if x >= xs[n - 1]:
         return n - 2, 1.0, x > xs[n - 1]
-    i = 1
-    while xs[i] < x:
-        i += 1
+    i = bisect_left(xs, x, 1)  # as interp1
     x0 = xs[i - 1]
     return i - 1, (x - x0) / (xs[i] - x0), False
 

@@ -57,8 +57,6 @@ FAULT_DERATING = InverterFault.DERATING.value
 FAULT_RANGE = InverterFault.RANGE.value
 FAULT_CONFLICT = InverterFault.SENDER_CONFLICT.value
 
-_REPEATED = e2e.E2EStatus.REPEATED
-_WRONG_SEQUENCE = e2e.E2EStatus.WRONG_SEQUENCE
 _MODULO = e2e.COUNTER_MODULO
 
 #: Reasons a torque request is rejected, in summary order (``conflict``: otherwise valid, not used
@@ -184,18 +182,20 @@ class Inverter:
                 break
         max_delta = self.cfg.max_counter_delta
         prev = self.prev_counter
-        status = e2e.check_counter(prev, c, max_delta)
-        wrong_sequence = status is _WRONG_SEQUENCE
+        # e2e.check_counter, inlined (every request frame, at each inverter): no previous counter INITIAL,
+        # delta 0 REPEATED, 1..max_delta OK, else WRONG_SEQUENCE
+        delta = -1 if prev is None else (c - prev) % _MODULO
+        wrong_sequence = delta > max_delta
         revealed = False
-        if status is _REPEATED:
+        if delta == 0:
             if values == self.prev_values:
                 return self._reject("counter", now_ns)  # stale: the same frame again
             revealed = True  # the same counter with other data: a second sender
         elif wrong_sequence:
             p2 = self.prev2_counter
             # continues the sequence the last frame broke into, or steps back behind the last frame
-            revealed = ((p2 is not None and 1 <= e2e.counter_delta(p2, c) <= max_delta)
-                        or e2e.counter_delta(prev, c) >= e2e.COUNTER_MODULO - max_delta)
+            revealed = ((p2 is not None and 1 <= (c - p2) % _MODULO <= max_delta)
+                        or delta >= _MODULO - max_delta)
         if not revealed and prev is not None:
             revealed = self._steps_back(c, now_ns, wrong_sequence)
         if revealed:
@@ -215,7 +215,8 @@ class Inverter:
         if not use:
             return False
         self.last_valid_ns = now_ns
-        if self.conflict_held(now_ns):
+        t_conflict = self.last_conflict_ns
+        if t_conflict is not None and now_ns - t_conflict < self._hold_ns:  # conflict_held(now_ns), inlined
             self.rejected["conflict"] += 1
             return False
         self.accept(bool(en), float(tq), now_ns)

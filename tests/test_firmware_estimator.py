@@ -133,3 +133,38 @@ def test_k_hat_accuracy_on_plant_roads(k, speed, kp):
     assert np.mean(err <= 0.5) >= 0.95, f"only {np.mean(err <= 0.5):.1%} within 0.5 (p95 {np.quantile(err, 0.95):.2f})"
     # and no systematic bias beyond what a 2-s window's scatter explains
     assert abs(np.mean(np.array(ks) - k)) < 0.15
+
+
+def test_table_lookup_equals_a_linear_scan_everywhere():
+    """interp1 and bilinear find their interval by bisection: the same interval, so the same bits, as the
+    linear scan they replace, at every breakpoint, between them, outside the table, and for NaN."""
+    import math
+    import random
+
+    from firmware_py import lookup
+
+    def scan(x, xs):
+        i = 1
+        while xs[i] < x:
+            i += 1
+        return i
+
+    rng = random.Random(3)
+    for n in (2, 3, 7, 20):
+        xs = tuple(sorted(rng.sample(range(-50, 50), n)))
+        xs = tuple(float(v) for v in xs)
+        ys = tuple(rng.uniform(-5, 5) for _ in xs)
+        probes = [*xs, *(rng.uniform(xs[0] - 3, xs[-1] + 3) for _ in range(300)), math.nan, -math.inf, math.inf]
+        for x in probes:
+            want_i = 0 if not xs[0] < x < xs[-1] and x == x else scan(x, xs)
+            got = lookup.interp1(x, xs, ys)
+            if x <= xs[0]:
+                assert got == ys[0]
+            elif x >= xs[-1]:
+                assert got == ys[-1]
+            else:  # inside (or NaN): the scan's interval
+                x0 = xs[want_i - 1]
+                want = ys[want_i - 1] + (x - x0) / (xs[want_i] - x0) * (ys[want_i] - ys[want_i - 1])
+                assert repr(got) == repr(want), (x, xs)
+                i, t, clamped = lookup._locate(x, xs)
+                assert i == want_i - 1 and not clamped and repr(t) == repr((x - x0) / (xs[want_i] - x0))

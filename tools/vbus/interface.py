@@ -30,7 +30,8 @@ just to drop them, and then every frame with its id is one it did not send. The 
 the header is only a claim (any node can read it off the wire and send with it), so a bus takes
 a frame with its id for its own echo only if its sequence number is one it sent and has not yet
 seen back, and its echo tag is that number's keyed hash under the bus's secret key
-(:func:`rideblend_vbus.framing.echo_tag`). One sender's frames pass the broker in order, so the
+(:func:`rideblend_vbus.framing.echo_tag`; a bus without ``receive_own_messages`` sends no tag, as
+it takes no frame for its echo). One sender's frames pass the broker in order, so the
 echoes come back in sequence order: a lost echo (a receive queue full) just leaves a gap, and a
 later genuine echo is still recognised (no search, no ring: one "last echoed" number). A replay
 of an echo already seen, a guessed number or a wrong tag is a foreign frame: it is delivered as
@@ -57,8 +58,8 @@ from can.bus import CanProtocol
 
 from .channel import (DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, local_address,
                       parse_channel)
-from .framing import (KIND_FRAME, KIND_PROBE, READ_BYTES, DecodedFrame, RecordReader, decode_frame, drain_backlog, echo_of,
-                      echo_tag, encode_frame, encode_probe, is_frame_from, pack_records)
+from .framing import (KIND_FRAME, KIND_PROBE, NO_TAG, READ_BYTES, DecodedFrame, RecordReader, decode_frame, drain_backlog,
+                      echo_of, echo_tag, encode_frame, encode_probe, is_frame_from, pack_records)
 from .ratelimit import LogGate
 
 __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_LOG_CHANNEL", "DEFAULT_SILENCE_TIMEOUT_S",
@@ -553,7 +554,9 @@ class RideblendBus(BusABC):
             self._try_repair()
         with self._send_lock:  # numbers in the order the frames go out (their echoes come back so)
             seq = self._next_seq
-            raw = encode_frame(msg, self._id, time.time(), seq, echo_tag(self._echo_key, seq))
+            # the tag is checked only on our echoes, which come back only with receive_own_messages
+            raw = encode_frame(msg, self._id, time.time(), seq,
+                               echo_tag(self._echo_key, seq) if self._receive_own else NO_TAG)
             self._next_seq = seq + 1
             if self._batch_depth:
                 self._batch.append(raw)
