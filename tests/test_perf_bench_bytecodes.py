@@ -9,3 +9,15 @@ def test_sil_bytecodes_per_cycle_is_a_count_of_the_loop_alone():
     first = sil_bytecodes_per_cycle(0.1)
     assert sil_bytecodes_per_cycle(0.1) == first  # deterministic: the load does not enter
     assert 1000.0 < first < 10000.0
+
+
+def test_lockstep_bytecodes_per_cycle_is_nearly_a_count():
+    """``lockstep_bytecodes_per_cycle`` (section hil): the plant's and the controller's work per lockstep
+    cycle over the embedded bus. Nearly a count: a receive that finds its frame already there skips a
+    wait, which moves it by a few bytecodes per cycle, hence 1 % between two runs (measured: 0.1 %). The
+    bounds are a sanity check (~12 700 when this was written, ~13 700 before the codec's plans)."""
+    from rideblend.bench.loops import lockstep_bytecodes_per_cycle
+
+    first, second = lockstep_bytecodes_per_cycle(60), lockstep_bytecodes_per_cycle(60)
+    assert abs(first - second) <= 0.01 * first
+    assert 5000.0 < first < 30000.0

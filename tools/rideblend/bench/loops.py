@@ -252,6 +252,55 @@ def sil_bytecodes_per_cycle(seconds: float = 1.0) -> float:
     return (long - short) / (seconds / period_s)
 
 
+def lockstep_bytecodes_per_cycle(cycles: int = 300) -> float:
+    """Bytecodes per lockstep cycle of the plant and the controller over the embedded bus: their shells
+    (:class:`plant_sim.process.PlantProcess`, :class:`firmware_py.runner.Runner`) on two real buses through
+    an in-process broker, stepped one after the other in this thread as the two processes of ``rideblend
+    hil --mode lockstep`` hand the loop over (RB_IMU out, the two torque requests back). A run of
+    ``2 * cycles`` minus one of ``cycles`` (set-up cancels); the broker's thread is not counted. The
+    figure that compares two commits where ``lockstep_speedup`` swings with the machine's load: nearly a
+    count (how often a receive finds its frame already there, not having to wait, moves it by a few
+    bytecodes per cycle)."""
+    from firmware_py.runner import Runner
+    from plant_sim.process import PlantOptions, PlantProcess, make_plant
+    from rideblend_vbus import RideblendBus, start_broker
+
+    period_ns = int(round(load_calibration().control.period_ms * 1e6))
+    with start_broker(port=0) as broker:
+        plant_bus, ctrl_bus = RideblendBus(broker.channel), RideblendBus(broker.channel)
+        try:
+            opts = PlantOptions(mode="lockstep", seconds=(3 * cycles + 50) * period_ns * 1e-9)
+            plant = make_plant(opts)
+            shell = PlantProcess(plant, plant_bus, opts)
+            runner = Runner(ctrl_bus, load_calibration(), lockstep=True)
+
+            def recv(bus):
+                msg = bus.recv(1.0)
+                if msg is None:
+                    raise RuntimeError("lockstep bytecodes: a frame did not come through the broker within 1 s")
+                return msg
+
+            def run(n_cycles: int) -> None:
+                for _ in range(n_cycles):
+                    shell._got_f = shell._got_r = False
+                    shell.send_outputs()
+                    while not runner.ingest(recv(ctrl_bus)):  # the controller: up to its RB_IMU
+                        pass
+                    runner.cycle(runner.cycles * period_ns + period_ns, 0)
+                    while not (shell._got_f and shell._got_r):  # the plant: both requests
+                        shell.handle(recv(plant_bus))
+                    plant.step()
+                    shell._after_step()
+
+            run(50)  # first-use costs (codec plans, caches) are no cycle's
+            short = _bytecodes(lambda: run(cycles))
+            long = _bytecodes(lambda: run(2 * cycles))
+        finally:
+            plant_bus.shutdown()
+            ctrl_bus.shutdown()
+    return (long - short) / cycles
+
+
 def sil_bench(quick: bool) -> dict:
     """Section "sil": ``sil_speedup``, simulated seconds per wall second of the loop (median of repeats);
     ``sil_bytecodes_per_cycle`` (:func:`sil_bytecodes_per_cycle`, 0.5 s of cycles), the same loop's cost in
@@ -266,7 +315,8 @@ def sil_bench(quick: bool) -> dict:
 
 
 def hil_bench(quick: bool) -> dict:
-    """Section "hil": real time at 500 Hz on the embedded bus, and lockstep speed over the bus."""
+    """Section "hil": real time at 500 Hz on the embedded bus, lockstep speed over the bus, and the lockstep
+    loop's cost in bytecodes (:func:`lockstep_bytecodes_per_cycle`)."""
     seconds_rt = 10.0 if quick else 60.0
     cfg = HilConfig(road_k=3, seconds=seconds_rt, mode="realtime", gain_mode="fixed", kp=300.0, phases=("closed",), progress=False)
     rt = run_hil(cfg)
@@ -287,4 +337,6 @@ def hil_bench(quick: bool) -> dict:
         },
         # the plant's own loop time: process start-up (imports, road synthesis) is not the loop's speed
         "lockstep_speedup": seconds_ls / (ls["closed_loop"].get("loop_wall_s") or ls["closed_loop"]["wall_s"]),
+        # what the load does not move: the plant's and the controller's work per cycle
+        "lockstep_bytecodes_per_cycle": round(lockstep_bytecodes_per_cycle(100 if quick else 300), 1),
     }
