@@ -482,15 +482,7 @@ class Codec:
             unpacked = spec.message.decode(data, decode_choices=False, scaling=False)
         except Exception as exc:  # cantools should not fail on right-length data; never raise anyway
             return Decoded(frame_id, spec.name, {}, fault=DecodeFault.DLC, error=f"{spec.name}: {exc}")
-        counter: int | None = None
-        e2e_ok: bool | None = None
-        fault: DecodeFault | None = None
-        error: str | None = None
-        if spec.e2e_base is not None:
-            counter = data[1] & 0x0F
-            e2e_ok = e2e.compute_crc(data, spec.e2e_base) == data[0]
-            if not e2e_ok:
-                fault, error = DecodeFault.CRC, f"{spec.name}: bad CRC 0x{data[0]:02X}"
+        counter, e2e_ok, fault, error = _e2e_verdict(spec, data)
         values: dict[str, float | int] = {}
         sna: list[str] = []
         for sig in spec.signals:
@@ -530,18 +522,20 @@ def _plan(spec: MessageSpec, layout: tuple[tuple[str, int, int, int, bool], ...]
                   sig.raw_max) for sig in spec.signals)
 
 
+def _e2e_verdict(spec: MessageSpec, data: bytes) -> tuple[int | None, bool | None, DecodeFault | None, str | None]:
+    """(counter, CRC good, fault, error) of a payload of the message's length: all None for a frame
+    without E2E; a bad CRC is the fault a decode reports first."""
+    if spec.e2e_base is None:
+        return None, None, None, None
+    if e2e.compute_crc(data, spec.e2e_base) == data[0]:
+        return data[1] & 0x0F, True, None, None
+    return data[1] & 0x0F, False, DecodeFault.CRC, f"{spec.name}: bad CRC 0x{data[0]:02X}"
+
+
 def _decode_intel(spec: MessageSpec, plan: tuple[tuple, ...], data: bytes) -> Decoded:
     """:meth:`Codec.decode` of an all-Intel message whose length is checked: the same checks in the same
     order (CRC, then each value's range), one little-endian integer unpacked field by field."""
-    counter: int | None = None
-    e2e_ok: bool | None = None
-    fault: DecodeFault | None = None
-    error: str | None = None
-    if spec.e2e_base is not None:
-        counter = data[1] & 0x0F
-        e2e_ok = e2e.compute_crc(data, spec.e2e_base) == data[0]
-        if not e2e_ok:
-            fault, error = DecodeFault.CRC, f"{spec.name}: bad CRC 0x{data[0]:02X}"
+    counter, e2e_ok, fault, error = _e2e_verdict(spec, data)
     v = int.from_bytes(data, "little")
     values: dict[str, float | int] = {}
     sna: list[str] | tuple = ()

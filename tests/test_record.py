@@ -21,6 +21,7 @@ import pytest
 from rideblend import dump, record
 from rideblend_dbc.codec import Codec
 from rideblend_vbus import RideblendBus, start_broker
+from test_contract import FakeClock  # a monotonic clock that only the sleeps move
 
 CHILD_ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -231,26 +232,11 @@ def test_a_format_that_drops_frame_kinds_counts_them_unwritable(tmp_path):
     assert summary["unwritable"] == 3  # error, remote, FD: counted, never silently lost
 
 
-class _FakeTime:
-    """A monotonic clock that only the recorder's sleeps move (ns), and the sleeps it was asked for."""
-
-    def __init__(self) -> None:
-        self.now_ns = 0
-        self.sleeps: list[float] = []
-
-    def clock_ns(self) -> int:
-        return self.now_ns
-
-    def sleep_s(self, s: float) -> None:
-        self.sleeps.append(s)
-        self.now_ns += round(s * 1e9)
-
-
 def test_batch_recorder_sleeps_to_deadlines_and_never_waits_in_recv(tmp_path):
     """--batch-ms: the recorder sleeps to absolute deadlines (every 10 ms here) and then takes what is
     queued with recv(0) only -- never a blocking recv, so a frame that arrives wakes no one -- and every
     frame queued meanwhile is written, in order."""
-    ft = _FakeTime()
+    ft = FakeClock(0)
     arrivals = {1: [0x10, 0x11, 0x12], 3: [0x13]}  # the frames queued by the n-th wake-up
     queue: list[can.Message] = []
     wakes = 0
@@ -273,7 +259,7 @@ def test_batch_recorder_sleeps_to_deadlines_and_never_waits_in_recv(tmp_path):
 
     path = tmp_path / "x.log"
     summary = record.record(None, path, None, stop, recv=recv, batch_s=0.01,  # type: ignore[arg-type]
-                            clock_ns=ft.clock_ns, sleep_s=ft.sleep_s)
+                            clock_ns=ft, sleep_s=ft.sleep)
     assert set(timeouts) == {0}, "a batching recorder only polls"
     assert ft.sleeps == pytest.approx([0.01] * 4, abs=1e-12)  # one period each: deadlines, no drift
     assert summary["frames"] == 4
@@ -283,7 +269,7 @@ def test_batch_recorder_sleeps_to_deadlines_and_never_waits_in_recv(tmp_path):
 def test_batch_recorder_skips_deadlines_it_slept_through(tmp_path):
     """A turn late by several periods (a stopped or starved recorder) is followed by one turn at once
     (what queued meanwhile) and then the next deadline on the grid, not a burst of catch-up turns."""
-    ft = _FakeTime()
+    ft = FakeClock(0)
     stop = record._StopFlag()
     calls = 0
 
@@ -291,13 +277,13 @@ def test_batch_recorder_skips_deadlines_it_slept_through(tmp_path):
         nonlocal calls
         calls += 1
         if calls == 1:
-            ft.now_ns += 35_000_000  # the first turn's work took 3.5 periods
+            ft.t += 35_000_000  # the first turn's work took 3.5 periods
         if calls == 3:
             stop.stop = True
         return None
 
     record.record(None, tmp_path / "x.log", None, stop, recv=recv, batch_s=0.01,  # type: ignore[arg-type]
-                  clock_ns=ft.clock_ns, sleep_s=ft.sleep_s)
+                  clock_ns=ft, sleep_s=ft.sleep)
     # 10 ms to the first deadline, 3.5 periods of work, one turn at once (no sleep), then the grid's
     # next deadline at 50 ms, 5 ms away
     assert calls == 4  # the three turns and the drain after the stop
