@@ -372,18 +372,23 @@ class Codec:
             if counter is not None:
                 raise SignalSetError(mname, "<counter>", "given, but the message has no E2E counter")
             return spec.message.encode(raw, scaling=False, strict=False)
-        if counter is None:
-            ctr = self._tx_counter[mname]
-            self._tx_counter[mname] = (ctr + 1) & 0x0F
-        else:
-            if not (isinstance(counter, int) and 0 <= counter <= 15):
-                raise SignalRangeError(mname, spec.counter_signal or "", counter, 0, 15)
-            ctr = counter
+        ctr = self._take_counter(spec, counter)
         raw[spec.crc_signal] = 0  # type: ignore[index]
         raw[spec.counter_signal] = ctr  # type: ignore[index]
         payload = bytearray(spec.message.encode(raw, scaling=False, strict=False))
         payload[0] = e2e.compute_crc(payload, spec.e2e_base)
         return bytes(payload)
+
+    def _take_counter(self, spec: MessageSpec, counter: int | None) -> int:
+        """The alive counter of an E2E frame being encoded: ``counter`` as given (0..15, checked), or this
+        codec's next one for the message (advanced)."""
+        if counter is None:
+            ctr = self._tx_counter[spec.name]
+            self._tx_counter[spec.name] = (ctr + 1) & 0x0F
+            return ctr
+        if not (isinstance(counter, int) and 0 <= counter <= 15):
+            raise SignalRangeError(spec.name, spec.counter_signal or "", counter, 0, 15)
+        return counter
 
     def _encode_intel(self, spec: MessageSpec, plan: tuple[tuple, ...], signals: Mapping[str, Any],
                       counter: int | None) -> bytes:
@@ -413,13 +418,7 @@ class Codec:
             if counter is not None:
                 raise SignalSetError(mname, "<counter>", "given, but the message has no E2E counter")
             return v.to_bytes(spec.dlc, "little")
-        if counter is None:
-            ctr = self._tx_counter[mname]
-            self._tx_counter[mname] = (ctr + 1) & 0x0F
-        else:
-            if not (isinstance(counter, int) and 0 <= counter <= 15):
-                raise SignalRangeError(mname, spec.counter_signal or "", counter, 0, 15)
-            ctr = counter
+        ctr = self._take_counter(spec, counter)
         payload = (v | ctr << 8).to_bytes(spec.dlc, "little")  # the counter in byte 1's low nibble, CRC 0
         return bytes((e2e.compute_crc(payload, base),)) + payload[1:]
 
