@@ -403,7 +403,10 @@ class Codec:
             except KeyError:
                 self._signal_set_error(spec, signals)
             if isinstance(value, (float, int)):  # (bool and IntEnum values too: float() of them is exact)
-                x = float(value)
+                try:
+                    x = float(value)
+                except (TypeError, ValueError):  # a subclass whose __float__ fails: the generic path's error
+                    x = math.nan
                 if x - x == 0.0:  # finite (NaN and the infinities are the generic path's)
                     raw = round(x) if integral else round((x - offset) / scale)
                     if not lo <= raw <= hi:
@@ -517,6 +520,11 @@ def _plan(spec: MessageSpec, layout: tuple[tuple[str, int, int, int, bool], ...]
     if layout is None:
         return None
     field = {name: (start, mask, length, signed) for name, start, mask, length, signed in layout}
+    for sig in spec.signals:
+        _start, mask, length, signed = field[sig.name]
+        lo, hi = (-(1 << (length - 1)), (1 << (length - 1)) - 1) if signed else (0, mask)
+        if any(not lo <= raw <= hi for raw in (*sig.labels.values(), *(() if sig.sna_raw is None else (sig.sna_raw,)))):
+            return None  # a label or SNA value its field cannot hold: cantools' own error for it (review)
     return tuple((sig, sig.name, *field[sig.name], sig.sna_raw, sig.integral, sig.scale, sig.offset, sig.raw_min,
                   sig.raw_max) for sig in spec.signals)
 

@@ -15,9 +15,15 @@ def test_lockstep_bytecodes_per_cycle_is_nearly_a_count():
     """``lockstep_bytecodes_per_cycle`` (section hil): the plant's and the controller's work per lockstep
     cycle over the embedded bus. Nearly a count: a receive that finds its frame already there skips a
     wait, which moves it by a few bytecodes per cycle, hence 1 % between two runs (measured: 0.1 %). The
-    bounds are a sanity check (~12 700 when this was written, ~13 700 before the codec's plans)."""
+    bounds are a sanity check (~12 700 when this was written, ~13 700 before the codec's plans); a bad
+    argument is an error naming it (review: 0 cycles divided by zero)."""
+    import pytest
+
     from rideblend.bench.loops import lockstep_bytecodes_per_cycle
 
     first, second = lockstep_bytecodes_per_cycle(60), lockstep_bytecodes_per_cycle(60)
     assert abs(first - second) <= 0.01 * first
     assert 5000.0 < first < 30000.0
+    for bad in ({"cycles": 0}, {"cycles": -1}, {"warmup": -1}):
+        with pytest.raises(ValueError, match="cycles must be an integer"):
+            lockstep_bytecodes_per_cycle(**bad)

@@ -120,3 +120,60 @@ def test_bad_values_give_the_generic_paths_error(codecs) -> None:
                     c.encode(spec.name, values)
                 errs.append((info.type, str(info.value)))
             assert errs[0] == errs[1], spec.name
+
+
+_ODD_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: A B
+
+BO_ 256 M1: 2 A
+ SG_ M1_S8 : 0|8@1- (1,0) [-128|127] "" B
+ SG_ M1_U7 : 8|7@1+ (1,0) [0|127] "" B
+
+BO_ 257 M2: 2 A
+ SG_ M2_U8 : 0|8@1+ (0.5,-10) [-10|117.5] "" B
+
+VAL_ 256 M1_S8 255 "SNA" 200 "HIGH" ;
+VAL_ 256 M1_U7 300 "WAY" ;
+"""
+
+
+def test_a_dbc_whose_labels_do_not_fit_their_field_keeps_cantools_errors(tmp_path) -> None:
+    """Review: a VAL_ label or SNA raw value outside its field was masked into it by the plan (NaN on a
+    signed 8-bit signal with 255 "SNA" encoded as -1); cantools refuses it. Such a message has no plan."""
+    path = tmp_path / "odd.dbc"
+    path.write_text(_ODD_DBC)
+    fast, ref = Codec(path), Codec(path)
+    ref._plan = dict.fromkeys(ref._plan)
+    assert fast._plan["M1"] is None and fast._plan["M2"] is not None
+    for values in ({"M1_S8": math.nan, "M1_U7": 1}, {"M1_S8": "HIGH", "M1_U7": 1}, {"M1_S8": 1, "M1_U7": "WAY"},
+                   {"M1_S8": -3, "M1_U7": 5}):
+        out = []
+        for c in (fast, ref):
+            try:
+                out.append(c.encode("M1", values))
+            except Exception as exc:  # noqa: BLE001 -- compared
+                out.append((type(exc), str(exc)))
+        assert out[0] == out[1], values
+    assert fast.encode("M2", {"M2_U8": 7.25}) == ref.encode("M2", {"M2_U8": 7.25})
+
+
+def test_a_number_whose_float_fails_gets_the_generic_paths_error(codecs) -> None:
+    """Review: an int subclass whose __float__ raises gave a bare ValueError on the plan's path."""
+    fast, ref = codecs
+
+    class BadInt(int):
+        def __float__(self):
+            raise ValueError("no float")
+
+    values = {"RB_IMU_Status": BadInt(1), "RB_IMU_ZbDdot": 0.0, "RB_IMU_PitchRate": 0.0}
+    errs = []
+    for c in (fast, ref):
+        with pytest.raises(Exception) as info:
+            c.encode("RB_IMU", values, counter=1)
+        errs.append((info.type, str(info.value)))
+    assert errs[0] == errs[1] and errs[0][0].__name__ == "SignalRangeError"

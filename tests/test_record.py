@@ -290,11 +290,55 @@ def test_batch_recorder_skips_deadlines_it_slept_through(tmp_path):
     assert ft.sleeps == pytest.approx([0.01, 0.005], abs=1e-12)
 
 
-@pytest.mark.parametrize("value", ["-1", "nan", "201", "inf"])
+@pytest.mark.parametrize("value", ["-1", "nan", "201", "inf", "0.5", "1e-300", "200.0000001"])
 def test_a_bad_batch_period_is_one_line_naming_the_flag(tmp_path, value):
+    """Besides 0, a period under 1 ms would wake the recorder all the time (a spin by another name; review:
+    1e-300 took 98 % of a core); the value is shown as given, not rounded (200.0000001 is not "200")."""
     proc = subprocess.run([sys.executable, "-m", "rideblend.cli", "record", "-f", str(tmp_path / "x.log"),
                            "--batch-ms", value, "-i", "rideblend", "-c", "127.0.0.1:1"],
                           capture_output=True, text=True, timeout=60, env=CHILD_ENV)
     assert proc.returncode != 0
     err = proc.stderr.strip()
-    assert err.splitlines() == [err] and err.startswith("error: --batch-ms: must be a finite number in [0, 200] ms"), err
+    assert err.splitlines() == [err], err
+    assert err.startswith("error: --batch-ms: must be 0 (wake for every frame) or in [1, 200] ms"), err
+    assert err.endswith(f"got {float(value)!r}"), err
+
+
+def test_batches_are_refused_where_they_would_lose_frames_or_move_stamps(tmp_path):
+    """Review: on a bus with receive filters python-can's recv(0) returns None at the first frame they drop
+    (the batch ended there, 43 of 1000 frames logged); a bus that stamps frames when they are read
+    (timestamps=receive) would stamp them up to a batch late. Both are refused, by name."""
+    stop = record._StopFlag()
+    with start_broker(port=0) as broker:
+        with RideblendBus(broker.channel, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}]) as filtered:
+            with pytest.raises(ValueError, match=r"^batch_s: a bus with receive filters"):
+                record.record(filtered, tmp_path / "f.log", None, stop, batch_s=0.01)
+        with RideblendBus(broker.channel, timestamps="receive") as late:
+            with pytest.raises(ValueError, match=r"^batch_s: a bus that stamps frames when they are read"):
+                record.record(late, tmp_path / "r.log", None, stop, batch_s=0.01)
+        with RideblendBus(broker.channel) as fine:
+            assert record.batch_refusal(fine) is None
+        proc = subprocess.run([sys.executable, "-m", "rideblend.cli", "record", "-f", str(tmp_path / "x.log"),
+                               "--batch-ms", "10", "-i", "rideblend", "-c", broker.channel,
+                               "--bus-kwargs", "timestamps=receive"],
+                              capture_output=True, text=True, timeout=60, env=CHILD_ENV)
+    err = proc.stderr.strip()
+    assert proc.returncode != 0 and err.splitlines() == [err], err
+    assert err.startswith("error: --batch-ms 10: a bus that stamps frames when they are read"), err
+
+
+def test_the_last_drain_of_a_filtered_bus_takes_every_frame_it_passes(tmp_path):
+    """Review: the drain after a stop read with recv(0), which python-can ends at the first frame the
+    bus's filters drop: frames queued behind one were lost. Three dropped frames before every kept one."""
+    with start_broker(port=0) as broker:
+        with RideblendBus(broker.channel, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}]) as rx:
+            with RideblendBus(broker.channel) as tx:
+                for i in range(200):
+                    for fid in (0x200, 0x201, 0x202, 0x100):
+                        tx.send(can.Message(arbitration_id=fid, data=bytes([i % 256]), is_extended_id=False))
+                tx.flush_tx_buffer()  # all of it queued at rx before the recorder starts
+            stop = record._StopFlag()
+            stop.stop = True  # straight to the last drain
+            summary = record.record(rx, tmp_path / "d.log", None, stop)
+    assert summary["frames"] == 200
+    assert [m.data[0] for m in can.LogReader(tmp_path / "d.log")] == [i % 256 for i in range(200)]

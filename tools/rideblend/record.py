@@ -20,16 +20,18 @@ kernel's drop counter (``SO_RXQ_OVFL``): frames the kernel dropped because the r
 
 ``--batch-ms MS`` reads the bus every MS ms (absolute deadlines, :class:`rideblend_dbc.timing.Pacer`)
 and writes what arrived since, instead of waking for every frame: a recorder on another core then
-costs the processes it records no wake-up (``rideblend hil`` records so, beside its loop's core). The
-log is the same: each frame keeps its bus timestamp (the embedded bus's broker stamp, SocketCAN's
-kernel stamp), whenever it is read.
+costs the processes it records no wake-up (``rideblend hil`` records so, beside its loop's core).
+The log is the same where the interface stamps a frame when it is on the bus (the embedded bus's
+broker stamp, its default; SocketCAN's kernel stamp), whenever it is read. An interface that stamps
+a frame when it is read would stamp it up to MS late: the embedded bus with ``timestamps=receive``
+is refused, and so is a bus with receive filters (python-can's ``recv(0)`` ends at the first frame
+its filters drop, however many are still queued).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-import math
 import select
 import signal
 import socket
@@ -53,8 +55,13 @@ log = logging.getLogger(__name__)
 FLUSH_INTERVAL_S = 0.2
 #: How long one receive call blocks [s]: bounds the reaction to a stop request (no spinning).
 RECV_TIMEOUT_S = 0.05
-#: Largest ``--batch-ms``: the flush interval (a reader of the log still sees at most that much missing).
+#: ``--batch-ms`` range besides 0: at least 1 ms (a shorter period would wake the recorder all the time: a
+#: spin by another name), at most the flush interval (a reader of the log still sees at most that much missing).
+BATCH_MS_MIN = 1.0
 BATCH_MS_MAX = FLUSH_INTERVAL_S * 1e3
+#: How long the last drain after a stop waits for one more frame on a bus with receive filters: python-can's
+#: ``recv(0)`` returns None at the first frame its filters drop, with frames still queued behind it.
+FILTERED_DRAIN_S = 0.02
 #: Receive buffer asked of the kernel on SocketCAN [bytes]: ~1 s of the full HIL traffic at the
 #: kernel's per-frame accounting (a skb of ~1 KiB per CAN frame) on a 2800 frames/s bus, with a
 #: factor of ~3: the recorder runs niced and may be off the CPU for a while.
@@ -211,6 +218,17 @@ def open_writer(path: Path, flag: str = "-f") -> Any:
         raise OptionError(file_error_text(flag, path, exc)) from None
 
 
+def batch_refusal(bus: can.BusABC) -> str | None:
+    """Why *bus* cannot be recorded in batches (module docstring, ``--batch-ms``), or None."""
+    if getattr(bus, "filters", None):
+        return ("a bus with receive filters cannot be read in batches (python-can's recv(0) ends at the first "
+                "frame they drop, with frames still queued): record it unfiltered")
+    if isinstance(bus, RideblendBus) and bus.timestamps == "receive":
+        return ("a bus that stamps frames when they are read (timestamps=receive) would stamp them up to a "
+                "batch late: open it with timestamps=bus")
+    return None
+
+
 def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFlag, channel_name: str | None = None,
            recv: Callable[[float], can.Message | None] | None = None, batch_s: float = 0.0,
            clock_ns: Callable[[], int] = time.monotonic_ns, sleep_s: Callable[[float], None] = time.sleep) -> dict[str, Any]:
@@ -219,7 +237,16 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
     Each frame's channel is written as :func:`log_channel_name` of its own (*channel_name* wins).
     ``batch_s`` > 0: sleep to a deadline every ``batch_s`` and write what is queued then (module
     docstring, ``--batch-ms``) instead of blocking in ``recv`` (*clock_ns*, *sleep_s*: its pacing)."""
+    filtered = bool(getattr(bus, "filters", None))
+    if batch_s > 0:
+        if not (BATCH_MS_MIN * 1e-3 <= batch_s <= BATCH_MS_MAX * 1e-3):
+            raise ValueError(f"batch_s: must be 0 or in [{BATCH_MS_MIN * 1e-3:g}, {BATCH_MS_MAX * 1e-3:g}] s, "
+                             f"got {batch_s!r}")
+        refusal = batch_refusal(bus)
+        if refusal is not None:
+            raise ValueError(f"batch_s: {refusal}, or record with batch_s=0")
     recv = recv or bus.recv
+    drain_s = FILTERED_DRAIN_S if filtered else 0.0
     summary = new_summary()
     t_end = None if duration_s is None else time.monotonic() + duration_s
     writer = open_writer(path)
@@ -248,7 +275,7 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
 
     try:
         last_flush = time.monotonic()
-        pacer = Pacer(max(1, round(batch_s * 1e9)), clock_ns=clock_ns, sleep_s=sleep_s) if batch_s > 0 else None
+        pacer = Pacer(round(batch_s * 1e9), clock_ns=clock_ns, sleep_s=sleep_s) if batch_s > 0 else None
         while not stop.stop and (t_end is None or time.monotonic() < t_end):
             if pacer is not None:
                 pacer.advance(pacer.wait())  # asleep, not in recv: the frames that come meanwhile wake no one
@@ -267,7 +294,7 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
         # round trip through the broker first: every frame it forwarded before is then queued here
         if isinstance(bus, RideblendBus):
             bus.flush_tx_buffer()
-        while (msg := recv(0)) is not None:
+        while (msg := recv(drain_s)) is not None:
             write(msg)
     finally:
         writer.stop()
@@ -296,11 +323,15 @@ def _run(args: argparse.Namespace) -> int:
     check_log_path(path, flag)
     if args.duration is not None:
         check_option("duration_s", args.duration)
-    if not (math.isfinite(args.batch_ms) and 0.0 <= args.batch_ms <= BATCH_MS_MAX):
-        raise OptionError(f"--batch-ms: must be a finite number in [0, {BATCH_MS_MAX:g}] ms (0: wake for every frame; "
-                          f"at most the log's flush interval), got {args.batch_ms:g}")
+    if not (args.batch_ms == 0.0 or BATCH_MS_MIN <= args.batch_ms <= BATCH_MS_MAX):  # (False for NaN)
+        raise OptionError(f"--batch-ms: must be 0 (wake for every frame) or in [{BATCH_MS_MIN:g}, {BATCH_MS_MAX:g}] ms "
+                          f"(a shorter period is a spin; at most the log's flush interval), got {args.batch_ms!r}")
     log_channel_name(None, args.log_channel)  # a bad --log-channel is an error before the bus opens
     bus = open_bus(args.interface, args.channel, **{**bus_options(args), "receive_own_messages": False})
+    refusal = batch_refusal(bus) if args.batch_ms else None
+    if refusal is not None:
+        bus.shutdown()
+        raise OptionError(f"--batch-ms {args.batch_ms:g}: {refusal}, or record with --batch-ms 0")
     stop = _StopFlag()
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
@@ -342,7 +373,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                            "bus's own, can0 on the embedded bus)")
     p.add_argument("--batch-ms", type=float, default=0.0, metavar="MS",
                    help="read the bus every MS ms and write what arrived since, instead of waking for every frame "
-                        f"(a recorder that costs the processes it records no wake-up), [0, {BATCH_MS_MAX:g}] "
-                        "(default 0: wake for every frame, as candump)")
+                        f"(a recorder that costs the processes it records no wake-up): 0 or [{BATCH_MS_MIN:g}, "
+                        f"{BATCH_MS_MAX:g}] (default 0: wake for every frame, as candump)")
     p.add_argument("--ready-file", help=argparse.SUPPRESS)
     p.set_defaults(func=_run)

@@ -654,6 +654,12 @@ class RideblendBus(BusABC):
                 self._set_sock(None)
 
     @property
+    def timestamps(self) -> str:
+        """``"bus"`` (a frame is stamped when it was on the bus: the broker's stamp) or ``"receive"`` (when
+        this bus took it off its socket), as opened."""
+        return "bus" if self._bus_timestamps else "receive"
+
+    @property
     def state(self) -> BusState:
         """ACTIVE while the broker is heard; ERROR after shutdown or while the broker has been
         silent longer than ``silence_timeout`` (it died, was stopped, or cannot be reached)."""

@@ -252,15 +252,18 @@ def sil_bytecodes_per_cycle(seconds: float = 1.0) -> float:
     return (long - short) / (seconds / period_s)
 
 
-def lockstep_bytecodes_per_cycle(cycles: int = 300) -> float:
+def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
     """Bytecodes per lockstep cycle of the plant and the controller over the embedded bus: their shells
     (:class:`plant_sim.process.PlantProcess`, :class:`firmware_py.runner.Runner`) on two real buses through
     an in-process broker, stepped one after the other in this thread as the two processes of ``rideblend
-    hil --mode lockstep`` hand the loop over (RB_IMU out, the two torque requests back). A run of
-    ``2 * cycles`` minus one of ``cycles`` (set-up cancels); the broker's thread is not counted. The
-    figure that compares two commits where ``lockstep_speedup`` swings with the machine's load: nearly a
-    count (how often a receive finds its frame already there, not having to wait, moves it by a few
-    bytecodes per cycle)."""
+    hil --mode lockstep`` hand the loop over (RB_IMU out, the two torque requests back). The mean over
+    cycles ``warmup + 1 .. warmup + cycles`` of the run (the first ones pay for first uses; the cost drifts
+    with the road and the estimator, so the figure is for these cycles: compare commits at the same
+    arguments); the broker's thread is not counted. The figure that compares two commits where
+    ``lockstep_speedup`` swings with the machine's load: nearly a count (how often a receive finds its
+    frame already there, not having to wait, moves it by a few bytecodes per cycle)."""
+    if not (isinstance(cycles, int) and cycles >= 1 and isinstance(warmup, int) and warmup >= 0):
+        raise ValueError(f"cycles must be an integer >= 1 and warmup >= 0, got cycles={cycles!r}, warmup={warmup!r}")
     from firmware_py.runner import Runner
     from plant_sim.process import PlantOptions, PlantProcess, make_plant
     from rideblend_vbus import RideblendBus, start_broker
@@ -269,7 +272,7 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300) -> float:
     with start_broker(port=0) as broker:
         plant_bus, ctrl_bus = RideblendBus(broker.channel), RideblendBus(broker.channel)
         try:
-            opts = PlantOptions(mode="lockstep", seconds=(3 * cycles + 50) * period_ns * 1e-9)
+            opts = PlantOptions(mode="lockstep", seconds=(warmup + cycles + 10) * period_ns * 1e-9)
             plant = make_plant(opts)
             shell = PlantProcess(plant, plant_bus, opts)
             runner = Runner(ctrl_bus, load_calibration(), lockstep=True)
@@ -292,13 +295,12 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300) -> float:
                     plant.step()
                     shell._after_step()
 
-            run(50)  # first-use costs (codec plans, caches) are no cycle's
-            short = _bytecodes(lambda: run(cycles))
-            long = _bytecodes(lambda: run(2 * cycles))
+            run(warmup)  # first-use costs (codec plans, caches) are no cycle's
+            counted = _bytecodes(lambda: run(cycles))
         finally:
             plant_bus.shutdown()
             ctrl_bus.shutdown()
-    return (long - short) / cycles
+    return counted / cycles
 
 
 def sil_bench(quick: bool) -> dict:
@@ -338,5 +340,5 @@ def hil_bench(quick: bool) -> dict:
         # the plant's own loop time: process start-up (imports, road synthesis) is not the loop's speed
         "lockstep_speedup": seconds_ls / (ls["closed_loop"].get("loop_wall_s") or ls["closed_loop"]["wall_s"]),
         # what the load does not move: the plant's and the controller's work per cycle
-        "lockstep_bytecodes_per_cycle": round(lockstep_bytecodes_per_cycle(100 if quick else 300), 1),
+        "lockstep_bytecodes_per_cycle": round(lockstep_bytecodes_per_cycle(), 1),  # the same cycles, quick or not
     }
