@@ -218,9 +218,20 @@ def open_writer(path: Path, flag: str = "-f") -> Any:
         raise OptionError(file_error_text(flag, path, exc)) from None
 
 
+def batch_ms_allowed(batch_ms: float) -> bool:
+    """True for a ``--batch-ms`` period the recorder takes: 0 (wake for every frame) or
+    [BATCH_MS_MIN, BATCH_MS_MAX] (False for NaN)."""
+    return batch_ms == 0.0 or BATCH_MS_MIN <= batch_ms <= BATCH_MS_MAX
+
+
+def _has_filters(bus: can.BusABC) -> bool:
+    """True if *bus* has receive filters (python-can's ``recv(0)`` then ends at the first frame they drop)."""
+    return bool(getattr(bus, "filters", None))
+
+
 def batch_refusal(bus: can.BusABC) -> str | None:
     """Why *bus* cannot be recorded in batches (module docstring, ``--batch-ms``), or None."""
-    if getattr(bus, "filters", None):
+    if _has_filters(bus):
         return ("a bus with receive filters cannot be read in batches (python-can's recv(0) ends at the first "
                 "frame they drop, with frames still queued): record it unfiltered")
     if isinstance(bus, RideblendBus) and bus.timestamps == "receive":
@@ -237,16 +248,15 @@ def record(bus: can.BusABC, path: Path, duration_s: float | None, stop: _StopFla
     Each frame's channel is written as :func:`log_channel_name` of its own (*channel_name* wins).
     ``batch_s`` > 0: sleep to a deadline every ``batch_s`` and write what is queued then (module
     docstring, ``--batch-ms``) instead of blocking in ``recv`` (*clock_ns*, *sleep_s*: its pacing)."""
-    filtered = bool(getattr(bus, "filters", None))
     if batch_s > 0:
-        if not (BATCH_MS_MIN * 1e-3 <= batch_s <= BATCH_MS_MAX * 1e-3):
+        if not batch_ms_allowed(batch_s * 1e3):
             raise ValueError(f"batch_s: must be 0 or in [{BATCH_MS_MIN * 1e-3:g}, {BATCH_MS_MAX * 1e-3:g}] s, "
                              f"got {batch_s!r}")
         refusal = batch_refusal(bus)
         if refusal is not None:
             raise ValueError(f"batch_s: {refusal}, or record with batch_s=0")
     recv = recv or bus.recv
-    drain_s = FILTERED_DRAIN_S if filtered else 0.0
+    drain_s = FILTERED_DRAIN_S if _has_filters(bus) else 0.0
     summary = new_summary()
     t_end = None if duration_s is None else time.monotonic() + duration_s
     writer = open_writer(path)
@@ -323,7 +333,7 @@ def _run(args: argparse.Namespace) -> int:
     check_log_path(path, flag)
     if args.duration is not None:
         check_option("duration_s", args.duration)
-    if not (args.batch_ms == 0.0 or BATCH_MS_MIN <= args.batch_ms <= BATCH_MS_MAX):  # (False for NaN)
+    if not batch_ms_allowed(args.batch_ms):
         raise OptionError(f"--batch-ms: must be 0 (wake for every frame) or in [{BATCH_MS_MIN:g}, {BATCH_MS_MAX:g}] ms "
                           f"(a shorter period is a spin; at most the log's flush interval), got {args.batch_ms!r}")
     log_channel_name(None, args.log_channel)  # a bad --log-channel is an error before the bus opens
