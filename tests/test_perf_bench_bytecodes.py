@@ -13,10 +13,11 @@ def test_sil_bytecodes_per_cycle_is_a_count_of_the_loop_alone():
 
 def test_lockstep_bytecodes_per_cycle_is_nearly_a_count():
     """``lockstep_bytecodes_per_cycle`` (section hil): the plant's and the controller's work per lockstep
-    cycle over the embedded bus. Nearly a count: a receive that finds its frame already there skips a
-    wait, which moves it by a few bytecodes per cycle, hence 1 % between two runs (measured: 0.1 %). The
-    bounds are a sanity check (~12 700 when this was written, ~13 700 before the codec's plans); a bad
-    argument is an error naming it (review: 0 cycles divided by zero)."""
+    cycle over the embedded bus. Nearly a count: the waits for the broker's thread are not counted (CI
+    beside two CPU-bound processes: counted, they moved it by 1.02 %), what is left moves by 0.1 % here,
+    quiet or beside two such processes; 1 % between two runs. The bounds are a sanity check (~12 200
+    when this was written, ~13 000 before the codec's plans); a bad argument is an error naming it
+    (review: 0 cycles divided by zero)."""
     import pytest
 
     from rideblend.bench.loops import lockstep_bytecodes_per_cycle

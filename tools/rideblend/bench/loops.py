@@ -10,6 +10,7 @@ import dataclasses
 import math
 import os
 import random
+import select
 import statistics
 import subprocess
 import sys
@@ -217,16 +218,18 @@ def plant_bench(quick: bool) -> dict:
                               "steps": steps}}
 
 
-def _bytecodes(fn) -> int:
+def _bytecodes(fn, counting: list[bool] | None = None) -> int:
     """Bytecodes the interpreter executes in ``fn()`` (``sys.settrace`` opcode events; the tracer that
-    was set before, a debugger's or coverage's, is set again after)."""
+    was set before, a debugger's or coverage's, is set again after). ``counting``: a one-item list that
+    ``fn`` may set False to leave a part of itself uncounted."""
     count = 0
+    gate = counting if counting is not None else [True]
 
     def tracer(frame, event, arg):
         nonlocal count
         if event == "call":
             frame.f_trace_opcodes = True
-        elif event == "opcode":
+        elif event == "opcode" and gate[0]:
             count += 1
         return tracer
 
@@ -259,9 +262,9 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
     hil --mode lockstep`` hand the loop over (RB_IMU out, the two torque requests back). The mean over
     cycles ``warmup + 1 .. warmup + cycles`` of the run (the first ones pay for first uses; the cost drifts
     with the road and the estimator, so the figure is for these cycles: compare commits at the same
-    arguments); the broker's thread is not counted. The figure that compares two commits where
-    ``lockstep_speedup`` swings with the machine's load: nearly a count (how often a receive finds its
-    frame already there, not having to wait, moves it by a few bytecodes per cycle)."""
+    arguments); the broker's thread is not counted, nor the wait for its frames (each receive is made
+    once its frame is there, as it is whatever the load). The figure that compares two commits where
+    ``lockstep_speedup`` swings with the machine's load."""
     if not (isinstance(cycles, int) and cycles >= 1 and isinstance(warmup, int) and warmup >= 0):
         raise ValueError(f"cycles must be an integer >= 1 and warmup >= 0, got cycles={cycles!r}, warmup={warmup!r}")
     from firmware_py.runner import Runner
@@ -277,7 +280,17 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
             shell = PlantProcess(plant, plant_bus, opts)
             runner = Runner(ctrl_bus, load_calibration(), lockstep=True)
 
+            counting = [True]
+
             def recv(bus):
+                # wait, uncounted, until the broker's thread has forwarded the frame: how often a receive
+                # would find it there already depends on the load, and would move the count (CI: 1 %)
+                counting[0] = False
+                try:
+                    if not (bus._pending or bus._rx):
+                        select.select([bus._sock], [], [], 1.0)
+                finally:
+                    counting[0] = True
                 msg = bus.recv(1.0)
                 if msg is None:
                     raise RuntimeError("lockstep bytecodes: a frame did not come through the broker within 1 s")
@@ -296,7 +309,7 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
                     shell._after_step()
 
             run(warmup)  # first-use costs (codec plans, caches) are no cycle's
-            counted = _bytecodes(lambda: run(cycles))
+            counted = _bytecodes(lambda: run(cycles), counting)
         finally:
             plant_bus.shutdown()
             ctrl_bus.shutdown()
