@@ -493,10 +493,14 @@ def test_injected_bad_frames_are_rejected_counted_and_harmless(system):
     clean_frames = m.frames(clean)
     clean_req_nm = max(v for _, v in torque_requests(clean_frames))
     clean_act_nm = max(v for _, v in torque_actuals(clean_frames))
-    assert clean_req_nm > 1.0 and m.state() == ACTIVE
+    assert clean_req_nm > 1.0
+    rearm_s = _arming_time_s() + 0.2 + SCHED_SLACK_S  # 0.2 s: the injection's own fault first clears
+    # ACTIVE before the first injection, as between kinds below: beside two CPU-bound processes a starved
+    # cycle may degrade it for a moment on its own (CI: overrun + IMU timeout, 0x101, ACTIVE again 0.1 s
+    # later), which is the controller doing right, not a frame this test injected
+    s.wait_active(rearm_s, m.mark())
     start = m.mark()
     base = m.rejects()
-    rearm_s = _arming_time_s() + 0.2 + SCHED_SLACK_S  # 0.2 s: the injection's own fault first clears
 
     n_each = 10
     imu = lambda f, c, **over: inj.good("RB_IMU", _imu_signals(f, **over), c)  # noqa: E731
