@@ -1,6 +1,7 @@
 """Ride-blending controller firmware: a pure step core inside a thin I/O shell.
 
-It builds on the bus contract (``rideblend_dbc``) and nothing else of ours:
+It builds on the bus contract (``rideblend_dbc``) and nothing else of ours but ``rideblend_native``, which
+decides at import whether its hot loop runs compiled (setup.py):
 
 * :mod:`~firmware_py.core` -- ``step(state, inputs, now_ns) -> (state, outputs)``, no I/O;
 * :mod:`~firmware_py.laws` -- the control laws (p, skyhook, filter, preview): F_xf from the IMU;
@@ -14,3 +15,7 @@ It builds on the bus contract (``rideblend_dbc``) and nothing else of ours:
 * :mod:`~firmware_py.frames` -- frames to Inputs, Outputs to frames;
 * :mod:`~firmware_py.runner` -- the shell: the loops on a python-can bus, zero torque on every exit.
 """
+import rideblend_native
+
+# before any submodule: the compiled group runs only if it is true to its sources (else as Python)
+rideblend_native.guard(__name__, __path__)

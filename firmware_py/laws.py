@@ -39,10 +39,13 @@ Pure and allocation-free per step: every buffer is preallocated here, nothing re
 from __future__ import annotations
 
 import math
+from typing import ClassVar, TypeVar
 
 from firmware_py.calibration import Calibration, preview_buffer_len
 from firmware_py.filters import Biquads, slew_toward
 from rideblend_dbc.enums import ControlLaw
+
+_S = TypeVar("_S")
 
 #: A law output beyond this (N) is not a number a law can mean: the law state is reset.
 _FORCE_SANE_N = 1e9
@@ -86,9 +89,9 @@ class RoadScale:
 class PLaw:
     """``p``: F_xf = -Kp zb_ddot with the scheduled Kp (no road scale: the schedule is the adaptation)."""
 
-    code = ControlLaw.P
+    code: ClassVar[ControlLaw] = ControlLaw.P
     #: the law reads RB_IMU_PitchRate (the monitor then judges it with zb_ddot: an SNA is no usable sample)
-    reads_pitch_rate = False
+    reads_pitch_rate: ClassVar[bool] = False
     __slots__ = ("zb",)
 
     def __init__(self, cal: Calibration) -> None:
@@ -110,6 +113,13 @@ class PLaw:
         return 1.0
 
 
+def _section(section: _S | None, name: str) -> _S:
+    """The calibration's ``[law.<name>]`` table, which the load requires for the law it names."""
+    if section is None:
+        raise ValueError(f"law {name!r}: the calibration has no [law.{name}] table")
+    return section
+
+
 class _ScaledLaw:
     """What the laws after ``p`` share: an unscaled output ``u`` (N) held between samples, scaled by
     the road adaptation; the P gain the estimator assumes is ``estimator_kp_kg`` times that scale.
@@ -121,6 +131,9 @@ class _ScaledLaw:
         self.u = 0.0
         self.estimator_kp = cal.law.estimator_kp_kg
         self.rejected = 0
+
+    def reset(self) -> None:
+        raise NotImplementedError  # each law forgets its own memory
 
     def force_n(self, kp: float, scale: float) -> float:
         return scale * self.u
@@ -142,13 +155,13 @@ class _ScaledLaw:
 class SkyhookLaw(_ScaledLaw):
     """``skyhook``: F_xf = -c zb_dot, zb_dot a leaky integrator of zb_ddot (see the module docstring)."""
 
-    code = ControlLaw.SKYHOOK
-    reads_pitch_rate = False
+    code: ClassVar[ControlLaw] = ControlLaw.SKYHOOK
+    reads_pitch_rate: ClassVar[bool] = False
     __slots__ = ("c", "decay", "gain", "v")
 
     def __init__(self, cal: Calibration) -> None:
         super().__init__(cal)
-        sk = cal.law.skyhook
+        sk = _section(cal.law.skyhook, "skyhook")
         self.c = sk.damping_n_s_per_m
         self.decay = math.exp(-cal.control.period_s / sk.tau_s)
         self.gain = sk.tau_s * (1.0 - self.decay)
@@ -167,13 +180,13 @@ class SkyhookLaw(_ScaledLaw):
 class FilterLaw(_ScaledLaw):
     """``filter``: F_xf = -(H(z) zb_ddot + G(z) q)."""
 
-    code = ControlLaw.FILTER
-    reads_pitch_rate = True
+    code: ClassVar[ControlLaw] = ControlLaw.FILTER
+    reads_pitch_rate: ClassVar[bool] = True
     __slots__ = ("h", "g")
 
     def __init__(self, cal: Calibration) -> None:
         super().__init__(cal)
-        f = cal.law.filter
+        f = _section(cal.law.filter, "filter")
         self.h = Biquads(f.h_sos)
         self.g = Biquads(f.g_sos)
 
@@ -197,13 +210,13 @@ class FilterLaw(_ScaledLaw):
 class PreviewLaw(FilterLaw):
     """``preview``: ``filter`` plus Hp zb_ddot[n - nb] + Gp q[n - nb] (see the module docstring)."""
 
-    code = ControlLaw.PREVIEW
+    code: ClassVar[ControlLaw] = ControlLaw.PREVIEW
     __slots__ = ("hp", "gp", "ring_zb", "ring_q", "n", "idx", "wheelbase_m", "offset_s", "speed_min_mps",
                  "rate_hz")
 
     def __init__(self, cal: Calibration) -> None:
         super().__init__(cal)
-        pv = cal.law.preview
+        pv = _section(cal.law.preview, "preview")
         self.hp = Biquads(pv.hp_sos)
         self.gp = Biquads(pv.gp_sos)
         self.n = preview_buffer_len(pv, cal.control.period_s)
@@ -258,7 +271,8 @@ class PreviewLaw(FilterLaw):
 
 
 #: The laws by the name the calibration and ``--law`` use (in RB_Status_Law order).
-LAWS = {"p": PLaw, "skyhook": SkyhookLaw, "filter": FilterLaw, "preview": PreviewLaw}
+LAWS: dict[str, type[PLaw] | type[SkyhookLaw] | type[FilterLaw] | type[PreviewLaw]] = {
+    "p": PLaw, "skyhook": SkyhookLaw, "filter": FilterLaw, "preview": PreviewLaw}
 
 
 def make_law(cal: Calibration):

@@ -204,7 +204,7 @@ class Body:
     def step(self, tgt_f_n: float, start_f_n: float, tgt_r_n: float, start_r_n: float) -> None:
         """Advance one period with the axle forces (N); updates the IMU sample at the new boundary."""
         cz = cp = 0j
-        q = []
+        q: list[complex] = []
         append = q.append
         # per mode: (lam, g_tgt_f, g_start_f, g_tgt_r, g_start_r, c_imu_z, c_imu_p) and its state
         for (lam, g0, g1, g2, g3, czi, cpi), qi in zip(self._mode_rows, self._q):

@@ -200,7 +200,7 @@ class Inverter:
             revealed = self._steps_back(c, now_ns, wrong_sequence)
         if revealed:
             self._conflict(now_ns)
-        if prev is not None:
+        if prev is not None and last is not None:  # (set together: a previous frame was tracked)
             recent.append((prev, last))
             if len(recent) > HISTORY:
                 del recent[0]

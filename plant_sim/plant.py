@@ -30,8 +30,9 @@ class Plant:
     """
 
     def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, *, speed_mps: float | None = None,
-                 seed: int | None = 0, record: bool | str = False, x0_m: float | None = None) -> None:
-        if not (record is False or record is True or record == "body"):  # identity: 1 or np.True_ is no bool here
+                 seed: int | None = 0, record: object = False, x0_m: float | None = None) -> None:
+        # identity: 1 or np.True_ is no bool here; a str before ==: np.True_ == "body" is no bool either
+        if not (record is False or record is True or (isinstance(record, str) and record == "body")):
             raise ValueError(f"record must be False, True or 'body', got {record!r}")
         self.cfg = cfg
         self.body = Body(cfg, road, speed_mps, seed, x0_m, keep_road=bool(record))
@@ -155,7 +156,7 @@ def _body_truth(cfg: PlantConfig, body: Body, n: int, u: np.ndarray | None) -> d
         f_last = np.stack([u[:, 0] + (u[:, 1] - u[:, 0]) * a, u[:, 2] + (u[:, 3] - u[:, 2]) * a], axis=1)
         acc = acc + re_product(drv.c_acc, q) + f_last @ body.cm.acc_F
         pitch_rate = pitch_rate + re_product(drv.c_pr, q)
-        if tyre is not None:
+        if tyre is not None and drv.c_tyre is not None:  # (the road has a tyre part only with c_tyre)
             tyre = tyre + re_product(drv.c_tyre, q)
     out = {"t_s": np.arange(1, n + 1) * cfg.sim.period_s, "zb_ddot_mps2": acc, "pitch_rate_radps": pitch_rate,
            "road_front_m": road["road_front_m"], "road_rear_m": road["road_rear_m"]}

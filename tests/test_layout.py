@@ -4,7 +4,9 @@ On a car the controller and the inverters share only the bus contract (the DBC, 
 the hardware), so the firmware and the plant simulator import the contract package and nothing of
 each other; the analysis stands on both; only the CLI may use everything. The embedded bus is a
 python-can plugin that imports nothing of ours (the firmware and the plant reach it only through
-python-can's entry point). Checked twice: every import statement in the source (including those
+python-can's entry point). ``rideblend_native`` (which of the loop's modules run compiled, and the guard
+that keeps them true to their sources) imports nothing of ours, and the firmware and the plant call it
+at their import. Checked twice: every import statement in the source (including those
 inside functions and under TYPE_CHECKING), and what a fresh interpreter has loaded after importing
 every module of a package.
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import importlib.util
 import json
 import pkgutil
 import subprocess
@@ -20,15 +23,20 @@ from pathlib import Path
 
 import pytest
 
-OURS = ("rideblend_dbc", "rideblend_vbus", "firmware_py", "plant_sim", "rideblend_analysis", "rideblend")
+from rideblend_native import module_source
+
+OURS = ("rideblend_dbc", "rideblend_vbus", "rideblend_native", "firmware_py", "plant_sim", "rideblend_analysis",
+        "rideblend")
 
 #: package -> the packages of ours it may import (itself included)
 ALLOWED = {
     "rideblend_dbc": {"rideblend_dbc"},
     "rideblend_vbus": {"rideblend_vbus"},
-    "firmware_py": {"firmware_py", "rideblend_dbc"},
-    "plant_sim": {"plant_sim", "rideblend_dbc"},
-    "rideblend_analysis": {"rideblend_analysis", "firmware_py", "plant_sim", "rideblend_dbc"},
+    # which of the loop's modules run compiled (the build's guard): imports nothing of ours
+    "rideblend_native": {"rideblend_native"},
+    "firmware_py": {"firmware_py", "rideblend_dbc", "rideblend_native"},
+    "plant_sim": {"plant_sim", "rideblend_dbc", "rideblend_native"},
+    "rideblend_analysis": {"rideblend_analysis", "firmware_py", "plant_sim", "rideblend_dbc", "rideblend_native"},
     "rideblend": set(OURS),
 }
 
@@ -76,7 +84,8 @@ print(json.dumps(sorted({k.split(".")[0] for k in sys.modules})))
 """
 
 
-@pytest.mark.parametrize("package", ["rideblend_dbc", "rideblend_vbus", "firmware_py", "plant_sim", "rideblend_analysis"])
+@pytest.mark.parametrize("package", ["rideblend_dbc", "rideblend_vbus", "rideblend_native", "firmware_py", "plant_sim",
+                                     "rideblend_analysis"])
 def test_importing_every_module_loads_nothing_it_may_not(package, tmp_path):
     # run outside the source tree so that only installed packages can be found
     out = subprocess.run([sys.executable, "-c", _PROBE, package], capture_output=True, text=True, timeout=120,
@@ -91,7 +100,12 @@ def test_every_module_says_what_it_is():
     for package in ALLOWED:
         pkg = importlib.import_module(package)
         for m in [pkg.__name__, *(i.name for i in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."))]:
-            doc = importlib.import_module(m).__doc__
+            if m.endswith("__mypyc"):
+                continue  # a compiled group's shared library (setup.py): a build product with no source
+            origin = Path(importlib.util.find_spec(m).origin)
+            # from the source: a module compiled by mypyc keeps no docstring of its own
+            source = origin if origin.suffix == ".py" else module_source(Path(pkg.__path__[0]).parent, m)
+            doc = ast.get_docstring(ast.parse(source.read_text()))
             if not doc or not doc.strip():
                 missing.append(m)
     assert not missing, f"modules without a docstring: {missing}"

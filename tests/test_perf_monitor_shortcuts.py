@@ -18,29 +18,28 @@ from firmware_py import core
 from firmware_py.core import N_INVERTERS
 from firmware_py.safety.monitor import Monitor
 from rideblend_dbc.enums import InverterState
+from rideblend_native import slot_names
 from test_firmware_support import default_cal
 
 CAL = default_cal()
 PERIOD_NS = int(round(CAL.control.period_ms * 1e6))
 
 
-class FullMonitor(Monitor):
-    """The monitor with the shortcut off: every cycle runs the whole inverter loop."""
-
-    def _inverters(self, inp, now_ns):
-        # a span that holds no time, whichever bound a shortcut compares with
-        self._inv_from_ns, self._inv_until_ns = 1 << 126, -(1 << 126)
-        return super()._inverters(inp, now_ns)
+def shortcut_off(monitor: Monitor) -> None:
+    """Take the monitor's shortcut away for its next cycle, which then runs the whole inverter loop: a span
+    of the last verdict that holds no time, whichever bound the shortcut compares with (set from outside
+    before each step, not by a subclass: the compiled core calls the compiled monitor's method directly)."""
+    monitor._inv_from_ns, monitor._inv_until_ns = 1 << 126, -(1 << 126)
 
 
 def _outputs(state: core.State) -> tuple:
     out = state.outputs
     mon = state.monitor
     d = mon.diag
-    return (tuple(getattr(out, k) for k in core.Outputs.__slots__),
+    return (tuple(getattr(out, k) for k in slot_names(core.Outputs)),
             mon.state, mon.faults, mon.permitted, mon.imu_good, mon.drop_torque, mon.latch_reason,
             mon.avail_nm, tuple(mon.inv_state), tuple(mon.mismatch_active),
-            tuple(getattr(d, k) for k in d.__slots__))
+            tuple(getattr(d, k) for k in slot_names(type(d))))
 
 
 # time steps: mostly one period; none (a burst), a little, gaps past the timeouts, a step back
@@ -64,7 +63,6 @@ cycle = st.tuples(dts, st.sampled_from([True] * 9 + [False]), st.floats(-3.0, 3.
 def test_monitor_shortcut_gives_what_the_whole_loop_gives(cycles, every_status):
     fast = core.make_state(CAL)
     full = core.make_state(CAL)
-    full.monitor = FullMonitor(CAL)
     inp = core.Inputs()
     now = 0
     imu_ctr = speed_ctr = 0
@@ -96,6 +94,7 @@ def test_monitor_shortcut_gives_what_the_whole_loop_gives(cycles, every_status):
                                            "nan": math.nan}[actual]
         inp.rej_foreign = foreign
         core.step(fast, inp, now)
+        shortcut_off(full.monitor)
         core.step(full, inp, now)
         a, b = _outputs(fast), _outputs(full)
         assert repr(a) == repr(b), f"cycle {n}: {a} != {b}"  # repr: NaN equal to NaN, -0.0 apart from 0.0

@@ -62,7 +62,8 @@ class TorqueHistory:
         return r
 
     def _range_nm(self, t_from_ns: int, t_to_ns: int) -> tuple[float, float]:
-        lo = hi = None
+        lo = hi = 0.0
+        found = False  # a request in the window yet
         t_ns, tq = self.t_ns, self.torque_nm
         i = self.head
         for _ in range(self.count):
@@ -71,8 +72,9 @@ class TorqueHistory:
             if t > t_to_ns:
                 continue
             x = tq[i]
-            if lo is None:
+            if not found:
                 lo = hi = x
+                found = True
             elif x < lo:
                 lo = x
             elif x > hi:
@@ -82,7 +84,7 @@ class TorqueHistory:
         else:
             if self.count < HISTORY_SLOTS:
                 # the history begins inside the window: before the first request the torque was 0
-                if lo is None:
+                if not found:
                     lo = hi = 0.0
                 elif 0.0 < lo:
                     lo = 0.0

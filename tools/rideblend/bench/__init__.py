@@ -51,7 +51,18 @@ def run_sections(names: list[str], quick: bool, progress: Progress | None = None
         func = getattr(importlib.import_module(module_name), func_name)
         result.update(func(quick))
     prog.done()
+    result["native"] = native_status()
     return result
+
+
+def native_status() -> dict[str, str]:
+    """Whether the loop's modules ran compiled, per package: ``"compiled"`` or ``"pure: <why>"``
+    (``rideblend_native``): a figure means little without it, the compiled loop being about 2x faster."""
+    import firmware_py  # noqa: F401  (their import decides it)
+    import plant_sim  # noqa: F401
+    import rideblend_native
+
+    return {pkg: "compiled" if s["compiled"] else f"pure: {s['reason']}" for pkg, s in rideblend_native.status().items()}
 
 
 def _run(args: argparse.Namespace) -> int:

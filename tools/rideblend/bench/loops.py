@@ -7,6 +7,7 @@ round-trip benchmark is :mod:`rideblend.bench.bus`. Percentiles follow the one r
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import random
@@ -218,6 +219,27 @@ def plant_bench(quick: bool) -> dict:
                               "steps": steps}}
 
 
+def _loop_compiled() -> bool:
+    """True if any of the loop's modules runs compiled here (``rideblend_native``): they execute no bytecodes."""
+    import rideblend_native
+
+    return any(s["compiled"] for s in rideblend_native.status().values())
+
+
+def _count_in_pure_python(name: str, **kwargs) -> float:
+    """The bytecode figure ``name(**kwargs)`` of this module, counted in a child interpreter whose loop runs
+    as Python (``RIDEBLEND_PURE=1``): compiled code executes no bytecodes, so a count here would be of the
+    shells alone. The figure stays the one that compares commits, compiled or not."""
+    code = (f"import json, sys; from rideblend.bench.loops import {name}; "
+            f"print(json.dumps({name}(**json.loads(sys.argv[1]))))")
+    env = {**os.environ, "RIDEBLEND_PURE": "1"}
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True,
+                          env=env, timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{name} in pure Python failed: {(proc.stderr.strip().splitlines() or ['?'])[-1]}")
+    return float(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
 def _bytecodes(fn, counting: list[bool] | None = None) -> int:
     """Bytecodes the interpreter executes in ``fn()`` (``sys.settrace`` opcode events; the tracer that
     was set before, a debugger's or coverage's, is set again after). ``counting``: a one-item list that
@@ -247,7 +269,10 @@ def sil_bytecodes_per_cycle(seconds: float = 1.0) -> float:
     ``2 * seconds`` minus one of ``seconds``, so the set-up (calibration, plant, road) cancels. The load of
     the machine changes nothing in it: on a shared machine, where ``sil_speedup`` swings by 2x from run to
     run, it is the figure that compares two commits (a bytecode is no fixed time: a call or an allocation
-    costs more than a stack shuffle, so it tracks the speed, it is not the speed)."""
+    costs more than a stack shuffle, so it tracks the speed, it is not the speed). Counted on the loop as
+    Python, in a child interpreter if it runs compiled here (:func:`_count_in_pure_python`)."""
+    if _loop_compiled():
+        return _count_in_pure_python("sil_bytecodes_per_cycle", seconds=seconds)
     period_s = load_calibration().control.period_s
     run_sil(seconds=seconds, record=False)  # first-use caches (codec, calibration) are no cycle's cost
     short = _bytecodes(lambda: run_sil(seconds=seconds, record=False))
@@ -264,9 +289,12 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
     with the road and the estimator, so the figure is for these cycles: compare commits at the same
     arguments); the broker's thread is not counted, nor the wait for its frames (each receive is made
     once its frame is there, as it is whatever the load). The figure that compares two commits where
-    ``lockstep_speedup`` swings with the machine's load."""
+    ``lockstep_speedup`` swings with the machine's load. Counted on the loop as Python, in a child
+    interpreter if it runs compiled here (:func:`_count_in_pure_python`)."""
     if not (isinstance(cycles, int) and cycles >= 1 and isinstance(warmup, int) and warmup >= 0):
         raise ValueError(f"cycles must be an integer >= 1 and warmup >= 0, got cycles={cycles!r}, warmup={warmup!r}")
+    if _loop_compiled():
+        return _count_in_pure_python("lockstep_bytecodes_per_cycle", cycles=cycles, warmup=warmup)
     from firmware_py.runner import Runner
     from plant_sim.process import PlantOptions, PlantProcess, make_plant
     from rideblend_vbus import RideblendBus, start_broker

@@ -1,0 +1,191 @@
+"""The loop's modules compiled by mypyc (``rideblend_native``, setup.py): the same figures as pure Python to
+the bit, and the guard that runs a group as Python when its sources changed since the build.
+
+The compiled and the pure runs are each a fresh interpreter (``RIDEBLEND_PURE=1`` for the pure one), so
+neither sees the other's modules. Bit-identical, not close: the C does the same IEEE double operations in
+the same order (``-ffp-contract=off``), so any difference is a change of meaning (mypyc enforcing an
+annotation, a class attribute read as a descriptor), which is what this test is here to catch.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+import firmware_py  # noqa: F401  (the guard runs at import)
+import plant_sim  # noqa: F401
+import rideblend_native
+from rideblend_native import GROUPS, MANIFEST_SUFFIX, PURE_ENV, source_digest
+
+STATUS = rideblend_native.status()
+COMPILED = bool(STATUS) and all(s["compiled"] for s in STATUS.values())
+needs_build = pytest.mark.skipif(not COMPILED, reason=f"the loop's modules run as Python here: {STATUS}")
+
+#: Closed loops over every law, both plant models and the gain modes (SIL: firmware core + plant).
+SIL_SCRIPT = r"""
+import hashlib, json
+import numpy as np
+import firmware_py.core, plant_sim.plant
+from rideblend_analysis.sil import run_sil
+
+out = {"files": [firmware_py.core.__file__, plant_sim.plant.__file__]}
+for law, model, gain_mode, k, speed in [("p", "rigid", "fixed", 3.0, 30.0), ("p", "unsprung", "table", 5.0, 20.0),
+                                        ("p", "rigid", "budget", 6.0, 30.0), ("skyhook", "rigid", "fixed", 4.0, 25.0),
+                                        ("filter", "unsprung", "fixed", 3.0, 30.0), ("preview", "rigid", "fixed", 5.0, 15.0)]:
+    r = run_sil(road_k=k, speed_mps=speed, seconds=3.0, seed=3, law=law, model=model, gain_mode=gain_mode,
+                kp=300.0 if gain_mode == "fixed" else None)
+    h = hashlib.sha256()
+    for a in (r.zb_ddot_mps2, r.torque_front_nm, r.k_hat, r.kp):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    out[f"{law}/{model}/{gain_mode}"] = [h.hexdigest(), sorted(int(s) for s in r.states)]
+print(json.dumps(out))
+"""
+
+#: The core stepped through bad inputs: lost, late, NaN, infinite, out-of-range and repeated samples,
+#: E2E failures, inverter states and availabilities, overruns; every output of every cycle.
+FAULT_SCRIPT = r"""
+import hashlib, json, math, random
+from firmware_py import core
+from firmware_py.calibration import load_calibration
+from rideblend_native import slot_names
+
+rng = random.Random(11)
+h = hashlib.sha256()
+for law in ("p", "skyhook", "filter", "preview"):
+    cal = load_calibration().with_overrides(law=law)
+    state, inp = core.make_state(cal), core.Inputs()
+    counter, now = 0, 0
+    for n in range(4000):
+        now += 2_000_000 if rng.random() > 0.02 else rng.choice([1_000_000, 9_000_000, 60_000_000])
+        inp.clear()
+        inp.imu_new = rng.random() > 0.04
+        counter = (counter + (1 if rng.random() > 0.03 else rng.choice([0, 2, 5]))) % 16
+        inp.imu_counter = counter
+        inp.imu_e2e_ok = rng.random() > 0.02
+        inp.imu_status = 0 if rng.random() > 0.01 else rng.choice([1, 2])
+        x = rng.gauss(0.0, 1.5)
+        inp.imu_zb_ddot_mps2 = x if rng.random() > 0.01 else rng.choice([math.nan, math.inf, -math.inf, 1e9])
+        inp.imu_pitch_rate_radps = rng.gauss(0.0, 0.2) if rng.random() > 0.01 else math.nan
+        inp.imu_age_ns = rng.choice([0, 0, 0, 3_000_000, 50_000_000])
+        if n % 10 == 0:
+            inp.speed_new = True
+            inp.speed_counter = (n // 10) % 16
+            inp.speed_mps = 30.0 if rng.random() > 0.02 else rng.choice([0.5, math.nan, 90.0])
+        if n % 5 == 0:
+            for j in range(4):
+                inp.inv_new[j] = rng.random() > 0.02
+                inp.inv_counter[j] = (n // 5) % 16
+                inp.inv_e2e_ok[j] = rng.random() > 0.01
+                inp.inv_state[j] = 2 if rng.random() > 0.03 else rng.choice([0, 1, 3, 4])
+                inp.inv_tq_avail_nm[j] = 1500.0 if rng.random() > 0.05 else rng.choice([0.0, 650.0, math.nan])
+                inp.inv_tq_actual_nm[j] = rng.gauss(0.0, 100.0)
+        inp.overrun = rng.random() < 0.01
+        inp.rej_stale = 1 if rng.random() < 0.01 else 0
+        inp.withheld_front = rng.random() < 0.005
+        state, out = core.step(state, inp, now)
+        h.update(repr([getattr(out, s) for s in slot_names(core.Outputs)]).encode())
+print(json.dumps({"faults": h.hexdigest()}))
+"""
+
+
+def _run(script: str, pure: bool) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
+    if pure:
+        env[PURE_ENV] = "1"
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@needs_build
+def test_compiled_sil_is_bit_identical_to_pure_python():
+    compiled, pure = _run(SIL_SCRIPT, pure=False), _run(SIL_SCRIPT, pure=True)
+    assert all(f.endswith(".so") for f in compiled.pop("files")), "the compiled run imported Python sources"
+    assert all(f.endswith(".py") for f in pure.pop("files")), f"{PURE_ENV}=1 still imported the extensions"
+    assert compiled == pure
+    # the loops did act: a law that saw only zeros would match trivially
+    assert all(states != [0] for _, states in compiled.values())
+
+
+@needs_build
+def test_compiled_core_is_bit_identical_to_pure_python_through_bad_inputs():
+    assert _run(FAULT_SCRIPT, pure=False) == _run(FAULT_SCRIPT, pure=True)
+
+
+def test_pure_env_runs_every_group_as_python():
+    code = "import firmware_py.core, plant_sim.plant, rideblend_native, json; " \
+           "print(json.dumps([firmware_py.core.__file__, plant_sim.plant.__file__, rideblend_native.status()]))"
+    files_core, files_plant, status = _run(code, pure=True)
+    assert files_core.endswith("core.py") and files_plant.endswith("plant.py")
+    assert {s["reason"] for s in status.values()} == {f"{PURE_ENV}=1"}
+
+
+def _copy_package(tmp_path: Path, package: str) -> Path:
+    """The installed package (sources, extensions, manifest) copied under tmp_path, which then holds it
+    as a top-level package: the guard there decides as it would in the tree."""
+    src = Path(sys.modules[package].__path__[0])
+    shutil.copytree(src, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
+    return tmp_path / package
+
+
+def _import_status(tmp_path: Path, package: str, module: str) -> tuple[str, dict, str]:
+    code = textwrap.dedent(f"""
+        import sys, json, warnings
+        sys.path.insert(0, {str(tmp_path)!r})
+        warnings.simplefilter("always")
+        import {module}, rideblend_native
+        print(json.dumps([{module}.__file__, rideblend_native.status()["{package}"]]))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    f, status = json.loads(proc.stdout.strip().splitlines()[-1])
+    return f, status, proc.stderr
+
+
+@needs_build
+def test_an_edited_source_runs_its_whole_group_as_python_with_a_warning(tmp_path):
+    pkg = _copy_package(tmp_path, "plant_sim")
+    f, status, _ = _import_status(tmp_path, "plant_sim", "plant_sim.plant")
+    assert f.startswith(str(pkg)) and f.endswith(".so") and status["compiled"], "the unedited copy runs compiled"
+    inverter = pkg / "inverter.py"
+    inverter.write_text(inverter.read_text() + "\n# an edit\n")
+    f, status, err = _import_status(tmp_path, "plant_sim", "plant_sim.plant")
+    # plant.py itself is unchanged, but it calls the edited inverter's compiled code directly: the group goes
+    assert f == str(pkg / "plant.py")
+    assert not status["compiled"] and status["reason"] == "plant_sim/inverter.py changed since it was compiled"
+    assert "RuntimeWarning" in err and "plant_sim/inverter.py changed since it was compiled" in err
+
+
+@needs_build
+@pytest.mark.parametrize("damage", ["no manifest", "bad manifest", "no library", "no module extension"])
+def test_a_damaged_build_runs_as_python(tmp_path, damage):
+    pkg = _copy_package(tmp_path, "plant_sim")
+    manifest = pkg / f"_native{MANIFEST_SUFFIX}"
+    if damage == "no manifest":
+        manifest.unlink()
+    elif damage == "bad manifest":
+        manifest.write_text("{not json")
+    elif damage == "no library":
+        next(pkg.glob("_native__mypyc*.so")).unlink()
+    else:
+        next(pkg.glob("body*.so")).unlink()
+    f, status, _ = _import_status(tmp_path, "plant_sim", "plant_sim.plant")
+    assert f == str(pkg / "plant.py") and not status["compiled"], status
+
+
+@needs_build
+def test_the_manifests_name_exactly_the_groups_modules_and_their_sources():
+    for group, modules in GROUPS.items():
+        package = group.split(".")[0]
+        root = Path(sys.modules[package].__path__[0])
+        recorded = json.loads((root / f"_native{MANIFEST_SUFFIX}").read_text())
+        assert recorded["group"] == group and sorted(recorded["sources"]) == sorted(modules)
+        for module, digest in recorded["sources"].items():
+            assert digest == source_digest(rideblend_native.module_source(root.parent, module))
