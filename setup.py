@@ -11,6 +11,7 @@ import importlib.util
 import json
 import os
 import sys
+import tomllib
 from pathlib import Path
 
 from setuptools import setup
@@ -30,8 +31,26 @@ def _native():
 native = _native()
 
 
+#: top package -> its directory in the tree (pyproject.toml's package-dir: rideblend_dbc is dbc/)
+PACKAGE_DIRS: dict[str, str] = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+
+
+def _package_dir(group: str) -> Path:
+    return ROOT / PACKAGE_DIRS[group.split(".")[0]]
+
+
 def _files(group: str) -> list[str]:
-    return [native.module_source(Path("."), m).as_posix() for m in native.GROUPS[group]]
+    """The group's sources as mypy must see them: under a directory named as their package. A package
+    whose directory has another name (dbc/ for rideblend_dbc) is seen through a link build/native_src/<name>."""
+    package = group.split(".")[0]
+    directory = Path(PACKAGE_DIRS[package])
+    if directory.name != package:
+        link = Path("build", "native_src", package)
+        link.parent.mkdir(parents=True, exist_ok=True)
+        if not link.is_symlink():
+            link.symlink_to(ROOT / directory, target_is_directory=True)
+        directory = link
+    return [native.module_source(directory, m).as_posix() for m in native.GROUPS[group]]
 
 
 class BuildExt(build_ext):
@@ -48,7 +67,7 @@ class BuildExt(build_ext):
         for group, modules in native.GROUPS.items():
             lib = Path(self.get_ext_fullpath(f"{group}__mypyc"))
             manifest = lib.parent / f"{group.rsplit('.', 1)[1]}{native.MANIFEST_SUFFIX}"
-            sources = {m: native.source_digest(ROOT / native.module_source(Path("."), m)) for m in modules}
+            sources = {m: native.source_digest(native.module_source(_package_dir(group), m)) for m in modules}
             manifest.write_text(json.dumps({"group": group, "sources": sources}, indent=1, sort_keys=True) + "\n")
 
     def get_outputs(self) -> list[str]:
@@ -69,7 +88,9 @@ def ext_modules() -> list:
         print("warning: rideblend: mypyc is not installed: the loop's modules stay pure Python", file=sys.stderr)
         return []
     groups = [(_files(g), g) for g in native.GROUPS]
-    exts = mypycify(["--ignore-missing-imports", "--follow-imports=silent", *(f for files, _ in groups for f in files)],
+    # --no-site-packages: the types of our sources alone, whatever else is installed, so every build compiles alike
+    exts = mypycify(["--ignore-missing-imports", "--follow-imports=silent", "--no-site-packages",
+                     "--cache-dir", "build/mypyc_cache", *(f for files, _ in groups for f in files)],
                     separate=groups, opt_level="3")
     for ext in exts:
         # no fused multiply-add: the C must round as the Python does, for bit-identical figures

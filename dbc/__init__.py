@@ -2,7 +2,8 @@
 
 On a car the controller and the inverters share only this: the frames, their protection and the
 hardware they drive. So the firmware (``firmware_py``) and the plant simulator (``plant_sim``) both
-build on this package and on nothing of each other; it imports nothing of ours.
+build on this package and on nothing of each other; it imports nothing of ours but ``rideblend_native``,
+which decides at import whether its codec runs compiled (setup.py).
 
 * ``rideblend.dbc`` -- every frame, signal, range, cycle time, sender and value table;
 * :mod:`rideblend_dbc.codec` -- pack/parse by signal name, E2E counter and CRC filled in one place,
@@ -15,6 +16,11 @@ build on this package and on nothing of each other; it imports nothing of ours.
 * :mod:`rideblend_dbc.config` -- the one reader and error format of every data file.
 """
 from pathlib import Path
+
+import rideblend_native
+
+# before any submodule: the compiled group runs only if it is true to its sources (else as Python)
+rideblend_native.guard(__name__, __path__)
 
 #: Path of the DBC file that defines every frame on the bus.
 DBC_PATH = Path(__file__).with_name("rideblend.dbc")

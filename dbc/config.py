@@ -219,7 +219,7 @@ def text(*, why: str = "") -> dict:
     return {"check": Check("text", why=why)}
 
 
-def check(meta: dict, key: str, value: Any, *, error: type[ConfigError] = ConfigError,
+def check(meta: Mapping[str, Any], key: str, value: Any, *, error: type[ConfigError] = ConfigError,
           file: str | Path | None = None, values: Mapping[str, Any] | None = None) -> Any:
     """Check one value that is not a dataclass field (e.g. a row of a table) by ``number()`` etc. metadata."""
     return meta["check"].apply(key, value, values or {}, error, file)

@@ -32,7 +32,7 @@ class GainSchedule:
     def __init__(self, cal: Calibration) -> None:
         g = cal.gain
         self.mode = g.mode
-        self.mode_code = GainMode[g.mode.upper()]
+        self.mode_code = GainMode[g.mode.upper()].value  # the RB_Status_GainMode code (an int, compiled or not)
         self.kp_initial = g.kp_initial
         self.kp = g.kp_initial
         self.target = g.kp_initial

@@ -175,7 +175,9 @@ class Inverter:
             self.prev_counter = self.prev2_counter = self.prev_values = None  # a new sender may start afresh
             recent.clear()
         c = d.counter
-        values = tuple(d.signals.values())
+        if c is None:  # a frame without an alive counter cannot be put in sequence (not one in our DBC)
+            return self._reject("counter", now_ns)
+        values: tuple[float | int | None, ...] = tuple(d.signals.values())
         for v in values:
             if v != v:  # an SNA value (nan != nan): the tuple holds None for it
                 values = tuple(None if x != x else x for x in values)

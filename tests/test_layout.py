@@ -30,8 +30,8 @@ OURS = ("rideblend_dbc", "rideblend_vbus", "rideblend_native", "firmware_py", "p
 
 #: package -> the packages of ours it may import (itself included)
 ALLOWED = {
-    "rideblend_dbc": {"rideblend_dbc"},
-    "rideblend_vbus": {"rideblend_vbus"},
+    "rideblend_dbc": {"rideblend_dbc", "rideblend_native"},
+    "rideblend_vbus": {"rideblend_vbus", "rideblend_native"},
     # which of the loop's modules run compiled (the build's guard): imports nothing of ours
     "rideblend_native": {"rideblend_native"},
     "firmware_py": {"firmware_py", "rideblend_dbc", "rideblend_native"},
@@ -104,7 +104,7 @@ def test_every_module_says_what_it_is():
                 continue  # a compiled group's shared library (setup.py): a build product with no source
             origin = Path(importlib.util.find_spec(m).origin)
             # from the source: a module compiled by mypyc keeps no docstring of its own
-            source = origin if origin.suffix == ".py" else module_source(Path(pkg.__path__[0]).parent, m)
+            source = origin if origin.suffix == ".py" else module_source(Path(pkg.__path__[0]), m)
             doc = ast.get_docstring(ast.parse(source.read_text()))
             if not doc or not doc.strip():
                 missing.append(m)

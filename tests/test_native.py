@@ -188,4 +188,13 @@ def test_the_manifests_name_exactly_the_groups_modules_and_their_sources():
         recorded = json.loads((root / f"_native{MANIFEST_SUFFIX}").read_text())
         assert recorded["group"] == group and sorted(recorded["sources"]) == sorted(modules)
         for module, digest in recorded["sources"].items():
-            assert digest == source_digest(rideblend_native.module_source(root.parent, module))
+            assert digest == source_digest(rideblend_native.module_source(root, module))
+
+
+def test_bench_reports_what_the_loop_ran_on():
+    from rideblend.bench import native_status
+
+    got = native_status()
+    assert set(got) >= {"firmware_py", "plant_sim"}
+    for package, s in rideblend_native.status().items():
+        assert got[package] == ("compiled" if s["compiled"] else f"pure: {s['reason']}")

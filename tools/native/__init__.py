@@ -37,6 +37,8 @@ GROUPS: dict[str, tuple[str, ...]] = {
         "firmware_py.laws", "firmware_py.lookup", "firmware_py.safety.limiter", "firmware_py.safety.monitor",
         "firmware_py.safety.rx", "firmware_py.safety.torque_check", "firmware_py.safety.transmit"),
     "plant_sim._native": ("plant_sim.body", "plant_sim.inverter", "plant_sim.plant"),
+    "rideblend_dbc._native": ("rideblend_dbc.codec", "rideblend_dbc.e2e"),
+    "rideblend_vbus._native": ("rideblend_vbus.framing",),
 }
 #: The environment variable that runs (and builds) everything as Python.
 PURE_ENV = "RIDEBLEND_PURE"
@@ -51,9 +53,10 @@ def source_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def module_source(root: Path, module: str) -> Path:
-    """The ``.py`` file of ``module`` (dotted) under the directory ``root`` that holds its top package."""
-    return root.joinpath(*module.split(".")).with_suffix(".py")
+def module_source(package_dir: Path, module: str) -> Path:
+    """The ``.py`` file of ``module`` (dotted) whose top package is the directory ``package_dir`` (which
+    need not bear the package's name: ``rideblend_dbc`` is ``dbc/``)."""
+    return Path(package_dir).joinpath(*module.split(".")[1:]).with_suffix(".py")
 
 
 class _SourceFirst(importlib.abc.MetaPathFinder):
@@ -82,12 +85,11 @@ def _group_state(package_dir: Path, group: str) -> tuple[bool, str]:
         recorded = json.loads(manifest.read_text())["sources"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         return False, f"{manifest.name} unreadable ({exc})"
-    root = package_dir.parent
     for module in GROUPS[group]:
-        src = module_source(root, module)
+        src = module_source(package_dir, module)
         want = recorded.get(module)
         if want is None or not src.is_file() or source_digest(src) != want:
-            return False, f"{src.relative_to(root)} changed since it was compiled"
+            return False, f"{package_dir.name}/{src.relative_to(package_dir).as_posix()} changed since it was compiled"
         if not _extension(src.parent, module.rsplit(".", 1)[1]):
             return False, f"{module}: no compiled extension beside {src.name}"
     if not _extension(package_dir, f"{leaf}__mypyc"):
@@ -116,7 +118,7 @@ def guard(package: str, package_path: list[str]) -> None:
         if "changed" in reason or "unreadable" in reason:
             warnings.warn(f"{package}: {reason}: running {group}'s modules as Python "
                           "(`pip install -e .` compiles them again)", RuntimeWarning, stacklevel=3)
-        sys.meta_path.insert(0, _SourceFirst({m: module_source(package_dir.parent, m) for m in modules}))
+        sys.meta_path.insert(0, _SourceFirst({m: module_source(package_dir, m) for m in modules}))
 
 
 def slot_names(cls: type) -> tuple[str, ...]:

@@ -24,9 +24,15 @@ python-can finds the interface through the ``can.interface`` entry point
 ``rideblend = "rideblend_vbus.interface:RideblendBus"``. The transport framing
 (:mod:`rideblend_vbus.framing`, the only place that knows its layout) is *not* a CAN payload: CAN
 payloads are still built from the DBC by signal name elsewhere. This package is a python-can plugin
-and imports nothing of the rest of rideblend.
+and imports nothing of the rest of rideblend but ``rideblend_native``, which decides at import whether
+its framing runs compiled (setup.py).
 """
 from __future__ import annotations
+
+import rideblend_native
+
+# before any submodule: the compiled group runs only if it is true to its sources (else as Python)
+rideblend_native.guard(__name__, __path__)
 
 from .broker import HEARTBEAT_PERIOD_S, MAX_FRAME_AGE_S, Broker, BrokerBindError, start_broker
 from .channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, NonLoopbackHostError, parse_channel

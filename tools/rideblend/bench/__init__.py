@@ -51,7 +51,6 @@ def run_sections(names: list[str], quick: bool, progress: Progress | None = None
         func = getattr(importlib.import_module(module_name), func_name)
         result.update(func(quick))
     prog.done()
-    result["native"] = native_status()
     return result
 
 
@@ -71,6 +70,7 @@ def _run(args: argparse.Namespace) -> int:
     if unknown:
         raise ValueError(f"--only: unknown section {unknown[0]!r} (choose from {', '.join(SECTIONS)})")
     result = run_sections(names, args.quick)
+    result["native"] = native_status()  # what every figure of the report ran on
     text = json.dumps(result, indent=2, sort_keys=True)
     if args.json:
         path = Path(args.json)
