@@ -1,12 +1,15 @@
 """The build: pyproject.toml holds the project's metadata; this adds the loop's modules compiled by mypyc.
 
-The groups are ``rideblend_native.GROUPS`` (tools/native): each becomes one shared library beside its
-package plus a manifest of the sources it was compiled from, which the packages' import guard checks
-(an edited source runs as Python until the next build). Where no C compiler works the build warns and
-installs pure Python, which gives the same figures, slower; ``RIDEBLEND_PURE=1`` builds pure on purpose.
+The modules are ``rideblend_native.MODULES`` (tools/native), compiled as one group: one shared library in
+``rideblend_native`` plus a manifest of the sources it was compiled from, which the packages' import guard
+checks (an edited source runs the loop as Python until the next build). Every build first removes what an
+earlier one left in the tree, so no extension of another build or of a module no longer compiled stays
+beside its source. Where no C compiler works the build warns and installs pure Python, which gives the same
+figures, slower; ``RIDEBLEND_PURE=1`` builds pure on purpose.
 """
 from __future__ import annotations
 
+import importlib.machinery
 import importlib.util
 import json
 import os
@@ -30,68 +33,80 @@ def _native():
 
 native = _native()
 
-
 #: top package -> its directory in the tree (pyproject.toml's package-dir: rideblend_dbc is dbc/)
-PACKAGE_DIRS: dict[str, str] = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+PACKAGE_DIRS: dict[str, Path] = {
+    name: ROOT / d for name, d in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].items()}
 
 
-def _package_dir(group: str) -> Path:
-    return ROOT / PACKAGE_DIRS[group.split(".")[0]]
+def _clean_tree() -> None:
+    """Remove every build product of an earlier build from the tree: the extensions in the compiled
+    packages and in rideblend_native (our tree has no other C), and the manifest."""
+    for package in (*native.PACKAGES, "rideblend_native"):
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            for f in PACKAGE_DIRS[package].rglob(f"*{suffix}"):
+                f.unlink()
+    (PACKAGE_DIRS["rideblend_native"] / native.MANIFEST).unlink(missing_ok=True)
 
 
-def _files(group: str) -> list[str]:
-    """The group's sources as mypy must see them: under a directory named as their package. A package
-    whose directory has another name (dbc/ for rideblend_dbc) is seen through a link build/native_src/<name>."""
-    package = group.split(".")[0]
-    directory = Path(PACKAGE_DIRS[package])
-    if directory.name != package:
-        link = Path("build", "native_src", package)
-        link.parent.mkdir(parents=True, exist_ok=True)
-        if not link.is_symlink():
-            link.symlink_to(ROOT / directory, target_is_directory=True)
-        directory = link
-    return [native.module_source(directory, m).as_posix() for m in native.GROUPS[group]]
+def _sources() -> list[str]:
+    """The compiled sources as mypy must see them: under a directory named as their package. A package
+    whose directory has another name (dbc/ for rideblend_dbc) is seen through a link build/native_src/<name>,
+    made again on every build (a copied tree's old link would point at the other tree)."""
+    files = []
+    for module in native.MODULES:
+        package = module.split(".")[0]
+        directory = PACKAGE_DIRS[package]
+        if directory.name != package:
+            link = ROOT / "build" / "native_src" / package
+            link.parent.mkdir(parents=True, exist_ok=True)
+            if link.is_symlink() or link.exists():
+                link.unlink()
+            link.symlink_to(directory, target_is_directory=True)
+            directory = link
+        files.append(native.module_source(directory.relative_to(ROOT), module).as_posix())
+    return files
 
 
 class BuildExt(build_ext):
-    """build_ext that writes each group's source manifest beside its library, and falls back to pure
-    Python (a warning, no manifest: the guard then imports the sources) when the C compiler fails."""
+    """build_ext that clears the tree of earlier builds, writes the manifest beside the library, and falls
+    back to pure Python (a warning, no manifest: the guard then imports the sources) when the C compiler
+    fails."""
+
+    def _manifest(self) -> Path:
+        return Path(self.get_ext_fullpath(native.LIBRARY)).parent / native.MANIFEST
 
     def run(self) -> None:
+        _clean_tree()
         try:
             super().run()
         except Exception as exc:  # no compiler, no Python headers, a failed link: pure Python is still whole
             print(f"warning: rideblend: compiling the loop's modules failed ({type(exc).__name__}: {exc}); "
                   "installing them as pure Python (same figures, slower)", file=sys.stderr)
+            _clean_tree()
             return
-        for group, modules in native.GROUPS.items():
-            lib = Path(self.get_ext_fullpath(f"{group}__mypyc"))
-            manifest = lib.parent / f"{group.rsplit('.', 1)[1]}{native.MANIFEST_SUFFIX}"
-            sources = {m: native.source_digest(native.module_source(_package_dir(group), m)) for m in modules}
-            manifest.write_text(json.dumps({"group": group, "sources": sources}, indent=1, sort_keys=True) + "\n")
+        sources = {m: native.source_digest(native.module_source(PACKAGE_DIRS[m.split(".")[0]], m))
+                   for m in native.MODULES}
+        self._manifest().write_text(json.dumps({"group": native.GROUP, "sources": sources}, indent=1, sort_keys=True) + "\n")
 
     def get_outputs(self) -> list[str]:
-        # the manifests go into the wheel (and the editable install) with the libraries
-        outs = list(super().get_outputs())
-        for group in native.GROUPS:
-            lib = Path(self.get_ext_fullpath(f"{group}__mypyc"))
-            outs.append(str(lib.parent / f"{group.rsplit('.', 1)[1]}{native.MANIFEST_SUFFIX}"))
-        return outs
+        # the manifest goes into the wheel (and the editable install) with the library
+        return [*super().get_outputs(), str(self._manifest())]
 
 
 def ext_modules() -> list:
     if os.environ.get(native.PURE_ENV, "") == "1":
+        _clean_tree()  # pure on purpose: no earlier build's extension may stay and run
         return []
     try:
         from mypyc.build import mypycify
     except ImportError:
         print("warning: rideblend: mypyc is not installed: the loop's modules stay pure Python", file=sys.stderr)
+        _clean_tree()
         return []
-    groups = [(_files(g), g) for g in native.GROUPS]
-    # --no-site-packages: the types of our sources alone, whatever else is installed, so every build compiles alike
+    # --no-site-packages: the types of our sources alone, whatever else is installed, so every build
+    # compiles alike; its own cache: a mypy run of the developer's with other options does not leak in
     exts = mypycify(["--ignore-missing-imports", "--follow-imports=silent", "--no-site-packages",
-                     "--cache-dir", "build/mypyc_cache", *(f for files, _ in groups for f in files)],
-                    separate=groups, opt_level="3")
+                     "--cache-dir", "build/mypyc_cache", *_sources()], group_name=native.GROUP, opt_level="3")
     for ext in exts:
         # no fused multiply-add: the C must round as the Python does, for bit-identical figures
         ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off"]

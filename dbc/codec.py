@@ -134,7 +134,7 @@ class Decoded:
     the receiver's business: :func:`rideblend_dbc.e2e.check_counter`.
     """
 
-    frame_id: int
+    frame_id: Any  # (as given to decode: an unknown ID may be anything a caller passed)
     name: str | None
     signals: Mapping[str, float | int]
     counter: int | None = None
@@ -301,7 +301,7 @@ class Codec:
         )
 
     # ------------------------------------------------------------ lookups
-    def spec(self, name_or_id: str | int) -> MessageSpec:
+    def spec(self, name_or_id: Any) -> MessageSpec:
         """The :class:`MessageSpec` of a message name or frame ID (``UnknownMessageError`` if none)."""
         spec = self._by_id.get(name_or_id) if isinstance(name_or_id, int) else self._by_name.get(name_or_id)
         if spec is None:
@@ -313,14 +313,14 @@ class Codec:
         """Application signal names of a message (what :meth:`encode` wants), DBC order."""
         return tuple(s.name for s in self.spec(name).signals)
 
-    def signal(self, name: str) -> SignalSpec:
+    def signal(self, name: Any) -> SignalSpec:
         """The :class:`SignalSpec` of an application signal (``UnknownMessageError`` if none)."""
         sig = self._signals.get(name)
         if sig is None:
             raise UnknownMessageError(f"signal {name!r} is not in {self.dbc_path.name}")
         return sig
 
-    def clip(self, signal: str, value: float) -> float:
+    def clip(self, signal: str, value: Any) -> Any:
         """``value`` limited to the DBC range of ``signal``, so a sender never hand-types a range.
 
         NaN passes unchanged (it encodes as the signal's SNA value, or is refused where there is none).
@@ -341,7 +341,7 @@ class Codec:
         return self._tx_counter[self.spec(name).name]
 
     # ------------------------------------------------------------- encode
-    def encode(self, name: str | int, signals: Mapping[str, Any], counter: int | None = None) -> bytes:
+    def encode(self, name: Any, signals: Mapping[str, Any], counter: Any = None) -> bytes:
         """Build the payload of message ``name`` (or frame ID) from physical ``signals``.
 
         Every application signal must be given, in its DBC unit; enums may be given by
@@ -379,7 +379,7 @@ class Codec:
         payload[0] = e2e.compute_crc(payload, spec.e2e_base)
         return bytes(payload)
 
-    def _take_counter(self, spec: MessageSpec, counter: int | None) -> int:
+    def _take_counter(self, spec: MessageSpec, counter: Any) -> int:
         """The alive counter of an E2E frame being encoded: ``counter`` as given (0..15, checked), or this
         codec's next one for the message (advanced)."""
         if counter is None:
@@ -391,7 +391,7 @@ class Codec:
         return counter
 
     def _encode_intel(self, spec: MessageSpec, plan: tuple[tuple, ...], signals: Mapping[str, Any],
-                      counter: int | None) -> bytes:
+                      counter: Any) -> bytes:
         """:meth:`encode` of an all-Intel message (its signals checked in number): the payload as one
         little-endian integer, a plain finite number converted inline, anything else by :meth:`_to_raw`
         (labels, NaN, infinities, range errors), so the bytes and the errors are the generic path's."""
@@ -459,7 +459,7 @@ class Codec:
         raise SignalSetError(spec.name, missing[0] if missing else "?", "is missing")
 
     # ------------------------------------------------------------- decode
-    def decode(self, frame_id: int, data: bytes | bytearray | memoryview) -> Decoded:
+    def decode(self, frame_id: Any, data: Any) -> Decoded:
         """Parse one received frame. Never raises: problems are reported in the result.
 
         Checks, in order: known ID, DLC equal to the DBC's, Profile 2 CRC (E2E frames),

@@ -12,6 +12,7 @@ start): four inputs per period. The road itself is an Eq. (44) profile on the pl
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from scipy import linalg, signal
@@ -66,7 +67,7 @@ class RoadDriver:
     """
 
     def __init__(self, cfg: PlantConfig, cm: ContinuousModel, dm: DiscreteModel, road: iso8608.RoadProfile,
-                 speed_mps: float, seed: int | None, x0_m: float | None = None) -> None:
+                 speed_mps: float, seed: Any, x0_m: float | None = None) -> None:
         self.cfg, self.cm, self.dm, self.road = cfg, cm, dm, road
         self.v = float(speed_mps)
         self.h = cfg.sim.substep_s
@@ -146,8 +147,8 @@ class Body:
     IMU sample at the new boundary.
     """
 
-    def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, speed_mps: float | None = None,
-                 seed: int | None = 0, x0_m: float | None = None, keep_road: bool = False) -> None:
+    def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, speed_mps: Any = None,
+                 seed: Any = 0, x0_m: float | None = None, keep_road: bool = False) -> None:
         self.cfg = cfg
         # the same bound as [sim] speed_mps
         self.speed_mps = check(SPEED_CHECK, "speed_mps", speed_mps if speed_mps is not None else cfg.sim.speed_mps,

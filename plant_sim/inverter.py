@@ -238,9 +238,9 @@ class Inverter:
                 return True
         return False
 
-    def accept(self, enable: bool, torque_nm: float, now_ns: int) -> None:
-        """Take a checked request (the SIL path)."""
-        self.req_enable = enable
+    def accept(self, enable: object, torque_nm: float, now_ns: int) -> None:
+        """Take a checked request (the SIL path); ``enable`` by its truth (1 and numpy's bools too)."""
+        self.req_enable = bool(enable)
         self.req_torque_nm = torque_nm
         self.last_accept_ns = now_ns
         self.last_valid_ns = now_ns

@@ -8,6 +8,7 @@ puts it on a bus. The net longitudinal force only changes the reported speed
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -29,8 +30,8 @@ class Plant:
     ground truth (:data:`BODY_KEYS`) at a fraction of the per-step cost (the SIL loop's choice).
     """
 
-    def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, *, speed_mps: float | None = None,
-                 seed: int | None = 0, record: object = False, x0_m: float | None = None) -> None:
+    def __init__(self, cfg: PlantConfig, road: iso8608.RoadProfile, *, speed_mps: Any = None,
+                 seed: Any = 0, record: Any = False, x0_m: float | None = None) -> None:
         # identity: 1 or np.True_ is no bool here; a str before ==: np.True_ == "body" is no bool either
         if not (record is False or record is True or (isinstance(record, str) and record == "body")):
             raise ValueError(f"record must be False, True or 'body', got {record!r}")

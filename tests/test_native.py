@@ -1,5 +1,5 @@
 """The loop's modules compiled by mypyc (``rideblend_native``, setup.py): the same figures as pure Python to
-the bit, and the guard that runs a group as Python when its sources changed since the build.
+the bit, and the guard that runs them as Python when a source changed since the build.
 
 The compiled and the pure runs are each a fresh interpreter (``RIDEBLEND_PURE=1`` for the pure one), so
 neither sees the other's modules. Bit-identical, not close: the C does the same IEEE double operations in
@@ -8,6 +8,7 @@ annotation, a class attribute read as a descriptor), which is what this test is 
 """
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import shutil
@@ -21,7 +22,7 @@ import pytest
 import firmware_py  # noqa: F401  (the guard runs at import)
 import plant_sim  # noqa: F401
 import rideblend_native
-from rideblend_native import GROUPS, MANIFEST_SUFFIX, PURE_ENV, source_digest
+from rideblend_native import GROUP, MANIFEST, MODULES, PURE_ENV, source_digest
 
 STATUS = rideblend_native.status()
 COMPILED = bool(STATUS) and all(s["compiled"] for s in STATUS.values())
@@ -118,7 +119,7 @@ def test_compiled_core_is_bit_identical_to_pure_python_through_bad_inputs():
     assert _run(FAULT_SCRIPT, pure=False) == _run(FAULT_SCRIPT, pure=True)
 
 
-def test_pure_env_runs_every_group_as_python():
+def test_pure_env_runs_every_compiled_module_as_python():
     code = "import firmware_py.core, plant_sim.plant, rideblend_native, json; " \
            "print(json.dumps([firmware_py.core.__file__, plant_sim.plant.__file__, rideblend_native.status()]))"
     files_core, files_plant, status = _run(code, pure=True)
@@ -126,69 +127,160 @@ def test_pure_env_runs_every_group_as_python():
     assert {s["reason"] for s in status.values()} == {f"{PURE_ENV}=1"}
 
 
-def _copy_package(tmp_path: Path, package: str) -> Path:
-    """The installed package (sources, extensions, manifest) copied under tmp_path, which then holds it
-    as a top-level package: the guard there decides as it would in the tree."""
-    src = Path(sys.modules[package].__path__[0])
-    shutil.copytree(src, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
-    return tmp_path / package
+def _copy_packages(tmp_path: Path, *packages: str) -> dict[str, Path]:
+    """The installed packages (sources, extensions; rideblend_native with the library and the manifest)
+    copied under tmp_path as top-level packages: with tmp_path first on sys.path the guard decides there
+    as it would in the tree."""
+    out = {}
+    for package in ("rideblend_native", *packages):
+        src = Path(importlib.import_module(package).__path__[0])
+        shutil.copytree(src, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
+        out[package] = tmp_path / package
+    return out
 
 
-def _import_status(tmp_path: Path, package: str, module: str) -> tuple[str, dict, str]:
+def _import_status(tmp_path: Path, modules: tuple[str, ...], then: str = "") -> tuple[list[str], dict, str]:
+    """In a fresh interpreter with tmp_path first on sys.path: import ``modules`` (and run ``then``);
+    their files, the guard's verdict and the interpreter's stderr."""
     code = textwrap.dedent(f"""
         import sys, json, warnings
         sys.path.insert(0, {str(tmp_path)!r})
         warnings.simplefilter("always")
-        import {module}, rideblend_native
-        print(json.dumps([{module}.__file__, rideblend_native.status()["{package}"]]))
+        import importlib, rideblend_native
+        files = [importlib.import_module(m).__file__ for m in {list(modules)!r}]
+        {then}
+        print(json.dumps([files, rideblend_native.status()["plant_sim"]]))
     """)
     env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    f, status = json.loads(proc.stdout.strip().splitlines()[-1])
-    return f, status, proc.stderr
+    files, status = json.loads(proc.stdout.strip().splitlines()[-1])
+    return files, status, proc.stderr
 
 
 @needs_build
-def test_an_edited_source_runs_its_whole_group_as_python_with_a_warning(tmp_path):
-    pkg = _copy_package(tmp_path, "plant_sim")
-    f, status, _ = _import_status(tmp_path, "plant_sim", "plant_sim.plant")
+def test_an_edited_source_runs_every_compiled_module_as_python_with_a_warning(tmp_path):
+    pkg = _copy_packages(tmp_path, "plant_sim")["plant_sim"]
+    (f,), status, _ = _import_status(tmp_path, ("plant_sim.plant",))
     assert f.startswith(str(pkg)) and f.endswith(".so") and status["compiled"], "the unedited copy runs compiled"
     inverter = pkg / "inverter.py"
     inverter.write_text(inverter.read_text() + "\n# an edit\n")
-    f, status, err = _import_status(tmp_path, "plant_sim", "plant_sim.plant")
-    # plant.py itself is unchanged, but it calls the edited inverter's compiled code directly: the group goes
+    (f,), status, err = _import_status(tmp_path, ("plant_sim.plant",))
+    # plant.py itself is unchanged, but it calls the edited inverter's compiled code directly
     assert f == str(pkg / "plant.py")
     assert not status["compiled"] and status["reason"] == "plant_sim/inverter.py changed since it was compiled"
     assert "RuntimeWarning" in err and "plant_sim/inverter.py changed since it was compiled" in err
 
 
 @needs_build
-@pytest.mark.parametrize("damage", ["no manifest", "bad manifest", "no library", "no module extension"])
+def test_an_edit_to_the_codec_runs_the_firmware_and_the_plant_as_python_too(tmp_path):
+    """Review: the firmware's and the plant's compiled code checks for the compiled codec's types, so an
+    edited codec running as Python under a compiled firmware failed every call (``Codec object expected;
+    got Codec``). One group, one verdict: the firmware and the plant start, as Python, and run."""
+    copies = _copy_packages(tmp_path, "rideblend_dbc", "plant_sim", "firmware_py")
+    e2e = copies["rideblend_dbc"] / "e2e.py"
+    e2e.write_text(e2e.read_text() + "\n# an edit\n")
+    run = ("from firmware_py import core; from firmware_py.calibration import load_calibration; "
+           "core.step(core.make_state(load_calibration()), core.Inputs(), 0); "
+           "from plant_sim.config import load_plant_config; from plant_sim.body import make_road; "
+           "from plant_sim.plant import Plant; c = load_plant_config(); "
+           "Plant(c, make_road(c, 3.0, 30.0, 1, 2.0), speed_mps=30.0, seed=1).step()")
+    files, status, err = _import_status(tmp_path, ("firmware_py.core", "plant_sim.plant", "rideblend_dbc.codec"), run)
+    assert all(f.endswith(".py") for f in files), files
+    assert status["reason"] == "rideblend_dbc/e2e.py changed since it was compiled", status
+    assert "rideblend_dbc/e2e.py changed since it was compiled" in err
+
+
+@needs_build
+@pytest.mark.parametrize("damage", ["no manifest", "bad manifest", "another list", "no library", "no module extension"])
 def test_a_damaged_build_runs_as_python(tmp_path, damage):
-    pkg = _copy_package(tmp_path, "plant_sim")
-    manifest = pkg / f"_native{MANIFEST_SUFFIX}"
+    copies = _copy_packages(tmp_path, "plant_sim")
+    native_dir, pkg = copies["rideblend_native"], copies["plant_sim"]
+    manifest = native_dir / MANIFEST
     if damage == "no manifest":
         manifest.unlink()
     elif damage == "bad manifest":
         manifest.write_text("{not json")
+    elif damage == "another list":  # a build of another module list (the manifest of another version)
+        m = json.loads(manifest.read_text())
+        m["sources"].pop("plant_sim.body")
+        manifest.write_text(json.dumps(m))
     elif damage == "no library":
-        next(pkg.glob("_native__mypyc*.so")).unlink()
+        next(native_dir.glob("_loop__mypyc*.so")).unlink()
     else:
         next(pkg.glob("body*.so")).unlink()
-    f, status, _ = _import_status(tmp_path, "plant_sim", "plant_sim.plant")
+    (f,), status, _ = _import_status(tmp_path, ("plant_sim.plant",))
     assert f == str(pkg / "plant.py") and not status["compiled"], status
 
 
 @needs_build
-def test_the_manifests_name_exactly_the_groups_modules_and_their_sources():
-    for group, modules in GROUPS.items():
-        package = group.split(".")[0]
-        root = Path(sys.modules[package].__path__[0])
-        recorded = json.loads((root / f"_native{MANIFEST_SUFFIX}").read_text())
-        assert recorded["group"] == group and sorted(recorded["sources"]) == sorted(modules)
-        for module, digest in recorded["sources"].items():
-            assert digest == source_digest(rideblend_native.module_source(root, module))
+def test_the_manifest_names_exactly_the_compiled_modules_and_their_sources():
+    recorded = json.loads((Path(rideblend_native.__path__[0]) / MANIFEST).read_text())
+    assert recorded["group"] == GROUP and sorted(recorded["sources"]) == sorted(MODULES)
+    for module, digest in recorded["sources"].items():
+        package_dir = Path(importlib.import_module(module.split(".")[0]).__path__[0])
+        assert digest == source_digest(rideblend_native.module_source(package_dir, module))
+
+
+#: Entry points called with the values a notebook or another bus may pass (review: compiled, an
+#: annotation is a run-time check, and these raised TypeError where Python gave the documented result).
+ENTRY_SCRIPT = r"""
+import json
+import numpy as np
+from rideblend_dbc.codec import default_codec
+from plant_sim.config import load_plant_config
+from plant_sim.body import make_road
+from plant_sim.plant import Plant
+
+codec = default_codec()
+out = []
+def call(label, fn):
+    try:
+        r = fn()
+        out.append([label, "ok", repr(r)])
+    except Exception as exc:
+        out.append([label, type(exc).__name__, str(exc)])
+imu = codec.encode("RB_IMU", {n: 0 for n in codec.signal_names("RB_IMU")})
+for fid in (None, 1.5, "0x100", np.int64(codec.frame_ids["RB_IMU"]), -1, 1 << 40):
+    call(f"decode {fid!r}", lambda: codec.decode(fid, imu).fault)
+call("decode bytearray", lambda: codec.decode(codec.frame_ids["RB_IMU"], bytearray(imu)).ok)
+call("decode list", lambda: codec.decode(codec.frame_ids["RB_IMU"], list(imu)).fault)
+call("decode None data", lambda: codec.decode(codec.frame_ids["RB_IMU"], None).fault)
+for name in (None, np.int64(codec.frame_ids["RB_IMU"]), 3.0):
+    call(f"encode {name!r}", lambda: codec.encode(name, {}))
+    call(f"spec {name!r}", lambda: codec.spec(name).name)
+    call(f"signal {name!r}", lambda: codec.signal(name).name)
+sigs = {n: 0 for n in codec.signal_names("RB_IMU")}
+for ctr in (3.0, np.int64(3), "3", 16, -1):
+    call(f"counter {ctr!r}", lambda: codec.encode("RB_IMU", sigs, counter=ctr).hex())
+for v in (5, np.float32(0.5), 10 ** 400, float("nan")):
+    call(f"clip {v!r}", lambda: codec.clip("RB_Status_Kp", v))
+c = load_plant_config()
+road = make_road(c, 3.0, 30.0, 1, 2.0)
+for seed in (np.int64(1), 1):
+    def run(seed=seed):
+        p = Plant(c, road, speed_mps=30.0, seed=seed)
+        for inv in p.inverters:
+            inv.accept(np.bool_(True), 100.0, 0)
+        p.step()
+        return float(p.imu_zb_ddot_mps2).hex()
+    call(f"plant seed {seed!r}", run)
+for speed in (np.float32(30.0), "30", -5.0):
+    call(f"plant speed {speed!r}", lambda: Plant(c, road, speed_mps=speed, seed=1).speed_mps)
+print(json.dumps(out))
+"""
+
+
+@needs_build
+def test_entry_points_take_what_python_took_compiled_or_not():
+    compiled, pure = _run(ENTRY_SCRIPT, pure=False), _run(ENTRY_SCRIPT, pure=True)
+    assert compiled == pure
+    got = {label: kind for label, kind, _ in compiled}
+    # the documented behaviour, not only the same one: decode never raises, a bad name or counter is the
+    # codec's own error, a numpy seed is a seed
+    assert all(kind == "ok" for label, kind in got.items() if label.startswith("decode")), got
+    assert got["encode None"] == "UnknownMessageError" and got["counter 3.0"] == "SignalRangeError"
+    assert got["plant seed np.int64(1)"] == "ok" and got["plant speed '30'"] == "PlantConfigError"
 
 
 def test_bench_reports_what_the_loop_ran_on():
