@@ -89,8 +89,9 @@ class BuildExt(build_ext):
         self._manifest().write_text(json.dumps({"group": native.GROUP, "sources": sources}, indent=1, sort_keys=True) + "\n")
 
     def get_outputs(self) -> list[str]:
-        # the manifest goes into the wheel (and the editable install) with the library
-        return [*super().get_outputs(), str(self._manifest())]
+        # the manifest goes into the wheel (and the editable install) with the library, if the build made one
+        manifest = self._manifest()
+        return [*super().get_outputs(), *([str(manifest)] if manifest.is_file() else [])]
 
 
 def ext_modules() -> list:

@@ -98,32 +98,33 @@ def _package_dirs(first: str, first_dir: Path) -> dict[str, Path]:
     return dirs
 
 
-def _state(dirs: dict[str, Path]) -> tuple[bool, str]:
-    """(compiled, why not) for the group, the packages being in ``dirs``."""
+def _state(dirs: dict[str, Path]) -> tuple[bool, str, bool]:
+    """(compiled, why not, whether to warn: a build that no longer matches its sources) for the group, the
+    packages being in ``dirs``."""
     if os.environ.get(PURE_ENV, "") == "1":
-        return False, f"{PURE_ENV}=1"
+        return False, f"{PURE_ENV}=1", False
     here = Path(__file__).parent
     manifest = here / MANIFEST
     if not manifest.is_file():
-        return False, "not compiled (no C compiler or mypyc at install, or RIDEBLEND_PURE=1 then)"
+        return False, "not compiled (no C compiler or mypyc at install, or RIDEBLEND_PURE=1 then)", False
     try:
         recorded = json.loads(manifest.read_text())["sources"]
         if not isinstance(recorded, dict):
             raise TypeError("'sources' is no table")
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        return False, f"{MANIFEST} unreadable ({exc})"
+        return False, f"{MANIFEST} unreadable ({exc})", True
     if sorted(recorded) != sorted(MODULES):
-        return False, "the list of compiled modules changed since the build"
+        return False, "the list of compiled modules changed since the build", True
     for module in MODULES:
         package_dir = dirs[module.split(".")[0]]
         src = module_source(package_dir, module)
         if not src.is_file() or source_digest(src) != recorded[module]:
-            return False, f"{package_dir.name}/{src.relative_to(package_dir).as_posix()} changed since it was compiled"
+            return False, f"{package_dir.name}/{src.relative_to(package_dir).as_posix()} changed since it was compiled", True
         if not _extension(src.parent, module.rsplit(".", 1)[1]):
-            return False, f"{module}: no compiled extension beside {src.name}"
+            return False, f"{module}: no compiled extension beside {src.name}", True
     if not _extension(here, LIBRARY.rsplit(".", 1)[1]):
-        return False, f"no {LIBRARY} extension"
-    return True, ""
+        return False, f"no {LIBRARY} extension", True
+    return True, "", False
 
 
 def guard(package: str, package_path: list[str]) -> None:
@@ -133,11 +134,11 @@ def guard(package: str, package_path: list[str]) -> None:
     if _VERDICT is not None:
         return
     dirs = _package_dirs(package, Path(package_path[0]))
-    compiled, reason = _state(dirs)
+    compiled, reason, warn = _state(dirs)
     _VERDICT = {"compiled": compiled, "reason": reason}
     if compiled:
         return
-    if "changed" in reason or "unreadable" in reason:
+    if warn:
         warnings.warn(f"rideblend_native: {reason}: running the loop's modules as Python "
                       "(`pip install -e .` compiles them again)", RuntimeWarning, stacklevel=3)
     sys.meta_path.insert(0, _SourceFirst({m: module_source(dirs[m.split(".")[0]], m) for m in MODULES}))
