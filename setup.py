@@ -52,9 +52,8 @@ def _sources() -> list[str]:
     """The compiled sources as mypy must see them: under a directory named as their package. A package
     whose directory has another name (dbc/ for rideblend_dbc) is seen through a link build/native_src/<name>,
     made again on every build (a copied tree's old link would point at the other tree)."""
-    files = []
-    for module in native.MODULES:
-        package = module.split(".")[0]
+    seen_as: dict[str, Path] = {}  # package -> the directory mypy reads it from (relative to ROOT)
+    for package in native.PACKAGES:
         directory = PACKAGE_DIRS[package]
         if directory.name != package:
             link = ROOT / "build" / "native_src" / package
@@ -63,8 +62,8 @@ def _sources() -> list[str]:
                 link.unlink()
             link.symlink_to(directory, target_is_directory=True)
             directory = link
-        files.append(native.module_source(directory.relative_to(ROOT), module).as_posix())
-    return files
+        seen_as[package] = directory.relative_to(ROOT)
+    return [native.module_source(seen_as[m.split(".")[0]], m).as_posix() for m in native.MODULES]
 
 
 class BuildExt(build_ext):

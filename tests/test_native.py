@@ -95,11 +95,16 @@ print(json.dumps({"faults": h.hexdigest()}))
 """
 
 
-def _run(script: str, pure: bool) -> dict:
+def _env(pure: bool) -> dict[str, str]:
+    """This environment, with ``RIDEBLEND_PURE=1`` for a pure run and without it otherwise."""
     env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
     if pure:
         env[PURE_ENV] = "1"
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    return env
+
+
+def _run(script: str, pure: bool) -> dict:
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=_env(pure), timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -151,8 +156,7 @@ def _import_status(tmp_path: Path, modules: tuple[str, ...], then: str = "") -> 
         {then}
         print(json.dumps([files, rideblend_native.status()["plant_sim"]]))
     """)
-    env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(False), timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     files, status = json.loads(proc.stdout.strip().splitlines()[-1])
     return files, status, proc.stderr

@@ -20,6 +20,7 @@ import timeit
 
 import numpy as np
 
+import rideblend_native
 from firmware_py import core
 from firmware_py.calibration import LAW_SOS_MAX, load_calibration
 from plant_sim.body import make_road
@@ -221,8 +222,6 @@ def plant_bench(quick: bool) -> dict:
 
 def _loop_compiled() -> bool:
     """True if any of the loop's modules runs compiled here (``rideblend_native``): they execute no bytecodes."""
-    import rideblend_native
-
     return any(s["compiled"] for s in rideblend_native.status().values())
 
 
@@ -232,7 +231,7 @@ def _count_in_pure_python(name: str, **kwargs) -> float:
     shells alone. The figure stays the one that compares commits, compiled or not."""
     code = (f"import json, sys; from rideblend.bench.loops import {name}; "
             f"print(json.dumps({name}(**json.loads(sys.argv[1]))))")
-    env = {**os.environ, "RIDEBLEND_PURE": "1"}
+    env = {**os.environ, rideblend_native.PURE_ENV: "1"}
     proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True,
                           env=env, timeout=600)
     if proc.returncode != 0:
