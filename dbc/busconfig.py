@@ -93,7 +93,11 @@ def _embedded_keywords() -> set[str]:
     """The keywords the embedded bus's class takes by name (read from its entry point, so this
     contract package imports nothing of the bus)."""
     (ep,) = metadata.entry_points(group="can.interface", name=EMBEDDED_INTERFACE)
-    params = inspect.signature(ep.load().__init__).parameters
+    cls = ep.load()
+    declared = getattr(cls, "init_keywords", None)  # as data where the constructor is compiled
+    if declared is not None:
+        return set(declared)
+    params = inspect.signature(cls.__init__).parameters
     return {n for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"self", "channel"}
 
 

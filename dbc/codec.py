@@ -121,7 +121,7 @@ class DecodeFault(enum.Enum):
     RANGE = "range"
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class Decoded:
     """One received frame, decoded. Built by :meth:`Codec.decode`, never by callers.
 
@@ -137,12 +137,26 @@ class Decoded:
     frame_id: Any  # (as given to decode: an unknown ID may be anything a caller passed)
     name: str | None
     signals: Mapping[str, float | int]
-    counter: int | None = None
-    e2e_ok: bool | None = None
-    fault: DecodeFault | None = None
-    error: str | None = None
+    counter: int | None
+    e2e_ok: bool | None
+    fault: DecodeFault | None
+    error: str | None
     #: names of signals that carried their SNA raw value (decoded as nan)
-    sna: tuple[str, ...] = ()
+    sna: tuple[str, ...]
+
+    # written out: the one dataclasses generates runs as Python even in the compiled build (every frame's path)
+    def __init__(self, frame_id: Any, name: str | None, signals: Mapping[str, float | int], counter: int | None = None,
+                 e2e_ok: bool | None = None, fault: DecodeFault | None = None, error: str | None = None,
+                 sna: tuple[str, ...] = ()) -> None:
+        _set = object.__setattr__  # (frozen)
+        _set(self, "frame_id", frame_id)
+        _set(self, "name", name)
+        _set(self, "signals", signals)
+        _set(self, "counter", counter)
+        _set(self, "e2e_ok", e2e_ok)
+        _set(self, "fault", fault)
+        _set(self, "error", error)
+        _set(self, "sna", sna)
 
     @property
     def ok(self) -> bool:

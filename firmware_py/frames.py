@@ -89,11 +89,15 @@ class FrameReader:
         self.last_age_ns = age_ns
         name = d.name
         sig = d.signals
-        e2e_ok = bool(d.e2e_ok)
+        counter = d.counter
+        # the codec gives a counter for every frame that carries one; a frame without one fails E2E
+        e2e_ok = bool(d.e2e_ok) and counter is not None
+        if counter is None:
+            counter = 0
         if name == "RB_IMU":
             inp.imu_new = True
             inp.imu_e2e_ok = e2e_ok
-            inp.imu_counter = d.counter
+            inp.imu_counter = counter
             inp.imu_data = msg.data
             st = sig.get("RB_IMU_Status", ImuStatus.FAULT)  # (the codec fills every signal)
             inp.imu_status = int(st) if st == st else _IMU_STATUS_SNA
@@ -107,16 +111,16 @@ class FrameReader:
         if name == "ESC_VehSpeed":
             inp.speed_new = True
             inp.speed_e2e_ok = e2e_ok
-            inp.speed_counter = d.counter
+            inp.speed_counter = counter
             inp.speed_data = msg.data
             v = sig.get("ESC_VehSpeed_Speed", math.nan)
             inp.speed_mps = math.inf if fault is DecodeFault.RANGE else v
             return False
-        i = self._inv_index.get(name)
+        i = self._inv_index.get(name) if name is not None else None
         if i is not None:
             inp.inv_new[i] = True
             inp.inv_e2e_ok[i] = e2e_ok
-            inp.inv_counter[i] = d.counter
+            inp.inv_counter[i] = counter
             inp.inv_data[i] = msg.data
             stv = sig.get(f"{name}_State", math.nan)
             # out-of-range content from an inverter is treated like an inverter fault

@@ -145,14 +145,7 @@ def test_a_stall_inside_a_turn_after_its_last_check_still_marks_the_backlog_stal
     at the turn's end, after the stop, so the stop was never seen and the frames sent meanwhile were
     forwarded 2 s late, stamped fresh. Here the stop is a 2 s jump of the broker's clocks inside that
     write (its monotonic clock and its time.time() both move, as in a real stop)."""
-    import types
-
-    import rideblend_vbus.broker as broker_mod
-
     off_ns = [0]
-    fake_time = types.SimpleNamespace(**{k: getattr(time, k) for k in dir(time) if not k.startswith("_")})
-    fake_time.monotonic_ns = lambda: time.monotonic_ns() + off_ns[0]
-    monkeypatch.setattr(broker_mod, "time", fake_time)
     armed = [False]
     stopped = threading.Event()
     real_broadcast = Broker._broadcast
@@ -166,7 +159,8 @@ def test_a_stall_inside_a_turn_after_its_last_check_still_marks_the_backlog_stal
             stopped.set()
 
     monkeypatch.setattr(Broker, "_broadcast", broadcast)
-    b = Broker(port=0, clock_s=lambda: time.time() + off_ns[0] * 1e-9).start()
+    b = Broker(port=0, clock_s=lambda: time.time() + off_ns[0] * 1e-9,
+               monotonic_ns=lambda: time.monotonic_ns() + off_ns[0]).start()
     try:
         with RideblendBus(b.channel) as rx:
             pub = RawPeer(b.host, b.port)

@@ -133,6 +133,38 @@ def test_framing_round_trip_is_exact(msg, sent):
     assert frame.message is not None and _same_frame(frame.message, msg)
     assert frame.sent_time_s == sent and frame.sender_id == other
     assert frame.message.timestamp == 123.5 and frame.message.channel == "c" and frame.message.is_rx
+    # the received message is set up slot by slot (python-can's constructor is Python, on every frame's path):
+    # it must be the one the constructor makes, in every slot python-can has, types included
+    made = can.Message(timestamp=123.5, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                       is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel="c",
+                       dlc=msg.dlc, data=msg.data, is_fd=msg.is_fd, is_rx=True, bitrate_switch=msg.bitrate_switch,
+                       error_state_indicator=msg.error_state_indicator, check=False)
+    for slot in (s for s in can.Message.__slots__ if not s.startswith("__")):
+        got, want = getattr(frame.message, slot), getattr(made, slot)
+        assert (type(got), got) == (type(want), want), slot
+
+
+def test_interface_keywords_as_data_are_its_signature():
+    """The contract package checks a bus configuration against RideblendBus.init_keywords (a compiled
+    constructor has no signature to read): they must be the keywords its source declares."""
+    import ast
+
+    import rideblend_vbus.interface as interface_mod
+    tree = ast.parse((Path(interface_mod.__file__).parent / "interface.py").read_text())  # (__file__: maybe the .so)
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RideblendBus")
+    init = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+    declared = {a.arg for a in init.args.args + init.args.kwonlyargs} - {"self", "channel"}
+    assert RideblendBus.init_keywords == declared
+
+
+def test_recv_logs_each_frame_on_python_cans_logger(broker, caplog):
+    """RideblendBus.recv stands in for python-can's BusABC.recv (compiled with the bus): the same debug line."""
+    with RideblendBus(broker.channel) as rx, RideblendBus(broker.channel) as tx:
+        tx.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        with caplog.at_level(9, logger="can.bus"):
+            m = rx.recv(1.0)
+        assert m is not None and m.arbitration_id == 0x123
+        assert [r.getMessage() for r in caplog.records if r.name == "can.bus"] == [f"Received: {m}"]
 
 
 def test_framing_rejects_what_no_bus_carries():

@@ -39,7 +39,8 @@ MODULES: tuple[str, ...] = (
     "firmware_py.safety.rx", "firmware_py.safety.torque_check", "firmware_py.safety.transmit",
     "plant_sim.body", "plant_sim.inverter", "plant_sim.plant",
     "rideblend_dbc.codec", "rideblend_dbc.e2e",
-    "rideblend_vbus.framing",
+    "rideblend_vbus.framing", "rideblend_vbus.interface", "rideblend_vbus.broker",
+    "firmware_py.frames",
 )
 #: The group's shared library (mypyc's group name; the file is ``_loop__mypyc.<suffix>`` in this package).
 GROUP = "rideblend_native._loop"

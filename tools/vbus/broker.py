@@ -53,6 +53,10 @@ import selectors
 import socket
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
+
+from mypy_extensions import mypyc_attr
 
 from .channel import DEFAULT_HOST, DEFAULT_PORT, QUEUE_BYTES, channel_string, check_port, local_address, normalise_host
 from .framing import (READ_BYTES, RecordReader, drain_backlog, encode_heartbeat, is_kind_frame, pack_records, probe_echo,
@@ -91,6 +95,7 @@ _EVENT_READ = selectors.EVENT_READ
 _EVENT_RW = selectors.EVENT_READ | selectors.EVENT_WRITE
 
 
+@mypyc_attr(native_class=False)  # compiled methods on a regular Python class (its base is one)
 class BrokerBindError(OSError):
     """The broker could not bind its port (in use, or bad host)."""
 
@@ -100,9 +105,9 @@ class _Conn:
 
     __slots__ = ("sock", "reader", "out", "echo", "accepted_ns", "heard")
 
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket, accepted_ns: int) -> None:
         self.sock = sock
-        self.accepted_ns = time.monotonic_ns()
+        self.accepted_ns = accepted_ns
         self.heard = False  # it has sent a record (every bus sends its hello probe at once)
         self.echo = True  # send its own CAN frames back to it (its probes say otherwise)
         self.reader = RecordReader()
@@ -111,6 +116,7 @@ class _Conn:
         self.out = bytearray()
 
 
+@mypyc_attr(native_class=False)  # compiled methods on a regular Python class: tests wrap a method to inject a fault
 class Broker:
     """The TCP hub in a background thread: forwards, stamps frames, sends heartbeats.
 
@@ -119,12 +125,15 @@ class Broker:
     sender time are dropped after a stall of the broker (module docstring; > 0, finite; None:
     never). ``max_connections``: connections served at once (:data:`MAX_CONNECTIONS`; one more
     replaces the oldest silent one, :attr:`connections_closed_silent`, or is closed on accept,
-    :attr:`connections_refused`). ``clock_s``: the broker's ``time.time()`` (for tests).
+    :attr:`connections_refused`). ``clock_s``: the broker's ``time.time()``, ``monotonic_ns``: its monotonic
+    clock [ns] (both for tests: a stall is a jump of both).
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 max_frame_age_s: float | None = MAX_FRAME_AGE_S, max_connections: int = MAX_CONNECTIONS,
-                 clock_s=time.time) -> None:
+    # Any: host, the age bound and the limit are validated below (a ValueError naming each, where compiled
+    # code would raise a TypeError)
+    def __init__(self, host: Any = DEFAULT_HOST, port: Any = DEFAULT_PORT, *, allow_remote: Any = False,
+                 max_frame_age_s: Any = MAX_FRAME_AGE_S, max_connections: Any = MAX_CONNECTIONS,
+                 clock_s: Callable[[], float] = time.time, monotonic_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if max_frame_age_s is not None and not (isinstance(max_frame_age_s, (int, float))
                                                 and 0 < max_frame_age_s < float("inf")):
             raise ValueError(f"max_frame_age_s: must be a finite number of seconds > 0 (or None), got {max_frame_age_s!r}")
@@ -135,6 +144,7 @@ class Broker:
         self.port = check_port(port, allow_zero=True)
         self.max_frame_age_s = max_frame_age_s
         self._clock_s = clock_s
+        self._monotonic_ns = monotonic_ns
         self._thread: threading.Thread | None = None
         self._listener: socket.socket | None = None
         self._local: socket.socket | None = None  # the abstract Unix socket, where there is one
@@ -235,20 +245,21 @@ class Broker:
         listeners = tuple(sock for sock in (self._listener, self._local) if sock is not None)
         wake = self._wake_r
         period_ns = round(HEARTBEAT_PERIOD_S * 1e9)
-        next_beat_ns = time.monotonic_ns()
+        next_beat_ns = self._monotonic_ns()
         last_stamp = 0.0
         clock_s = self._clock_s
-        max_age = self.max_frame_age_s
-        bound_ns = None if max_age is None else int(max_age * 1e9)
+        bound = self.max_frame_age_s
+        max_age = 0.0 if bound is None else float(bound)  # (used only with a bound: bound_ns not None)
+        bound_ns = None if bound is None else int(max_age * 1e9)
         # Frames are judged by age only after the broker itself stalled (stopped, or not scheduled) for
         # longer than the bound: what it then holds is a backlog from before the stall, which it must not
         # stamp as fresh. A broker that is merely busy (a flood) forwards everything, late but whole, so
         # a logger loses nothing.
         stale_before_s = float("-inf")
-        t_prev = time.monotonic_ns()
+        t_prev = self._monotonic_ns()
         paused_until_ns = 0  # accepting paused until then (out of descriptors)
         while True:
-            now_ns = time.monotonic_ns()
+            now_ns = self._monotonic_ns()
             if bound_ns is not None and now_ns - t_prev > bound_ns:
                 stale_before_s = clock_s() - max_age  # stopped outside the wait (between two turns)
             if now_ns >= next_beat_ns:
@@ -261,7 +272,7 @@ class Broker:
                     sel.register(listener, _EVENT_READ)
             wait_s = max(0, next_beat_ns - now_ns) * 1e-9
             events = sel.select(wait_s)
-            t_woke = time.monotonic_ns()
+            t_woke = self._monotonic_ns()
             # a wait longer than the bound may have been a stop (an idle wait can be 200 ms): marking it
             # drops only frames already older than the bound by their sender time, which no sender
             # can have handed to a broker that was really waiting for them
@@ -274,7 +285,7 @@ class Broker:
                     return
                 if sock in listeners:
                     if not self._accept(sel, conns, sock) and not paused_until_ns:  # type: ignore[arg-type]
-                        paused_until_ns = time.monotonic_ns() + round(_ACCEPT_PAUSE_S * 1e9)
+                        paused_until_ns = self._monotonic_ns() + round(_ACCEPT_PAUSE_S * 1e9)
                         for listener in listeners:
                             sel.unregister(listener)
                     continue
@@ -315,7 +326,7 @@ class Broker:
                     elif is_kind_frame(raw):
                         now_s = clock_s()
                         if bound_ns is not None:
-                            t = time.monotonic_ns()
+                            t = self._monotonic_ns()
                             if t - t_prev > bound_ns:
                                 stale_before_s = now_s - max_age  # stopped between two frames
                             t_prev = t
@@ -337,7 +348,7 @@ class Broker:
                             self._broadcast(sel, conns, pack_records(probes), 0, only=conn)
             # the turn's end: a stop before the next turn is seen there; one inside this turn after its
             # last check (in a write, say) is seen here, not overwritten by the new time
-            t_end = time.monotonic_ns()
+            t_end = self._monotonic_ns()
             if bound_ns is not None and t_end - t_prev > bound_ns:
                 stale_before_s = clock_s() - max_age
             t_prev = t_end
@@ -365,7 +376,7 @@ class Broker:
             sock.setblocking(False)
             if sock.family != socket.AF_UNIX:
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn = _Conn(sock)
+            conn = _Conn(sock, self._monotonic_ns())
             conns[sock.fileno()] = conn
             sel.register(sock, _EVENT_READ)
         return True
@@ -373,7 +384,7 @@ class Broker:
     def _evict_silent(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> bool:
         """At the limit: close the oldest connection that has sent nothing for _SILENT_GRACE_S since it was
         accepted (True), to make room; False if there is none."""
-        oldest_ns = time.monotonic_ns() - round(_SILENT_GRACE_S * 1e9)
+        oldest_ns = self._monotonic_ns() - round(_SILENT_GRACE_S * 1e9)
         silent = [c for c in conns.values() if not c.heard and c.accepted_ns <= oldest_ns]
         if not silent:
             return False
@@ -434,7 +445,7 @@ class Broker:
         self.frames_dropped_stale += 1
         if self._stale_log.due():  # rate-limited: a backlog must not flood the log
             log.warning("rideblend bus broker on %s: dropped a frame %.0f ms old by its sender's time (bound %.0f ms; "
-                        "%d so far)", self.channel, age_s * 1e3, self.max_frame_age_s * 1e3, self.frames_dropped_stale)
+                        "%d so far)", self.channel, age_s * 1e3, (self.max_frame_age_s or 0.0) * 1e3, self.frames_dropped_stale)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop the forwarding loop, close every connection and release the port."""

@@ -145,7 +145,7 @@ def is_frame_from(raw: bytes, sender_id: bytes) -> bool:
     return len(raw) >= _HEADER.size and raw[_SENDER] == sender_id and raw[1] == KIND_FRAME
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class DecodedFrame:
     """One transport frame: the CAN message, who sent it, and its time field [s] (``time.time()``:
     the broker's when it forwarded the frame, the sender's if it never passed a broker)."""
@@ -154,7 +154,41 @@ class DecodedFrame:
     sender_id: bytes
     sent_time_s: float
     message: Message | None
-    nonce: bytes = b""
+    nonce: bytes
+
+    # written out: the one dataclasses generates runs as Python even in the compiled build (every frame's path)
+    def __init__(self, kind: int, sender_id: bytes, sent_time_s: float, message: Message | None,
+                 nonce: bytes = b"") -> None:
+        _set = object.__setattr__  # (frozen)
+        _set(self, "kind", kind)
+        _set(self, "sender_id", sender_id)
+        _set(self, "sent_time_s", sent_time_s)
+        _set(self, "message", message)
+        _set(self, "nonce", nonce)
+
+
+_new_message = Message.__new__
+
+
+def _message(timestamp: float, arbitration_id: int, flags: int, dlc: int, data: bytes, channel: str,
+             is_rx: bool) -> Message:
+    """``Message(..., check=False)`` for a received frame, its attributes set here: python-can's constructor
+    is Python, and this is every received frame's path (tests/test_vbus.py checks it is the constructor's
+    message, every slot)."""
+    msg = _new_message(Message)
+    msg.timestamp = timestamp
+    msg.arbitration_id = arbitration_id
+    msg.is_extended_id = bool(flags & _F_EXT)
+    msg.is_remote_frame = bool(flags & _F_RTR)
+    msg.is_error_frame = bool(flags & _F_ERR)
+    msg.channel = channel
+    msg.is_fd = bool(flags & _F_FD)
+    msg.is_rx = is_rx
+    msg.bitrate_switch = bool(flags & _F_BRS)
+    msg.error_state_indicator = bool(flags & _F_ESI)
+    msg.data = bytearray() if msg.is_remote_frame else bytearray(data)
+    msg.dlc = dlc
+    return msg
 
 
 def decode_frame(raw: bytes, *, receive_time_s: float, channel: str, own_id: bytes) -> DecodedFrame:
@@ -170,21 +204,7 @@ def decode_frame(raw: bytes, *, receive_time_s: float, channel: str, own_id: byt
         return DecodedFrame(kind, sender, sent, None, payload)
     if kind != KIND_FRAME:
         raise ValueError(f"transport frame: unknown kind {kind}")
-    msg = Message(
-        timestamp=receive_time_s,
-        arbitration_id=arb_id,
-        is_extended_id=bool(flags & _F_EXT),
-        is_remote_frame=bool(flags & _F_RTR),
-        is_error_frame=bool(flags & _F_ERR),
-        is_fd=bool(flags & _F_FD),
-        bitrate_switch=bool(flags & _F_BRS),
-        error_state_indicator=bool(flags & _F_ESI),
-        dlc=dlc,
-        data=payload,
-        channel=channel,
-        is_rx=sender != own_id,
-        check=False,
-    )
+    msg = _message(receive_time_s, arb_id, flags, dlc, payload, channel, sender != own_id)
     return DecodedFrame(kind, sender, sent, msg)
 
 

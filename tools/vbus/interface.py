@@ -41,7 +41,6 @@ received (``is_rx=True``) even though it carries this bus's id, and counted in
 from __future__ import annotations
 
 import collections
-import contextlib
 import re
 import logging
 import os
@@ -49,12 +48,13 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, ClassVar
 
 import can
 from can import BusABC, BusState, CanInitializationError, CanOperationError, Message
 from can.bus import CanProtocol
+from mypy_extensions import mypyc_attr
 
 from .channel import (DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HWM_MSGS, QUEUE_BYTES, channel_string, local_address,
                       parse_channel)
@@ -66,6 +66,8 @@ __all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "DEFAULT_FLUSH_TIMEOUT_S", "DEFAULT_LOG_
            "RideblendBus"]
 
 log = logging.getLogger(__name__)
+#: python-can's own logger for received frames (:meth:`RideblendBus.recv` logs there as python-can does)
+_CAN_BUS_LOG = logging.getLogger("can.bus")
 
 #: How long a new bus waits for its hello to come back through the broker [s].
 DEFAULT_CONNECT_TIMEOUT_S = 2.0
@@ -89,6 +91,7 @@ _RECONNECT_TIMEOUT_S = 0.05
 
 
 
+@mypyc_attr(native_class=False)  # compiled methods on a regular Python class (its base is one)
 class RideblendBus(BusABC):
     """python-can interface on the loopback broker (``interface="rideblend"``).
 
@@ -124,17 +127,28 @@ class RideblendBus(BusABC):
     #: 2**16 (~300 bytes each as python-can messages).
     pending_max = 1 << 16
 
+    #: The keywords the constructor takes by name besides ``channel``, as data: the contract package checks a
+    #: bus configuration against them, and a compiled ``__init__`` has no signature to read (tests/test_vbus.py
+    #: checks they are the signature's).
+    _sock: socket.socket | None  # the connection in use (None: none): see _set_sock
+    _poll: Any
+
+    init_keywords: ClassVar[frozenset[str]] = frozenset({
+        "can_filters", "receive_own_messages", "connect_timeout", "allow_remote", "fd", "timestamps",
+        "silence_timeout", "log_channel"})
+
     def __init__(
         self,
-        channel: str | None = None,
-        can_filters: can.typechecking.CanFilters | None = None,
-        receive_own_messages: bool = False,
-        connect_timeout: float = DEFAULT_CONNECT_TIMEOUT_S,
-        allow_remote: bool = False,
-        fd: bool = False,
-        timestamps: str = "bus",
-        silence_timeout: float = DEFAULT_SILENCE_TIMEOUT_S,
-        log_channel: str = DEFAULT_LOG_CHANNEL,
+        # Any: each is validated below (a clear CanInitializationError, where compiled code would raise a TypeError)
+        channel: Any = None,
+        can_filters: Any = None,
+        receive_own_messages: Any = False,
+        connect_timeout: Any = DEFAULT_CONNECT_TIMEOUT_S,
+        allow_remote: Any = False,
+        fd: Any = False,
+        timestamps: Any = "bus",
+        silence_timeout: Any = DEFAULT_SILENCE_TIMEOUT_S,
+        log_channel: Any = DEFAULT_LOG_CHANNEL,
         **kwargs: Any,
     ) -> None:
         if not (isinstance(log_channel, str) and _IFNAME.fullmatch(log_channel)):
@@ -174,8 +188,9 @@ class RideblendBus(BusABC):
         self._addr = (host, port)
         #: how the bus reaches the broker: "unix" (its local socket, same machine) or "tcp"
         self.transport = "tcp"
-        self._sock: socket.socket | None = None
-        self._poll: Any = None
+        # set through _set_sock, never assigned here: mypy would take the None for the attribute's type from
+        # then on in this method (a narrowing it does not undo across the calls below), and compiled code checks it
+        self._set_sock(None)
         self._polling_out = False
         self._connected_ns = 0
         self._reader = RecordReader()
@@ -570,8 +585,7 @@ class RideblendBus(BusABC):
             self._batch = []
             self._transmit(parts)
 
-    @contextlib.contextmanager
-    def batch(self) -> Iterator[RideblendBus]:
+    def batch(self) -> _Batch:
         """Frames sent inside the block (from any thread) leave together, as one message to the broker,
         when the outermost block ends: every peer then wakes once for them instead of once per frame.
 
@@ -581,15 +595,34 @@ class RideblendBus(BusABC):
         raise :class:`can.CanOperationError` when the block ends. A probe (flush, shutdown) sends the
         frames batched so far first, so it still comes back only after them.
         """
+        return _Batch(self)
+
+    def _batch_enter(self) -> None:
         with self._send_lock:
             self._batch_depth += 1
-        try:
-            yield self
-        finally:
-            with self._send_lock:
-                self._batch_depth -= 1
-                if not self._batch_depth and not self._is_shutdown:
-                    self._flush_batch()
+
+    def _batch_exit(self) -> None:
+        with self._send_lock:
+            self._batch_depth -= 1
+            if not self._batch_depth and not self._is_shutdown:
+                self._flush_batch()
+
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """python-can's :meth:`can.BusABC.recv` (the same filters, timeout and "Received" debug line on the
+        ``can.bus`` logger), here so that it runs compiled with the rest of this bus: it is every frame's path."""
+        start = time.monotonic()
+        time_left = timeout
+        while True:
+            msg = self._recv_internal(time_left)[0]  # (never filtered already: python-can's filters below)
+            if msg is not None and (self._filters is None or self._matches_filters(msg)):
+                if _CAN_BUS_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                    _CAN_BUS_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
+            if timeout is None:
+                continue
+            time_left = timeout - (time.monotonic() - start)
+            if time_left <= 0:
+                return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         with self._recv_lock:
@@ -659,8 +692,7 @@ class RideblendBus(BusABC):
         this bus took it off its socket), as opened."""
         return "bus" if self._bus_timestamps else "receive"
 
-    @property
-    def state(self) -> BusState:
+    def _get_state(self) -> BusState:
         """ACTIVE while the broker is heard; ERROR after shutdown or while the broker has been
         silent longer than ``silence_timeout`` (it died, was stopped, or cannot be reached)."""
         if self._is_shutdown:
@@ -673,8 +705,7 @@ class RideblendBus(BusABC):
                 self._recv_lock.release()
         return BusState.ERROR if self._check_silence() else BusState.ACTIVE
 
-    @state.setter
-    def state(self, new_state: BusState) -> None:
+    def _set_state(self, new_state: BusState) -> None:
         if new_state != BusState.ACTIVE:
             raise NotImplementedError(f"{self.channel}: a virtual bus is always ACTIVE (asked {new_state.name})")
 
@@ -687,3 +718,22 @@ class RideblendBus(BusABC):
         except OSError:
             return []
         return [{"interface": "rideblend", "channel": DEFAULT_CHANNEL}]
+
+
+class _Batch:
+    """The block of :meth:`RideblendBus.batch` (a class, not a generator: it is every cycle's path)."""
+
+    def __init__(self, bus: RideblendBus) -> None:
+        self._bus = bus
+
+    def __enter__(self) -> RideblendBus:
+        self._bus._batch_enter()
+        return self._bus
+
+    def __exit__(self, *exc: object) -> None:  # (None: an exception in the block goes on)
+        self._bus._batch_exit()
+
+
+# python-can's ``state`` property, with its setter: made here, after the class, because the compiled build
+# keeps RideblendBus a regular Python class (its base is one), where mypyc compiles no property setter
+setattr(RideblendBus, "state", property(RideblendBus._get_state, RideblendBus._set_state, doc=RideblendBus._get_state.__doc__))
