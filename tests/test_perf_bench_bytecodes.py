@@ -28,3 +28,16 @@ def test_lockstep_bytecodes_per_cycle_is_nearly_a_count():
     for bad in ({"cycles": 0}, {"cycles": -1}, {"warmup": -1}):
         with pytest.raises(ValueError, match="cycles must be an integer"):
             lockstep_bytecodes_per_cycle(**bad)
+
+
+def test_lockstep_python_bytecodes_are_what_the_build_leaves_in_python():
+    """``lockstep_python_bytecodes_per_cycle``: the same cycles counted as they run here. Compiled, the loop's
+    modules execute none, so it is well below the pure count (~1 300 against ~12 000 when this was written;
+    the bound is loose); in a pure build the two counts are the same loop, to the 1 % the waits allow."""
+    from rideblend.bench.loops import _loop_compiled, lockstep_bytecodes_per_cycle
+
+    pure, here = lockstep_bytecodes_per_cycle(60), lockstep_bytecodes_per_cycle(60, as_built=True)
+    if _loop_compiled():
+        assert 0.0 < here < 0.5 * pure
+    else:
+        assert abs(here - pure) <= 0.01 * pure

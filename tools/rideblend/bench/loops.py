@@ -279,7 +279,7 @@ def sil_bytecodes_per_cycle(seconds: float = 1.0) -> float:
     return (long - short) / (seconds / period_s)
 
 
-def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
+def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50, *, as_built: bool = False) -> float:
     """Bytecodes per lockstep cycle of the plant and the controller over the embedded bus: their shells
     (:class:`plant_sim.process.PlantProcess`, :class:`firmware_py.runner.Runner`) on two real buses through
     an in-process broker, stepped one after the other in this thread as the two processes of ``rideblend
@@ -289,10 +289,11 @@ def lockstep_bytecodes_per_cycle(cycles: int = 300, warmup: int = 50) -> float:
     arguments); the broker's thread is not counted, nor the wait for its frames (each receive is made
     once its frame is there, as it is whatever the load). The figure that compares two commits where
     ``lockstep_speedup`` swings with the machine's load. Counted on the loop as Python, in a child
-    interpreter if it runs compiled here (:func:`_count_in_pure_python`)."""
+    interpreter if it runs compiled here (:func:`_count_in_pure_python`); ``as_built``: counted as the loop
+    runs here instead, where compiled modules execute no bytecodes (the Python left on the loop's path)."""
     if not (isinstance(cycles, int) and cycles >= 1 and isinstance(warmup, int) and warmup >= 0):
         raise ValueError(f"cycles must be an integer >= 1 and warmup >= 0, got cycles={cycles!r}, warmup={warmup!r}")
-    if _loop_compiled():
+    if _loop_compiled() and not as_built:
         return _count_in_pure_python("lockstep_bytecodes_per_cycle", cycles=cycles, warmup=warmup)
     from firmware_py.runner import Runner
     from plant_sim.process import PlantOptions, PlantProcess, make_plant
@@ -381,4 +382,6 @@ def hil_bench(quick: bool) -> dict:
         "lockstep_speedup": seconds_ls / (ls["closed_loop"].get("loop_wall_s") or ls["closed_loop"]["wall_s"]),
         # what the load does not move: the plant's and the controller's work per cycle
         "lockstep_bytecodes_per_cycle": round(lockstep_bytecodes_per_cycle(), 1),  # the same cycles, quick or not
+        # the same cycles as they run here: the Python left on the loop's path (all of it in a pure build)
+        "lockstep_python_bytecodes_per_cycle": round(lockstep_bytecodes_per_cycle(as_built=True), 1),
     }
