@@ -34,6 +34,7 @@ from types import MappingProxyType
 from typing import Any
 
 import cantools
+from mypy_extensions import mypyc_attr
 
 from rideblend_dbc import e2e
 
@@ -121,6 +122,7 @@ class DecodeFault(enum.Enum):
     RANGE = "range"
 
 
+@mypyc_attr(serializable=True)  # copy and pickle as a dataclass does (its __init__ has required arguments)
 @dataclass(frozen=True, slots=True, init=False)
 class Decoded:
     """One received frame, decoded. Built by :meth:`Codec.decode`, never by callers.

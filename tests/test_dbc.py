@@ -321,3 +321,19 @@ def test_any_in_range_frame_round_trips(case, counter):
             assert math.isnan(got) and sig.name in dec.sna
         else:
             assert got == pytest.approx(sent, abs=sig.scale / 2 + 1e-9), sig.name
+
+
+def test_decoded_frames_copy_and_pickle():
+    """A decoded frame is a value a user may copy or send to another process (a Dask worker): its written-out
+    ``__init__`` (the dataclass's generated one runs as Python even compiled) must not stop that (review: a
+    compiled Decoded with required arguments failed copy.copy and pickle.loads)."""
+    import copy
+    import pickle
+
+    from rideblend_dbc.codec import default_codec
+    c = default_codec()
+    d = c.decode(c.spec("RB_IMU").frame_id, c.encode("RB_IMU", {"RB_IMU_Status": 0, "RB_IMU_ZbDdot": 0.5,
+                                                         "RB_IMU_PitchRate": 0.0}, counter=3))
+    assert d.ok
+    for twin in (copy.copy(d), copy.deepcopy(d), pickle.loads(pickle.dumps(d))):
+        assert twin == d and twin is not d

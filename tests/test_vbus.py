@@ -573,3 +573,37 @@ def test_log_gate_opens_at_once_then_once_per_period():
         now[0] = t
         seen.append(gate.due())
     assert seen == [True, False, False, True, False, False, True, True]
+
+
+def test_transport_frames_copy_and_pickle():
+    """As a codec's Decoded (tests/test_dbc.py): a DecodedFrame copies and pickles."""
+    import copy
+    import pickle
+
+    msg = can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False)
+    frame = decode_frame(encode_frame(msg, b"B" * 8, 5.0), receive_time_s=6.0, channel="c", own_id=b"A" * 8)
+    for twin in (copy.copy(frame), copy.deepcopy(frame), pickle.loads(pickle.dumps(frame))):
+        assert twin.kind == frame.kind and twin.sent_time_s == 5.0 and twin.sender_id == b"B" * 8
+        assert twin.message is not None and twin.message.equals(frame.message)
+
+
+def test_numbers_of_other_real_types_are_taken_where_python_cans_are(broker):
+    """Timeouts and durations as a notebook passes them (numpy floats, a Fraction) work as floats do, in both
+    builds (review: compiled, a numpy float's comparison gave a numpy bool, and float-annotated timeouts
+    refused numpy floats)."""
+    from fractions import Fraction
+
+    import numpy as np
+
+    with RideblendBus(broker.channel, silence_timeout=np.float64(2.0)) as bus:
+        for timeout in (np.float64(0.01), np.float32(0.01), np.int64(0), Fraction(1, 100), 0, None):
+            if timeout is None:
+                continue
+            assert bus.recv(timeout) is None
+        bus.send(can.Message(arbitration_id=1, is_extended_id=False), timeout=np.float32(1.0))
+        bus.flush_tx_buffer(np.float64(0.5))
+    b = Broker(port=0, max_frame_age_s=np.float64(0.5)).start()
+    try:
+        assert b.alive
+    finally:
+        b.close(None)

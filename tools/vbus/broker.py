@@ -134,8 +134,9 @@ class Broker:
     def __init__(self, host: Any = DEFAULT_HOST, port: Any = DEFAULT_PORT, *, allow_remote: Any = False,
                  max_frame_age_s: Any = MAX_FRAME_AGE_S, max_connections: Any = MAX_CONNECTIONS,
                  clock_s: Callable[[], float] = time.time, monotonic_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        # (float(): a numpy float compares to a numpy bool, which compiled code does not take for a bool)
         if max_frame_age_s is not None and not (isinstance(max_frame_age_s, (int, float))
-                                                and 0 < max_frame_age_s < float("inf")):
+                                                and 0 < float(max_frame_age_s) < float("inf")):
             raise ValueError(f"max_frame_age_s: must be a finite number of seconds > 0 (or None), got {max_frame_age_s!r}")
         if isinstance(max_connections, bool) or not isinstance(max_connections, int) or max_connections < 1:
             raise ValueError(f"max_connections: must be an integer >= 1, got {max_connections!r}")
@@ -447,8 +448,9 @@ class Broker:
             log.warning("rideblend bus broker on %s: dropped a frame %.0f ms old by its sender's time (bound %.0f ms; "
                         "%d so far)", self.channel, age_s * 1e3, (self.max_frame_age_s or 0.0) * 1e3, self.frames_dropped_stale)
 
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Stop the forwarding loop, close every connection and release the port."""
+    def close(self, timeout_s: float | None = 2.0) -> None:
+        """Stop the forwarding loop, close every connection and release the port (*timeout_s*: how long to
+        wait for the loop's thread; None: as long as it takes)."""
         if self._thread is None:
             return
         assert self._wake_w is not None
@@ -470,8 +472,9 @@ class Broker:
         self.close()
 
 
-def start_broker(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,
-                 max_frame_age_s: float | None = MAX_FRAME_AGE_S, max_connections: int = MAX_CONNECTIONS) -> Broker:
+def start_broker(host: Any = DEFAULT_HOST, port: Any = DEFAULT_PORT, *, allow_remote: Any = False,
+                 max_frame_age_s: Any = MAX_FRAME_AGE_S, max_connections: Any = MAX_CONNECTIONS) -> Broker:
+    # (Any: validated by Broker, a ValueError naming each)
     """Start a broker in a background thread; returns the started :class:`Broker` (``.channel``,
     ``.port``, ``.close()``, usable as a context manager). ``port=0``: any free port.
     """

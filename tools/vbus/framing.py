@@ -30,6 +30,7 @@ import struct
 from dataclasses import dataclass
 
 from can import Message
+from mypy_extensions import mypyc_attr
 
 __all__ = [
     "KIND_FRAME", "KIND_HEARTBEAT", "KIND_PROBE", "MAX_RECORD_BYTES", "NO_TAG", "DecodedFrame", "RecordReader",
@@ -145,6 +146,7 @@ def is_frame_from(raw: bytes, sender_id: bytes) -> bool:
     return len(raw) >= _HEADER.size and raw[_SENDER] == sender_id and raw[1] == KIND_FRAME
 
 
+@mypyc_attr(serializable=True)  # copy and pickle as a dataclass does (its __init__ has required arguments)
 @dataclass(frozen=True, init=False)
 class DecodedFrame:
     """One transport frame: the CAN message, who sent it, and its time field [s] (``time.time()``:

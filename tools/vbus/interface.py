@@ -155,7 +155,8 @@ class RideblendBus(BusABC):
             raise CanInitializationError(f"log_channel: must be a CAN interface name such as {DEFAULT_LOG_CHANNEL!r} "
                                          f"(a letter, then up to 14 letters, digits, '_', '.', '-'), got {log_channel!r}")
         self.log_channel = log_channel
-        if not (isinstance(silence_timeout, (int, float)) and 0 < silence_timeout < float("inf")):
+        # (float(): a numpy float compares to a numpy bool, which compiled code does not take for a bool)
+        if not (isinstance(silence_timeout, (int, float)) and 0 < float(silence_timeout) < float("inf")):
             raise CanInitializationError(f"silence_timeout: must be a finite number of seconds > 0, got {silence_timeout!r}")
         self._silence_ns = round(float(silence_timeout) * 1e9)
         self._last_heard_ns = time.monotonic_ns()
@@ -560,7 +561,7 @@ class RideblendBus(BusABC):
 
     # -- python-can API
 
-    def send(self, msg: Message, timeout: float | None = None) -> None:
+    def send(self, msg: Message, timeout: Any = None) -> None:  # (Any: unused, whatever python-can's callers pass)
         """Send *msg* to every bus on the broker (never blocks: what the socket does not take at once
         is queued, up to HWM_MSGS frames; without a connection the frame is dropped and counted)."""
         if self._is_shutdown:
@@ -607,10 +608,12 @@ class RideblendBus(BusABC):
             if not self._batch_depth and not self._is_shutdown:
                 self._flush_batch()
 
-    def recv(self, timeout: float | None = None) -> Message | None:
+    def recv(self, timeout: Any = None) -> Message | None:
         """python-can's :meth:`can.BusABC.recv` (the same filters, timeout and "Received" debug line on the
-        ``can.bus`` logger), here so that it runs compiled with the rest of this bus: it is every frame's path."""
+        ``can.bus`` logger), here so that it runs compiled with the rest of this bus: it is every frame's path.
+        *timeout*: seconds as any real number (a numpy float, a Fraction), or None to wait without end."""
         start = time.monotonic()
+        timeout = None if timeout is None else float(timeout)
         time_left = timeout
         while True:
             msg = self._recv_internal(time_left)[0]  # (never filtered already: python-can's filters below)
@@ -656,9 +659,10 @@ class RideblendBus(BusABC):
                     self._check_silence()
                     return None, False
 
-    def flush_tx_buffer(self, timeout: float = DEFAULT_FLUSH_TIMEOUT_S) -> None:
+    def flush_tx_buffer(self, timeout: Any = DEFAULT_FLUSH_TIMEOUT_S) -> None:
         """Wait until every frame sent so far has passed the broker (*timeout* [s] without progress:
         while a backlog of ours is still being taken by the broker, the wait goes on)."""
+        timeout = float(timeout)
         if not self._round_trip(timeout):
             log.warning("%s: flush: broker did not answer within %.3f s", self.channel, timeout)
 
@@ -736,4 +740,7 @@ class _Batch:
 
 # python-can's ``state`` property, with its setter: made here, after the class, because the compiled build
 # keeps RideblendBus a regular Python class (its base is one), where mypyc compiles no property setter
-setattr(RideblendBus, "state", property(RideblendBus._get_state, RideblendBus._set_state, doc=RideblendBus._get_state.__doc__))
+setattr(RideblendBus, "state", property(RideblendBus._get_state, RideblendBus._set_state, doc=(
+    "ACTIVE while the broker is heard; ERROR after shutdown or while the broker has been silent longer than "
+    "``silence_timeout`` (it died, was stopped, or cannot be reached). Setting it to anything but ACTIVE raises "
+    "NotImplementedError.")))  # (a literal: compiled, the getter has no __doc__)
