@@ -26,6 +26,7 @@ frames in :mod:`firmware_py.frames`.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from firmware_py.calibration import Calibration
 from firmware_py.estimator import ROAD_CLASS_UNKNOWN, RoadEstimator
@@ -79,13 +80,15 @@ class Inputs:
         self.speed_counter = 0
         self.speed_mps = 0.0
         self.speed_data: object = None
-        self.inv_new = [False] * N_INVERTERS
-        self.inv_e2e_ok = [True] * N_INVERTERS
-        self.inv_counter = [0] * N_INVERTERS
-        self.inv_state = [InverterState.OFF.value] * N_INVERTERS
-        self.inv_tq_avail_nm = [0.0] * N_INVERTERS
-        self.inv_tq_actual_nm = [0.0] * N_INVERTERS
-        self.inv_age_ns = [0] * N_INVERTERS
+        # list[Any]: a list takes any item, and the checks judge each (a garbage state is a fault, never an
+        # exception): typed items would be checked, and raise, where compiled code reads them
+        self.inv_new: list[Any] = [False] * N_INVERTERS
+        self.inv_e2e_ok: list[Any] = [True] * N_INVERTERS
+        self.inv_counter: list[Any] = [0] * N_INVERTERS
+        self.inv_state: list[Any] = [InverterState.OFF.value] * N_INVERTERS
+        self.inv_tq_avail_nm: list[Any] = [0.0] * N_INVERTERS
+        self.inv_tq_actual_nm: list[Any] = [0.0] * N_INVERTERS
+        self.inv_age_ns: list[Any] = [0] * N_INVERTERS
         self.inv_data: list[object] = [None] * N_INVERTERS
         self.rej_dlc = 0
         self.rej_unknown_id = 0

@@ -170,8 +170,12 @@ class Body:
         self._modes = [tuple(complex(x) for x in (self.lam[i], *self.g[i])) for i in range(len(mu))]
         self._cz = [complex(x) for x in self.driver.c_imu_z]
         self._cp = [complex(x) for x in self.driver.c_imu_p]
-        self._q = [0j] * len(mu)
-        self._mode_rows = [(*m, z, p) for m, z, p in zip(self._modes, self._cz, self._cp)]
+        # the step's complex arithmetic is written out in floats (below): per mode the real and imaginary
+        # parts of (lam, g_tgt_f, g_start_f, g_tgt_r, g_start_r, c_imu_z, c_imu_p), and of its state
+        self._mode_rows = [tuple(part for c in (*m, z, p) for part in (c.real, c.imag))
+                           for m, z, p in zip(self._modes, self._cz, self._cp)]
+        self._q_re = [0.0] * len(mu)
+        self._q_im = [0.0] * len(mu)
         self.n = 0
         self.keep_road = keep_road
         self.road_chunks: list[dict] = []
@@ -202,25 +206,42 @@ class Body:
         while self._chunk_b0 + self._chunk_len <= n:
             self._load_chunk()
 
+    @property
+    def _q(self) -> list[complex]:
+        """The modal states (complex), as :meth:`step` keeps them in two lists of floats."""
+        return [complex(re, im) for re, im in zip(self._q_re, self._q_im)]
+
     def step(self, tgt_f_n: float, start_f_n: float, tgt_r_n: float, start_r_n: float) -> None:
-        """Advance one period with the axle forces (N); updates the IMU sample at the new boundary."""
-        cz = cp = 0j
-        q: list[complex] = []
-        append = q.append
-        # per mode: (lam, g_tgt_f, g_start_f, g_tgt_r, g_start_r, c_imu_z, c_imu_p) and its state
-        for (lam, g0, g1, g2, g3, czi, cpi), qi in zip(self._mode_rows, self._q):
-            qi = lam * qi + g0 * tgt_f_n + g1 * start_f_n + g2 * tgt_r_n + g3 * start_r_n
-            append(qi)
-            cz += czi * qi
-            cp += cpi * qi
-        self._q = q
+        """Advance one period with the axle forces (N); updates the IMU sample at the new boundary.
+
+        Per mode ``q = lam q + g_tgt_f F_tf + g_start_f F_sf + g_tgt_r F_tr + g_start_r F_sr``, and the IMU's
+        ``sum(c q)``, in floats: CPython's complex product, ``(a.re b.re - a.im b.im, a.re b.im + a.im b.re)``,
+        with a float ``x`` as ``complex(x, 0.0)`` as Python 3.11 takes it, term by term in the order Python
+        evaluates the complex expression. So the doubles are those of the complex arithmetic, to the bit
+        (``0.0`` products included: they keep the signs of zeros and the NaNs), without a complex object per
+        operation, which compiled code would allocate as Python does."""
+        cz_re = cp_re = 0.0  # (the imaginary parts of the IMU sums are never used: not computed)
+        q_re: list[float] = []
+        q_im: list[float] = []
+        for (lr, li, a0, b0, a1, b1, a2, b2, a3, b3, zr, zi, pr, pi), qr, qi in zip(self._mode_rows, self._q_re,
+                                                                                    self._q_im):
+            re = lr * qr - li * qi + (a0 * tgt_f_n - b0 * 0.0) + (a1 * start_f_n - b1 * 0.0) \
+                + (a2 * tgt_r_n - b2 * 0.0) + (a3 * start_r_n - b3 * 0.0)
+            im = lr * qi + li * qr + (a0 * 0.0 + b0 * tgt_f_n) + (a1 * 0.0 + b1 * start_f_n) \
+                + (a2 * 0.0 + b2 * tgt_r_n) + (a3 * 0.0 + b3 * start_r_n)
+            q_re.append(re)
+            q_im.append(im)
+            cz_re = cz_re + (zr * re - zi * im)
+            cp_re = cp_re + (pr * re - pi * im)
+        self._q_re = q_re
+        self._q_im = q_im
         self.n = n = self.n + 1
         k = n - self._chunk_b0
         if k >= self._chunk_len:
             self._load_chunk()
             k = n - self._chunk_b0
-        self.imu_zb_ddot_mps2 = self._road_z[k] + cz.real
-        self.imu_pitch_rate_radps = self._road_p[k] + cp.real
+        self.imu_zb_ddot_mps2 = self._road_z[k] + cz_re
+        self.imu_pitch_rate_radps = self._road_p[k] + cp_re
 
     def zb_ddot_true_mps2(self, f_last_f_n: float, f_last_r_n: float) -> float:
         """True body acceleration at the current boundary (slow path: tests, not the loop).

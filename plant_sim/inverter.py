@@ -79,7 +79,7 @@ class Inverter:
     ``torque_nm`` is the actual torque at its end.
     """
 
-    __slots__ = ("cfg", "name", "sig_enable", "sig_torque", "_dt_s", "_timeout_ns", "_ramp", "_rate", "_e_dt",
+    __slots__ = ("cfg", "_ambient_degc", "_peak_nm", "_derate_start_degc", "_overtemp_fault_degc", "name", "sig_enable", "sig_torque", "_dt_s", "_timeout_ns", "_ramp", "_rate", "_e_dt",
                  "_k_th", "_rise_per_nm2", "_window_ns", "prev_counter", "req_enable", "req_torque_nm",
                  "last_accept_ns", "last_e2e_err_ns", "last_range_ns", "rejected", "accepted", "state",
                  "faults", "temp_degc", "tq_avail_nm", "target_nm", "start_nm", "torque_nm", "_overtemp", "_codec",
@@ -105,6 +105,12 @@ class Inverter:
         self._e_dt = math.exp(-period_s / tau) if tau > 0 else 0.0
         self._k_th = -math.expm1(-period_s / cfg.thermal_tau_s)
         self._rise_per_nm2 = cfg.rise_at_continuous_k / cfg.continuous_torque_nm ** 2
+        # the config's figures the step reads, as this object's floats (compiled: a config attribute is a
+        # dictionary look-up and a float object each time, four times per inverter per step)
+        self._ambient_degc = float(cfg.ambient_degc)
+        self._peak_nm = float(cfg.peak_torque_nm)
+        self._derate_start_degc = float(cfg.derate_start_degc)
+        self._overtemp_fault_degc = float(cfg.overtemp_fault_degc)
         self.prev_counter: int | None = None
         self.prev2_counter: int | None = None  # the tracked frame's counter before prev_counter
         self.prev_values: tuple | None = None  # signal values of the last tracked frame
@@ -245,7 +251,7 @@ class Inverter:
         self.last_accept_ns = now_ns
         self.last_valid_ns = now_ns
         self.accepted += 1
-        if not -self.cfg.peak_torque_nm <= torque_nm <= self.cfg.peak_torque_nm:
+        if not -self._peak_nm <= torque_nm <= self._peak_nm:
             self.last_range_ns = now_ns
 
     def step(self, now_ns: int) -> None:
@@ -255,13 +261,13 @@ class Inverter:
         self.start_nm = t0
         # winding temperature: first order towards the torque's steady-state rise (~ torque^2)
         temp = self.temp_degc
-        temp += (cfg.ambient_degc + self._rise_per_nm2 * t0 * t0 - temp) * self._k_th
+        temp += (self._ambient_degc + self._rise_per_nm2 * t0 * t0 - temp) * self._k_th
         self.temp_degc = temp
-        peak = cfg.peak_torque_nm
+        peak = self._peak_nm
         # below the derating start TqAvail is the peak (InverterConfig.torque_avail_nm's first branch)
-        avail = peak if temp <= cfg.derate_start_degc else cfg.torque_avail_nm(temp)
+        avail = peak if temp <= self._derate_start_degc else cfg.torque_avail_nm(temp)
         self.tq_avail_nm = avail
-        if temp > cfg.overtemp_fault_degc:
+        if temp > self._overtemp_fault_degc:
             self._overtemp = True
         elif self._overtemp and temp < cfg.derate_full_degc:
             self._overtemp = False

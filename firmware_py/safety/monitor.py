@@ -46,6 +46,7 @@ Pure (no I/O, clock or logging) and allocation-free per cycle.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from firmware_py.calibration import Calibration
 from firmware_py.laws import LAWS
@@ -54,6 +55,9 @@ from firmware_py.safety.torque_check import TorqueHistory
 from rideblend_dbc import e2e
 from rideblend_dbc.codec import default_codec
 from rideblend_dbc.enums import WHEELS, ControllerFault, ControllerState, ImuStatus, InverterState
+
+if TYPE_CHECKING:  # (core imports this module) typed: compiled code reads the inputs' fields directly
+    from firmware_py.core import Inputs
 
 INIT, STANDBY, ACTIVE, DEGRADED, FAULT = ControllerState
 N_INVERTERS = len(WHEELS)
@@ -79,7 +83,7 @@ DEGRADING = (_F.IMU_TIMEOUT | _F.IMU_E2E | _F.IMU_RANGE | _F.IMU_FROZEN | _F.SPE
 _IMU_OK = ImuStatus.OK.value
 _IMU_INIT = ImuStatus.INIT.value
 _IMU_FAULT = ImuStatus.FAULT.value
-_INV_FAULT = InverterState.FAULT
+_INV_FAULT = int(InverterState.FAULT)  # (ints: the states the inverters' frames carry)
 # a tuple, not a set: membership by ==, so a value of any type maps to FAULT instead of raising
 _INV_STATES = tuple(s.value for s in InverterState)
 #: later than any cycle: no live inverter can time out
@@ -101,7 +105,7 @@ class Monitor:
     """
 
     __slots__ = (
-        "cal", "diag", "rx", "rx_imu", "rx_speed", "rx_inv", "state", "faults", "permitted", "latch_reason",
+        "cal", "zb_ddot_max_mps2", "speed_min_mps", "speed_on_mps", "diag", "rx", "rx_imu", "rx_speed", "rx_inv", "state", "faults", "permitted", "latch_reason",
         "imu_good", "good_sample_ns", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
         "prev_sample_counter", "jerk_max_step_mps2", "mean_ring", "mean_head", "mean_count", "mean_sum",
         "mean_max_sum",
@@ -132,6 +136,11 @@ class Monitor:
         self.overrun_latch_cycles = max(1, math.ceil(m.overrun_latch_ms / cal.control.period_ms - 1e-9))
         self.frozen_ns = _ns(m.frozen_ms)
         self.imu_timeout_ns = _ns(m.imu_timeout_ms)
+        # the bounds each cycle compares with, as this object's floats (compiled: a calibration attribute is a
+        # dictionary look-up and a float object each time)
+        self.zb_ddot_max_mps2 = float(m.zb_ddot_max_mps2)
+        self.speed_min_mps = float(m.speed_min_mps)
+        self.speed_on_mps = float(m.speed_min_mps + m.speed_hysteresis_mps)  # (the sum the check made)
         # the mean over the last zb_ddot_mean_window_ms of samples: a ring and its running sum
         n_mean = max(1, int(round(m.zb_ddot_mean_window_ms / cal.control.period_ms)))
         self.mean_ring = [0.0] * n_mean
@@ -169,7 +178,7 @@ class Monitor:
         # the DBC range, widened by half an LSB: a value the bus can carry, after any rounding to its resolution
         self.pitch_lo_radps = pitch.minimum - 0.5 * pitch.scale
         self.pitch_hi_radps = pitch.maximum + 0.5 * pitch.scale
-        self.inv_state = [InverterState.OFF] * N_INVERTERS
+        self.inv_state: list[int] = [int(InverterState.OFF)] * N_INVERTERS
         self.inv_avail_nm = [0.0] * N_INVERTERS
         self.avail_nm = math.nan
         self.history = TorqueHistory()
@@ -191,7 +200,7 @@ class Monitor:
         self._inv_until_ns = 0
 
     # -- what the sources say ----------------------------------------------------------------
-    def _imu(self, inp, now_ns: int) -> int:
+    def _imu(self, inp: Inputs, now_ns: int) -> int:
         """Checks a new IMU frame; returns 0 for a good sample, -1 for no usable sample, else the
         content bits it violates."""
         rx = self.rx_imu
@@ -202,7 +211,6 @@ class Monitor:
         # the sample is as old as the time the shell took it off the bus (imu_age_ns before now_ns; 0 in
         # lockstep): a stop between then and this cycle must not make it look younger
         rx.refresh(now_ns - inp.imu_age_ns)
-        cal = self.cal
         diag = self.diag
         status = inp.imu_status
         if status == _IMU_FAULT:
@@ -213,7 +221,7 @@ class Monitor:
         if x != x:
             diag.sna += 1
             return F_IMU_RANGE
-        if not -cal.zb_ddot_max_mps2 <= x <= cal.zb_ddot_max_mps2:
+        if not -self.zb_ddot_max_mps2 <= x <= self.zb_ddot_max_mps2:
             diag.range += 1
             return F_IMU_RANGE
         if self.pitch_rate_read:
@@ -266,7 +274,7 @@ class Monitor:
         self.zb_ddot_mps2 = x
         return 0
 
-    def _speed(self, inp, now_ns: int) -> int:
+    def _speed(self, inp: Inputs, now_ns: int) -> int:
         """Takes a new ESC_VehSpeed frame; returns the latching bits it raises (an E2E-bad frame)."""
         rx = self.rx_speed
         verdict = rx.receive(inp.speed_e2e_ok, inp.speed_counter, now_ns, inp.speed_data)
@@ -281,14 +289,13 @@ class Monitor:
             return 0
         self.speed_mps = v
         rx.refresh(now_ns)
-        cal = self.cal
-        if v < cal.speed_min_mps:
+        if v < self.speed_min_mps:
             self.speed_low = True
-        elif v >= cal.speed_min_mps + cal.speed_hysteresis_mps:
+        elif v >= self.speed_on_mps:
             self.speed_low = False
         return 0
 
-    def _inverters(self, inp, now_ns: int) -> int:
+    def _inverters(self, inp: Inputs, now_ns: int) -> int:
         """Takes the new INV_xx_Status frames; returns the latching bits they raise (state FAULT of a live
         inverter, an E2E-bad frame, a torque mismatch). An inverter that has timed out raises none for
         what it said before: silence is a timeout.
@@ -359,7 +366,7 @@ class Monitor:
         return bits | frame_bits
 
     # -- per cycle -------------------------------------------------------------------------
-    def update(self, inp, now_ns: int, thermal_derated: bool, calibration_warning: bool) -> None:
+    def update(self, inp: Inputs, now_ns: int, thermal_derated: bool, calibration_warning: bool) -> None:
         """One cycle of monitoring at ``now_ns``; sets ``imu_good``, ``state``, ``faults``, ``permitted``."""
         diag = self.diag
         if not self.started:

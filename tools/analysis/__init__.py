@@ -12,3 +12,7 @@ It stands on the firmware (``firmware_py``) and the plant (``plant_sim``) and is
 * :mod:`~rideblend_analysis.estimator_table` -- the road estimator's band-pass and reference table;
 * :mod:`~rideblend_analysis.limits` -- the motor's limits as axle forces.
 """
+import rideblend_native
+
+# before any submodule: the compiled group runs only if it is true to its sources (else as Python)
+rideblend_native.guard(__name__, __path__)

@@ -41,6 +41,7 @@ MODULES: tuple[str, ...] = (
     "rideblend_dbc.codec", "rideblend_dbc.e2e",
     "rideblend_vbus.framing", "rideblend_vbus.interface", "rideblend_vbus.broker",
     "firmware_py.frames",
+    "rideblend_analysis.sil",
 )
 #: The group's shared library (mypyc's group name; the file is ``_loop__mypyc.<suffix>`` in this package).
 GROUP = "rideblend_native._loop"
