@@ -79,7 +79,8 @@ class Inverter:
     ``torque_nm`` is the actual torque at its end.
     """
 
-    __slots__ = ("cfg", "_ambient_degc", "_peak_nm", "_derate_start_degc", "_overtemp_fault_degc", "name", "sig_enable", "sig_torque", "_dt_s", "_timeout_ns", "_ramp", "_rate", "_e_dt",
+    __slots__ = ("cfg", "_ambient_degc", "_peak_nm", "_derate_start_degc", "_overtemp_fault_degc", "name",
+                 "sig_enable", "sig_torque", "_dt_s", "_timeout_ns", "_ramp", "_rate", "_e_dt",
                  "_k_th", "_rise_per_nm2", "_window_ns", "prev_counter", "req_enable", "req_torque_nm",
                  "last_accept_ns", "last_e2e_err_ns", "last_range_ns", "rejected", "accepted", "state",
                  "faults", "temp_degc", "tq_avail_nm", "target_nm", "start_nm", "torque_nm", "_overtemp", "_codec",

@@ -462,3 +462,18 @@ def test_an_inverter_state_of_any_value_is_a_fault_never_an_exception(garbage):
     inp.inv_new[0], inp.inv_e2e_ok[0], inp.inv_counter[0], inp.inv_state[0] = True, True, 0, garbage
     _, out = core.step(f.state, inp, 0)
     assert f.state.monitor.inv_state[0] == InverterState.FAULT and out.torque_front_nm == 0.0
+
+
+@pytest.mark.parametrize("kind", ["float", "numpy", "bool"])
+def test_an_inverter_state_equal_to_a_state_in_another_type_never_raises(kind):
+    """A state that equals a valid one (2.0, a numpy int, True == 1) is taken as that state, as Python's ``==``
+    says, and never raises: compiled, a list typed for ints checked each item where it was read (review)."""
+    import numpy as np
+
+    state = {"float": float(InverterState.RUNNING), "numpy": np.int64(InverterState.RUNNING), "bool": True}[kind]
+    f = Feeder()
+    inp = f.inp
+    inp.clear()
+    inp.inv_new[0], inp.inv_e2e_ok[0], inp.inv_counter[0], inp.inv_state[0] = True, True, 0, state
+    core.step(f.state, inp, 0)
+    assert f.state.monitor.inv_state[0] == state

@@ -46,7 +46,7 @@ Pure (no I/O, clock or logging) and allocation-free per cycle.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from firmware_py.calibration import Calibration
 from firmware_py.laws import LAWS
@@ -105,7 +105,8 @@ class Monitor:
     """
 
     __slots__ = (
-        "cal", "zb_ddot_max_mps2", "speed_min_mps", "speed_on_mps", "diag", "rx", "rx_imu", "rx_speed", "rx_inv", "state", "faults", "permitted", "latch_reason",
+        "cal", "zb_ddot_max_mps2", "speed_min_mps", "speed_on_mps", "diag", "rx", "rx_imu", "rx_speed", "rx_inv",
+        "state", "faults", "permitted", "latch_reason",
         "imu_good", "good_sample_ns", "zb_ddot_mps2", "frozen_value", "frozen_since_ns", "prev_sample_ns", "prev_sample",
         "prev_sample_counter", "jerk_max_step_mps2", "mean_ring", "mean_head", "mean_count", "mean_sum",
         "mean_max_sum",
@@ -178,7 +179,7 @@ class Monitor:
         # the DBC range, widened by half an LSB: a value the bus can carry, after any rounding to its resolution
         self.pitch_lo_radps = pitch.minimum - 0.5 * pitch.scale
         self.pitch_hi_radps = pitch.maximum + 0.5 * pitch.scale
-        self.inv_state: list[int] = [int(InverterState.OFF)] * N_INVERTERS
+        self.inv_state: list[Any] = [int(InverterState.OFF)] * N_INVERTERS  # (Any: as the inputs give them)
         self.inv_avail_nm = [0.0] * N_INVERTERS
         self.avail_nm = math.nan
         self.history = TorqueHistory()

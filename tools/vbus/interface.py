@@ -127,12 +127,12 @@ class RideblendBus(BusABC):
     #: 2**16 (~300 bytes each as python-can messages).
     pending_max = 1 << 16
 
-    #: The keywords the constructor takes by name besides ``channel``, as data: the contract package checks a
-    #: bus configuration against them, and a compiled ``__init__`` has no signature to read (tests/test_vbus.py
-    #: checks they are the signature's).
     _sock: socket.socket | None  # the connection in use (None: none): see _set_sock
     _poll: Any
 
+    #: The keywords the constructor takes by name besides ``channel``, as data: the contract package checks a
+    #: bus configuration against them, and a compiled ``__init__`` has no signature to read (tests/test_vbus.py
+    #: checks they are the signature's).
     init_keywords: ClassVar[frozenset[str]] = frozenset({
         "can_filters", "receive_own_messages", "connect_timeout", "allow_remote", "fd", "timestamps",
         "silence_timeout", "log_channel"})
